@@ -1,5 +1,6 @@
 """Shared fixtures: one local Ray per test session (small object store, no
-dashboard), and tiny synthetic datasets generated once per session."""
+dashboard), tiny synthetic datasets generated once per session, and one torch
+thread for the model tests."""
 
 from __future__ import annotations
 
@@ -9,6 +10,10 @@ import pytest
 
 #: Object store of the test session's Ray: small, the tests move little data.
 RAY_OBJECT_STORE_BYTES = 200 * 1024**2
+
+#: Helper modules the tests import by name (pythonpath = ["tests"]). --doctest-modules
+#: would otherwise import each a second time, as ``tests.<name>``; they hold no doctests.
+collect_ignore = ["mvs_cases.py"]
 
 
 @pytest.fixture(scope="session")
@@ -31,3 +36,19 @@ def micro_data(tmp_path_factory):
     root = tmp_path_factory.mktemp("micro") / "data"
     synthetic.generate(synthetic.preset("micro"), root)
     return root
+
+
+@pytest.fixture
+def one_thread():
+    """One intra-op thread: on 2 cores shared with other jobs, OpenMP's spinning
+    threads make small 3-D convolutions ~20x slower than a single thread.
+
+    The model test files use it for every test with
+    ``pytestmark = pytest.mark.usefixtures("one_thread")``.
+    """
+    import torch
+
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(previous)

@@ -2,9 +2,6 @@
 
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
-
 import pytest
 import torch
 import torch.nn as nn
@@ -14,24 +11,9 @@ from umvs.errors import ConfigError, ShapeError
 from umvs.models import AleatoricNet, CasMVSNetConfig, MVSNetConfig, UncertaintyMVS, build_model
 from umvs.models.aleatoric import PAPER_CHANNELS
 
+from mvs_cases import random_inputs
 
-def _load_sibling(name: str):
-    spec = importlib.util.spec_from_file_location(f"_umvs_{name}", Path(__file__).with_name(f"{name}.py"))
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-random_inputs = _load_sibling("test_mvsnet").random_inputs
-
-
-@pytest.fixture(autouse=True)
-def one_thread():
-    """One intra-op thread (see test_mvsnet.one_thread)."""
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def test_layers_follow_the_papers_table():

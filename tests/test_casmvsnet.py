@@ -4,9 +4,6 @@ run on the analytic slanted-plane scene."""
 
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
-
 import pytest
 import torch
 import torch.nn.functional as F
@@ -17,31 +14,11 @@ from umvs.models.casmvsnet import centred_hypotheses, upsample_depth
 from umvs.models.dropout import dropout_layers
 from umvs.models.modules import DepthHypothesesError
 
+from mvs_cases import expand_architecture, random_inputs, random_state_dict, slanted_plane_scene
 
-def _load_sibling(name: str):
-    """The scene and input builders live in test_mvsnet.py (tests are not a package)."""
-    spec = importlib.util.spec_from_file_location(f"_umvs_{name}", Path(__file__).with_name(f"{name}.py"))
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-_mvsnet_tests = _load_sibling("test_mvsnet")
-random_inputs = _mvsnet_tests.random_inputs
-slanted_plane_scene = _mvsnet_tests.slanted_plane_scene
-expand_architecture = _mvsnet_tests.expand_architecture
-random_state_dict = _mvsnet_tests.random_state_dict
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 SMALL = CasMVSNetConfig(ndepths=(16, 8, 8))
-
-
-@pytest.fixture(autouse=True)
-def one_thread():
-    """One intra-op thread (see test_mvsnet.one_thread)."""
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
 
 
 # --------------------------------------------------------------------------- shapes
@@ -120,7 +97,7 @@ def test_eval_mode_is_deterministic():
 
 #: cascade-stereo (alibaba), CasMVSNet/models: CascadeMVSNet(arch_mode="fpn",
 #: ndepths=[48, 32, 8], cr_base_chs=[8, 8, 8], share_cr=False, refine=False) with
-#: FeatureNet(base_channels=8): (prefix, kind, shape) as in test_mvsnet.
+#: FeatureNet(base_channels=8): (prefix, kind, shape) as in mvs_cases.expand_architecture.
 _FPN = [
     ("feature.conv0.0", "convbn", (8, 3, 3, 3)),
     ("feature.conv0.1", "convbn", (8, 8, 3, 3)),
