@@ -154,6 +154,25 @@ def test_backward_flow_is_the_forward_flow_of_the_swapped_pair(model):
     assert not torch.allclose(both["flow_fw"][0], both["flow_bw"][0])
 
 
+@pytest.mark.parametrize("channels", [(16, 32, 64, 96, 128, 192), (8, 16, 24, 32, 48, 64)])
+def test_every_pyramid_level_sees_the_image_at_initialisation(channels):
+    """With PyTorch's default conv init the 1/64 features of two different images
+    differed by ~1e-5 of their size (biases dominate, the cost volumes carry nothing
+    and both directions learn one bias-driven flow); He init keeps them apart."""
+    torch.manual_seed(0)
+    model = PWCLite(PWCLiteConfig(pyramid_channels=channels))
+    image1, image2 = torch.rand(1, 3, 128, 160), torch.rand(1, 3, 128, 160)
+    with torch.no_grad():
+        levels = model.feature_pyramid_extractor(torch.cat([image1, image2]))
+        for level in levels:
+            relative = (level[0] - level[1]).norm() / level.norm()
+            assert relative > 0.1, (tuple(level.shape), float(relative))
+        out = model(image1, torch.roll(image1, 8, dims=-1))
+    difference = (out["flow_fw"][0] - out["flow_bw"][0]).abs().mean()
+    assert difference > 0.1 * out["flow_fw"][0].abs().mean()
+    assert all(float(conv.bias.detach().abs().max()) == 0 for conv in model.modules() if isinstance(conv, torch.nn.Conv2d))
+
+
 def test_estimate_flow_is_full_resolution_without_gradients_and_keeps_the_mode():
     torch.manual_seed(3)
     image1, image2 = torch.rand(1, 3, 64, 80), torch.rand(1, 3, 64, 80)

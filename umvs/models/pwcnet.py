@@ -124,6 +124,20 @@ class PWCLite(nn.Module):
         decoded = channels[::-1][: config.output_level + 1]  # coarsest first
         self.conv_1x1 = nn.ModuleList([_conv(c, REDUCED_CHANNELS, kernel_size=1) for c in decoded])
         self.dropout = nn.Dropout2d(config.dropout) if config.dropout else nn.Identity()
+        self.reset_parameters()
+
+    def reset_parameters(self) -> None:
+        """ARFlow's initialisation: He-normal weights (fan-in), zero biases.
+
+        PyTorch's default conv init shrinks the signal by about half per layer; with no
+        normalisation layer, the 1/64 features then differ between two images by ~1e-5
+        (biases dominate), the cost volumes carry nothing and both directions learn the
+        same bias-driven flow. He init keeps every level's features image-dependent.
+        """
+        for module in self.modules():
+            if isinstance(module, nn.Conv2d):
+                nn.init.kaiming_normal_(module.weight, a=LEAKY_SLOPE, nonlinearity="leaky_relu")
+                nn.init.zeros_(module.bias)
 
     def forward(self, image1: torch.Tensor, image2: torch.Tensor, with_backward: bool = True) -> dict[str, list[torch.Tensor]]:
         """Flows from ``image1 (B, 3, H, W)`` to ``image2 (B, 3, H, W)`` (and back).
