@@ -226,6 +226,11 @@ def preset(name: str, stage: str = "pretrain", **changes) -> TrainConfig:
     if stage not in STAGES:
         raise ConfigError("stage", "one of " + ", ".join(STAGES), repr(stage))
     config = dataclasses.replace(_PRESETS[name](stage), stage=stage)
+    if stage == "flow":
+        # ARFlow trains PWC-Lite at a constant learning rate; the paper's halving every
+        # 2 epochs is the depth networks' schedule (and at the tiny preset's 36-item
+        # epochs it would cut the rate 16x within 300 steps).
+        config = dataclasses.replace(config, optim=dataclasses.replace(config.optim, lr_decay=1.0))
     return replace(config, **changes) if changes else config
 
 
