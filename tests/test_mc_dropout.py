@@ -3,9 +3,6 @@ and the fast shared-trunk sampler against T independent full forward passes."""
 
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
-
 import pytest
 import torch
 import torch.nn as nn
@@ -14,24 +11,9 @@ from umvs.errors import ConfigError, ShapeError
 from umvs.models import CasMVSNetConfig, MVSNetConfig, build_model, mc_sample, mc_sample_naive
 from umvs.models.dropout import MCDropout, dropout_layers, mask_seed, mc_mode, seeded_dropout, set_mc_mode
 
+from mvs_cases import random_inputs
 
-def _load_sibling(name: str):
-    spec = importlib.util.spec_from_file_location(f"_umvs_{name}", Path(__file__).with_name(f"{name}.py"))
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-random_inputs = _load_sibling("test_mvsnet").random_inputs
-
-
-@pytest.fixture(autouse=True)
-def one_thread():
-    """One intra-op thread (see test_mvsnet.one_thread)."""
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def perturbed_model(name: str, config, dtype=torch.float32, seed: int = 0):
@@ -256,3 +238,47 @@ def test_memory_budget_sets_the_chunk_size():
     mc_sample(model, *inputs, T=5, memory_budget_bytes=1)  # at least one sample per chunk
     assert calls == [1] * 5
     hook.remove()
+
+
+# --------------------------------------------------------------------------- cascade="stage1"
+
+
+def test_stage1_cascade_mode_refines_the_mean_of_stage1_samples_once():
+    """The approximate CasMVSNet mode: T stage-1 samples (the same masks as full
+    passes), stages 2-3 once around their mean, stage 1's variance upsampled."""
+    from umvs.models.casmvsnet import upsample_depth
+
+    model = perturbed_model("casmvsnet", CASES["casmvsnet"][1], dtype=torch.float64)
+    inputs = random_inputs(2, 3, 32, 64, num_depths=64, dtype=torch.float64)
+    calls = []
+    hook = model.backbone.cost_regularization[1].register_forward_hook(lambda _m, args, _o: calls.append(args[0].shape[0]))
+    result = mc_sample(model, *inputs, T=5, seed=3, chunk_size=2, cascade="stage1", return_samples=True)
+    hook.remove()
+    assert calls == [2]  # stage 2 ran once, for the 2 batch items, not per sample
+
+    stage1 = []
+    with torch.no_grad(), mc_mode(model):
+        for t in range(5):
+            with seeded_dropout(model.backbone, 3, [t], 2):
+                stage1.append(model(*inputs)["stage1"]["depth"])
+        stage1 = torch.stack(stage1)
+        trunk = model.backbone.trunk(*inputs)
+        refined = model.backbone.refine(trunk, {"depth": stage1.mean(0)})
+    size = tuple(result.mean.shape[-2:])
+    assert size == (32, 64)
+    assert (result.mean - refined["depth"]).abs().max() < 1e-6
+    expected_var = upsample_depth(((stage1 - stage1.mean(0)) ** 2).mean(0), size)
+    assert (result.epistemic_var - expected_var).abs().max() < 1e-6
+    assert result.epistemic_var.max() > 0
+    assert torch.allclose(result.uncertainty, result.epistemic_var + result.aleatoric_var)
+    assert result.samples.shape == (5, 2, 32, 64)
+    assert (result.samples[:, :, ::4, ::4] - stage1).abs().max() < 1e-6
+
+
+def test_stage1_cascade_mode_is_rejected_where_it_means_nothing():
+    model = perturbed_model("mvsnet", MVSNET_SMALL)
+    inputs = random_inputs(1, 3, 64, 64, num_depths=16)
+    with pytest.raises(ConfigError, match="cascade.*MVSNet"):
+        mc_sample(model, *inputs, T=2, cascade="stage1")
+    with pytest.raises(ConfigError, match="cascade"):
+        mc_sample(model, *inputs, T=2, cascade="all")

@@ -20,8 +20,9 @@
 
 Split for MC sampling: :meth:`CasMVSNet.trunk` computes the features of every stage
 and stage 1's U-Net down to its first dropout layer once; :meth:`CasMVSNet.head`
-runs the rest -- stage 1's decoder, then stages 2 and 3 in full, since their
-hypotheses follow the sampled stage-1 depth.
+runs the rest -- stage 1's decoder (:meth:`CasMVSNet.stage1_head`), then stages 2
+and 3 in full (:meth:`CasMVSNet.refine`), since their hypotheses follow the sampled
+stage-1 depth.
 
 Checkpoint compatibility with cascade-stereo (alibaba, ``CasMVSNet/models/cas_mvsnet.py``
 and ``models/module.py``, ``arch_mode="fpn"``, ``share_cr=False``, ``cr_base_chs=[8, 8, 8]``)
@@ -256,9 +257,19 @@ class CasMVSNet(nn.Module):
     def head(self, trunk: CasMVSNetTrunk, num_samples: int = 1) -> dict:
         """Stage 1's decoder and stages 2-3 for ``num_samples`` stacked samples
         (outputs have batch ``num_samples * B``, sample-major)."""
+        return self.refine(trunk, self.stage1_head(trunk, num_samples), num_samples)
+
+    def stage1_head(self, trunk: CasMVSNetTrunk, num_samples: int = 1) -> dict[str, torch.Tensor]:
+        """Stage 1's U-Net decoder (where the dropout is) and regression for
+        ``num_samples`` stacked samples: ``depth``, ``confidence`` ``(num_samples·B, h/4, w/4)``
+        and ``depth_values``."""
         cost = self.cost_regularization[0].head(trunk.stage1_unet, num_samples).squeeze(1)
-        hypotheses = repeat_samples(trunk.stage1_hypotheses, num_samples)
-        stage = _regress(cost, hypotheses)
+        return _regress(cost, repeat_samples(trunk.stage1_hypotheses, num_samples))
+
+    def refine(self, trunk: CasMVSNetTrunk, stage1: dict[str, torch.Tensor], num_samples: int = 1) -> dict:
+        """Stages 2-3 (no dropout) around the stage-1 depth of ``stage1`` (batch
+        ``num_samples·B``); returns the outputs of :meth:`forward`."""
+        stage = stage1
         outputs = {"stage1": stage}
         K = repeat_samples(trunk.K, num_samples)
         ref_to_src = repeat_samples(trunk.ref_to_src, num_samples)
@@ -278,6 +289,11 @@ class CasMVSNet(nn.Module):
         outputs["depth"] = stage["depth"]
         outputs["confidence"] = stage["confidence"]
         return outputs
+
+    def stage1_bytes_per_sample(self, trunk: CasMVSNetTrunk) -> int:
+        """Estimated peak memory of :meth:`stage1_head` per stacked sample."""
+        conv0 = trunk.stage1_unet["conv0"]
+        return HEAD_FLOATS_PER_VOXEL * (conv0.numel() // conv0.shape[1]) * conv0.element_size()
 
     def head_bytes_per_sample(self, trunk: CasMVSNetTrunk) -> int:
         """Estimated peak memory of :meth:`head` per stacked sample (chunking)."""

@@ -11,6 +11,15 @@ layer, so :func:`mc_sample` computes the rest once per input:
   stage 1's decoder and stages 2-3 run per sample (their hypotheses follow the
   sampled stage-1 depth).
 
+CasMVSNet's stages 2-3 are most of its forward, so its exact sampler costs several
+forwards. ``cascade="stage1"`` is the cheap alternative, an approximation: the ``T``
+samples stop after stage 1 (the only stage with dropout), stages 2-3 run once around
+the samples' mean stage-1 depth, and the epistemic variance is the stage-1 samples'
+variance upsampled to the final resolution. It is not equal to ``T`` full passes: the
+label is the refinement of the mean rather than the mean of refinements, and the
+variance is the one stage 1 hands to the refinement (an upper bound where stages 2-3
+would pull the samples together).
+
 The per-sample part runs for several samples at once, stacked along the batch
 dimension, in chunks sized to ``memory_budget_bytes``. Masks are seeded per
 ``(seed, sample, layer)`` (:func:`umvs.models.dropout.seeded_dropout`), so chunking
@@ -33,7 +42,7 @@ Example:
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Sequence
+from typing import Literal, Sequence
 
 import torch
 
@@ -42,6 +51,9 @@ from umvs.models.dropout import mc_mode, seeded_dropout
 
 #: T of the paper ("forward propagation ... for T=20 times").
 DEFAULT_SAMPLES = 20
+
+#: How :func:`mc_sample` treats a cascade's later stages (see the module docstring).
+CASCADE_MODES = ("full", "stage1")
 
 #: Memory for one chunk of stacked per-sample work: 2 GiB leaves room for the shared
 #: trunk on a 24 GB machine at 640×512×192 (MVSNet's head needs ~0.4 GB per sample).
@@ -81,6 +93,7 @@ def mc_sample(
     memory_budget_bytes: int = DEFAULT_MEMORY_BUDGET,
     return_samples: bool = False,
     chunk_size: int | None = None,
+    cascade: Literal["full", "stage1"] = "full",
 ) -> MCResult:
     """``T`` MC-Dropout depth samples of one input, sharing everything above the
     first dropout layer.
@@ -96,6 +109,9 @@ def mc_sample(
             the backbone's ``head_bytes_per_sample``); at least one sample per chunk.
         return_samples: keep the ``(T, B, h, w)`` samples in the result.
         chunk_size: samples per chunk, overriding the budget.
+        cascade: ``"full"`` (exact: every stage per sample) or ``"stage1"`` (CasMVSNet
+            only, approximate: samples of stage 1, stages 2-3 once around their mean;
+            ``samples`` are then the stage-1 samples upsampled to the final size).
 
     Returns:
         :class:`MCResult`.
@@ -104,22 +120,30 @@ def mc_sample(
     if chunk_size is not None:
         _check_count("chunk_size", chunk_size)
     backbone = model.backbone
+    if cascade not in CASCADE_MODES:
+        raise ConfigError("cascade", " or ".join(repr(m) for m in CASCADE_MODES), repr(cascade))
+    if cascade == "stage1" and not hasattr(backbone, "refine"):
+        raise ConfigError("cascade", "'full' for a backbone without later stages (MVSNet)", repr(cascade))
     batch = images.shape[0]
     with torch.no_grad(), mc_mode(model):
         if backbone.config.validate_inputs:
             backbone.validate_inputs(images, K, world_to_cam, depth_values)
         trunk = backbone.trunk(images, K, world_to_cam, depth_values)
-        chunk = chunk_size or _chunk_from_budget(memory_budget_bytes, backbone.head_bytes_per_sample(trunk), T)
+        head = backbone.head if cascade == "full" else backbone.stage1_head
+        per_sample = backbone.head_bytes_per_sample(trunk) if cascade == "full" else backbone.stage1_bytes_per_sample(trunk)
+        chunk = chunk_size or _chunk_from_budget(memory_budget_bytes, per_sample, T)
         depths, confidences = [], []
         for start in range(0, T, chunk):
             samples = list(range(start, min(T, start + chunk)))
             with seeded_dropout(backbone, seed, samples, batch):
-                out = backbone.head(trunk, num_samples=len(samples))
+                out = head(trunk, num_samples=len(samples))
             depths.append(out["depth"].unflatten(0, (len(samples), batch)))
             confidences.append(out["confidence"].unflatten(0, (len(samples), batch)))
             del out
-        del trunk
         depth_samples = torch.cat(depths)
+        if cascade == "stage1":
+            return _refined_stage1(model, backbone, trunk, images, depth_samples, return_samples)
+        del trunk
         log_var = model.log_var(images, tuple(depth_samples.shape[-2:]))
     return _summarise(depth_samples, torch.cat(confidences), torch.exp(log_var).expand_as(depth_samples), return_samples)
 
@@ -165,6 +189,27 @@ def _summarise(depths, confidences, aleatoric, return_samples) -> MCResult:
         uncertainty=epistemic + aleatoric_var,  # Eq. 10
         confidence=confidences.mean(dim=0),
         samples=depths if return_samples else None,
+    )
+
+
+def _refined_stage1(model, backbone, trunk, images, stage1_samples: torch.Tensor, return_samples: bool) -> MCResult:
+    """``cascade="stage1"``: stages 2-3 once around the mean of the ``(T, B, h/4, w/4)``
+    stage-1 samples; their variance, upsampled, is the epistemic part."""
+    from umvs.models.casmvsnet import upsample_depth  # the cascade's own upsampling convention
+
+    stage1_mean = stage1_samples.mean(dim=0)
+    refined = backbone.refine(trunk, {"depth": stage1_mean}, num_samples=1)
+    size = tuple(refined["depth"].shape[-2:])
+    epistemic = upsample_depth(((stage1_samples - stage1_mean) ** 2).mean(dim=0), size)
+    aleatoric = torch.exp(model.log_var(images, size)).expand_as(epistemic)
+    samples = upsample_depth(stage1_samples.flatten(0, 1), size).unflatten(0, stage1_samples.shape[:2]) if return_samples else None
+    return MCResult(
+        mean=refined["depth"],
+        epistemic_var=epistemic,
+        aleatoric_var=aleatoric,
+        uncertainty=epistemic + aleatoric,  # Eq. 10 with stage 1's variance
+        confidence=refined["confidence"],
+        samples=samples,
     )
 
 
