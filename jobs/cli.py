@@ -102,6 +102,10 @@ def build_parser() -> argparse.ArgumentParser:
     labeler.add_argument("--gpus-per-worker", type=float, default=0.0)
     labeler.add_argument("--T", type=int, default=20, help="MC-Dropout samples per view (default: %(default)s)")
     labeler.add_argument("--seed", type=int, default=0)
+    labeler.add_argument(
+        "--cascade", choices=("full", "stage1"), default="full",
+        help="CasMVSNet: exact sampling of every stage (full) or stage-1 samples refined once (stage1, approximate, faster)",
+    )
     labeler.add_argument("--mlflow-uri", default=None, help="tracking URI (default: none)")
     labeler.add_argument("--address", default=None)
     labeler.set_defaults(handler=_label)
@@ -218,6 +222,7 @@ def _label(args: argparse.Namespace) -> int:
         gpus_per_worker=args.gpus_per_worker,
         T=args.T,
         seed=args.seed,
+        cascade=args.cascade,
         address=args.address,
         tracking_uri=args.mlflow_uri,
     )

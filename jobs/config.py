@@ -52,6 +52,7 @@ class LabelSection:
     T: int = 20
     seed: int = 0
     xi: float = 0.3
+    cascade: str = "full"
     workers: int = 1
     threads_per_worker: int = 1
     batch_size: int = 1

@@ -30,6 +30,7 @@ def run(pipeline: PipelineConfig, checkpoint: str, *, parent_run_id: str | None 
         T=label.T,
         seed=label.seed,
         xi=label.xi,
+        cascade=label.cascade,
         dataset_overrides=overrides,
         address=address,
         tracking_uri=tracking_uri(pipeline),

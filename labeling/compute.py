@@ -34,7 +34,7 @@ from umvs.errors import ConfigError, DatasetFormatError
 from umvs.io.labelset import SceneLabels, TENSOR_COLUMNS
 from umvs.losses.self_training import SelfTrainingConfig, uncertainty_mask
 from umvs.models import build_model, mc_sample
-from umvs.models.mc_dropout import DEFAULT_MEMORY_BUDGET, DEFAULT_SAMPLES
+from umvs.models.mc_dropout import CASCADE_MODES, DEFAULT_MEMORY_BUDGET, DEFAULT_SAMPLES
 
 __all__ = ["LabelConfig", "MCLabeler", "label_sample", "rows_to_scene_labels", "split_rows", "view_seed"]
 
@@ -53,12 +53,16 @@ class LabelConfig:
         xi: ``ξ`` of the certain mask ``exp(-U) > ξ`` (Eq. 11).
         memory_budget_bytes: memory of one chunk of stacked MC samples (chunking does
             not change results).
+        cascade: CasMVSNet's sampling, ``"full"`` (exact, every stage per sample) or
+            ``"stage1"`` (approximate and several times cheaper: stage-1 samples,
+            stages 2-3 once; :func:`umvs.models.mc_sample`).
     """
 
     T: int = DEFAULT_SAMPLES
     seed: int = 0
     xi: float = SelfTrainingConfig.xi
     memory_budget_bytes: int = DEFAULT_MEMORY_BUDGET
+    cascade: str = "full"
 
     def __post_init__(self):
         if isinstance(self.T, bool) or not isinstance(self.T, int) or self.T < 1:
@@ -69,6 +73,8 @@ class LabelConfig:
             raise ConfigError("xi", "a number in [0, 1)", self.xi)
         if self.memory_budget_bytes < 1:
             raise ConfigError("memory_budget_bytes", "a positive integer", self.memory_budget_bytes)
+        if self.cascade not in CASCADE_MODES:
+            raise ConfigError("cascade", " or ".join(repr(m) for m in CASCADE_MODES), repr(self.cascade))
 
 
 def view_seed(label_seed: int, scene: str, ref_view: int) -> int:
@@ -101,6 +107,7 @@ def label_sample(model, sample: Mapping[str, Any], config: LabelConfig, seed: in
         T=config.T,
         seed=[int(seed)],
         memory_budget_bytes=config.memory_budget_bytes,
+        cascade=config.cascade,
     )
     mask = uncertainty_mask(result.uncertainty, config.xi)  # Eq. 11, as post-training applies it
     return {

@@ -132,6 +132,7 @@ def run_label_job(
     T: int = LabelConfig.T,
     seed: int = 0,
     xi: float = LabelConfig.xi,
+    cascade: str = LabelConfig.cascade,
     model: str | None = None,
     dataset_overrides: Mapping[str, Any] | None = None,
     address: str | None = None,
@@ -161,7 +162,8 @@ def run_label_job(
         threads_per_worker: torch CPU threads per actor (part of reproducibility:
             keep it when resuming on CPU).
         batch_size: items per actor call.
-        T, seed, xi: the label config (:class:`~labeling.compute.LabelConfig`).
+        T, seed, xi, cascade: the label config (:class:`~labeling.compute.LabelConfig`;
+            ``cascade="stage1"`` only for a CasMVSNet checkpoint).
         model: the backbone the caller expects (``"mvsnet"`` / ``"casmvsnet"``);
             ``None`` takes the checkpoint's. A mismatch raises.
         dataset_overrides: :class:`DatasetConfig` fields to change (e.g. ``num_views``).
@@ -185,13 +187,15 @@ def run_label_job(
             options (before anything is written).
         LabelSetMismatchError: ``out`` holds a label set made differently.
     """
-    label_config = LabelConfig(T=T, seed=seed, xi=float(xi))
+    label_config = LabelConfig(T=T, seed=seed, xi=float(xi), cascade=cascade)
     _check_execution(workers, gpus_per_worker, cpus_per_worker, threads_per_worker, batch_size, crash_after_scenes)
     resolved = resolve_checkpoint(str(checkpoint), tracking_uri)
     try:
         label_model = load_label_model(resolved.path, model)
     finally:
         resolved.cleanup()
+    if label_config.cascade != "full" and label_model.name != "casmvsnet":
+        raise ConfigError("cascade", f"'full' for a {label_model.name} checkpoint (only CasMVSNet has later stages)", repr(label_config.cascade))
     model_run_id = model_run_id or resolved.run_id
     dataset_config = label_dataset_config(data, label_model, dataset_overrides)
     dataset = MVSDataset(dataset_config)  # raises naming a missing image / cam file

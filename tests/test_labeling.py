@@ -306,6 +306,10 @@ def test_bad_options_raise_config_errors(data, checkpoint, tmp_path):
         run_label_job(checkpoint, data, tmp_path / "o", T=0)
     with pytest.raises(ConfigError, match="dataset.light"):
         run_label_job(checkpoint, data, tmp_path / "o", dataset_overrides={"light": "random"})
+    with pytest.raises(ConfigError, match="cascade.*'full' for a mvsnet checkpoint"):
+        run_label_job(checkpoint, data, tmp_path / "o", cascade="stage1")
+    with pytest.raises(ConfigError, match="cascade"):
+        run_label_job(checkpoint, data, tmp_path / "o", cascade="exact")
     assert not (tmp_path / "o").exists()
 
 
@@ -342,6 +346,9 @@ def test_cascade_labels_are_at_full_resolution_without_ray(data, tmp_path):
     rows = worker({"index": np.array([0, 1]), "scene": np.array(["scan1", "scan1"], dtype=object), "ref_view": np.array([0, 1]), "view_seed": np.array([5, 6])})
     assert rows["height"].tolist() == [64, 64] and rows["width"].tolist() == [96, 96]
     assert len(rows["depth"][0]) == 64 * 96 * 4
+    cheap = MCLabeler(label_model.name, label_model.backbone_config, label_model.state_dict, to_dict(config), {"T": 2, "cascade": "stage1"})
+    cheap_rows = cheap({"index": np.array([0]), "scene": np.array(["scan1"], dtype=object), "ref_view": np.array([0]), "view_seed": np.array([5])})
+    assert len(cheap_rows["depth"][0]) == 64 * 96 * 4  # the stage-1 mode labels the same resolution
     with pytest.raises(DatasetFormatError, match="the data changed while labelling"):
         worker({"index": np.array([0]), "scene": np.array(["scan1"], dtype=object), "ref_view": np.array([3]), "view_seed": np.array([1])})
 
