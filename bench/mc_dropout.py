@@ -3,8 +3,11 @@
 On the same input, in one process: one deterministic forward (dropout off; the
 fastest of ``--forward-repeats`` runs, as the shared machine's load varies), ``T``
 naive MC passes (``mc_sample_naive``: full forwards) and the fast path
-(``mc_sample``: shared trunk, stacked head). Prints one JSON line with seconds,
-ratios to the deterministic forward, the naive/fast agreement and peak memory.
+(``mc_sample``: shared trunk, stacked head), and for CasMVSNet also the approximate
+``cascade="stage1"`` path (stage-1 samples, stages 2-3 once around their mean).
+Prints one JSON line with seconds, ratios to the deterministic forward, the
+naive/fast agreement, how far the stage-1 approximation's label and variance are from
+the exact ones, and peak memory.
 
 Peak memory: on CUDA ``torch.cuda.max_memory_allocated`` per case; on the CPU each
 case runs once more in a fresh subprocess that reports ``VmHWM - VmRSS`` (peak
@@ -77,7 +80,12 @@ def _run(kind, model, inputs, case, T):
             return model(*inputs)
     if kind == "naive":
         return mc_sample_naive(model, *inputs, T=T, return_samples=True)
-    return mc_sample(model, *inputs, T=T, return_samples=True, memory_budget_bytes=case["budget"])
+    cascade = "stage1" if kind == "stage1" else "full"
+    return mc_sample(model, *inputs, T=T, return_samples=True, memory_budget_bytes=case["budget"], cascade=cascade)
+
+
+def _kinds(case):
+    return ("forward", "naive", "fast", "stage1") if case["backbone"] == "casmvsnet" else ("forward", "naive", "fast")
 
 
 def _time_cases(case):
@@ -85,7 +93,7 @@ def _time_cases(case):
     device = inputs[0].device
     _run("forward", model, inputs, case, 1)  # warm-up: kernel selection, allocator
     result, outputs = {}, {}
-    for kind in ("forward", "naive", "fast"):
+    for kind in _kinds(case):
         if device.type == "cuda":
             torch.cuda.reset_peak_memory_stats()
         seconds = []
@@ -102,6 +110,11 @@ def _time_cases(case):
     result["fast_ratio"] = round(result["fast_s"] / result["forward_s"], 2)
     result["speedup_vs_naive"] = round(result["naive_s"] / result["fast_s"], 2)
     result["max_abs_diff_fast_vs_naive"] = float((outputs["fast"].samples - outputs["naive"].samples).abs().max())
+    if "stage1" in outputs:
+        exact, approx = outputs["fast"], outputs["stage1"]
+        result["stage1_ratio"] = round(result["stage1_s"] / result["forward_s"], 2)
+        result["stage1_mean_abs_label_diff"] = round(float((approx.mean - exact.mean).abs().mean()), 4)
+        result["stage1_median_std_over_exact_std"] = round(float((approx.epistemic_var.sqrt().median() / exact.epistemic_var.sqrt().median())), 3)
     with torch.no_grad():
         trunk = model.backbone.trunk(*inputs)
         per_sample = model.backbone.head_bytes_per_sample(trunk)
@@ -111,7 +124,7 @@ def _time_cases(case):
 
 def _peak_memory(case):
     peaks = {}
-    for kind in ("forward", "naive", "fast"):
+    for kind in _kinds(case):
         worker = dict(case, kind=kind)
         completed = subprocess.run(
             [sys.executable, __file__, "--worker", json.dumps(worker)], capture_output=True, text=True, check=False
