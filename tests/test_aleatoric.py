@@ -79,6 +79,23 @@ def test_wrapper_adds_log_var_at_the_depth_resolution(name, config, num_depths, 
     assert torch.allclose(out["log_var"], expected)
 
 
+def test_log_var_can_come_from_other_images_than_the_depth():
+    """Post-training: depth from augmented views, log Σ² from the clean reference."""
+    model = build_model("mvsnet", MVSNetConfig(num_depths=8)).eval()
+    with torch.no_grad():
+        model.aleatoric.conv5.weight.normal_(0, 0.1)
+    images, K, world_to_cam, depth_values = random_inputs(1, 3, 32, 64, num_depths=8)
+    augmented = images.clone()
+    augmented[..., 8:24, 16:48] = 0.0  # a masked rectangle
+    with torch.no_grad():
+        plain = model(augmented, K, world_to_cam, depth_values)
+        split = model(augmented, K, world_to_cam, depth_values, log_var_images=images)
+        clean = model(images, K, world_to_cam, depth_values)
+    assert torch.equal(split["depth"], plain["depth"])
+    assert torch.allclose(split["log_var"], clean["log_var"])
+    assert not torch.allclose(split["log_var"], plain["log_var"])
+
+
 def test_build_model_checks_names_and_configs():
     assert isinstance(build_model("mvsnet").backbone.config, MVSNetConfig)
     model = build_model("mvsnet", {"num_depths": 64, "extra_dropout_quarter": True})

@@ -73,9 +73,15 @@ class UncertaintyMVS(nn.Module):
         self.backbone = backbone
         self.aleatoric = aleatoric
 
-    def forward(self, images, K, world_to_cam, depth_values, **kwargs) -> dict:
+    def forward(self, images, K, world_to_cam, depth_values, log_var_images=None, **kwargs) -> dict:
+        """The backbone's outputs plus ``log_var`` of the reference view.
+
+        ``log_var_images`` (default ``images``): the views the aleatoric head reads, so
+        post-training can predict depth from augmented views while the uncertainty of
+        the photometric term belongs to the clean images that term compares.
+        """
         out = dict(self.backbone(images, K, world_to_cam, depth_values, **kwargs))
-        out["log_var"] = self.log_var(images, tuple(out["depth"].shape[-2:]))
+        out["log_var"] = self.log_var(images if log_var_images is None else log_var_images, tuple(out["depth"].shape[-2:]))
         return out
 
     def log_var(self, images: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:

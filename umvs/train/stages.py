@@ -167,7 +167,11 @@ class PosttrainTask(PretrainTask):
     def step(self, model, batch, global_step):
         seeds = (batch["index"] + global_step * 1_000_003).tolist() if "index" in batch else global_step
         images, K = augment_views(batch["images"], batch["K"], self.config.loss.augment, seeds)
-        outputs = self.predict(model, {**batch, "images": images, "K": K})
+        # Depth from the augmented views; log Σ² from the clean reference, whose
+        # photometric error Eq. 8 weighs: read off a masked (black) rectangle, the head
+        # predicts the near-zero variance it learned on black background, and
+        # exp(-log Σ²) times the clean image's real error there blew the loss up to ~1e8.
+        outputs = model(images, K, batch["world_to_cam"], batch["depth_values"], log_var_images=batch["images"])
         stage1 = self.loss(outputs, self.with_flows(batch))  # photometric terms on the clean images
         depth = quarter_outputs(outputs, self.depth_scale)["depth"]
         terms = uncertainty_loss(depth, batch["pseudo_depth"], batch["uncertainty"], self.config.loss.self_training, stage1["total"])
