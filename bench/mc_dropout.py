@@ -6,8 +6,7 @@ naive MC passes (``mc_sample_naive``: full forwards) and the fast path
 (``mc_sample``: shared trunk, stacked head), and for CasMVSNet also the approximate
 ``cascade="stage1"`` path (stage-1 samples, stages 2-3 once around their mean).
 Prints one JSON line with seconds, ratios to the deterministic forward, the
-naive/fast agreement, how far the stage-1 approximation's label and variance are from
-the exact ones, and peak memory.
+naive/fast agreement and peak memory.
 
 Peak memory: on CUDA ``torch.cuda.max_memory_allocated`` per case; on the CPU each
 case runs once more in a fresh subprocess that reports ``VmHWM - VmRSS`` (peak
@@ -111,10 +110,9 @@ def _time_cases(case):
     result["speedup_vs_naive"] = round(result["naive_s"] / result["fast_s"], 2)
     result["max_abs_diff_fast_vs_naive"] = float((outputs["fast"].samples - outputs["naive"].samples).abs().max())
     if "stage1" in outputs:
-        exact, approx = outputs["fast"], outputs["stage1"]
+        # Timing only: the seeded untrained model's samples barely differ, so how close
+        # the approximation's labels are to the exact ones means nothing here.
         result["stage1_ratio"] = round(result["stage1_s"] / result["forward_s"], 2)
-        result["stage1_mean_abs_label_diff"] = round(float((approx.mean - exact.mean).abs().mean()), 4)
-        result["stage1_median_std_over_exact_std"] = round(float((approx.epistemic_var.sqrt().median() / exact.epistemic_var.sqrt().median())), 3)
     with torch.no_grad():
         trunk = model.backbone.trunk(*inputs)
         per_sample = model.backbone.head_bytes_per_sample(trunk)

@@ -181,6 +181,17 @@ class TestAleatoric:
         best = math.log(error)
         assert at(best) < at(best - 0.5) and at(best) < at(best + 0.5)
 
+    def test_log_var_far_below_the_limit_is_still_pushed_back_up(self):
+        """A head that drove log Σ² far below the clamp (as on zero-error background)
+        must still get the gradient that raises it once the error is real; a hard clamp
+        gave it none, and the exp(limit) weight then blew post-training up."""
+        images, K, w2c, depth = _scene(normal=(0.25, -0.15, 1.0))
+        log_var = torch.full_like(depth, -50.0, requires_grad=True)
+        out = photometric_loss(depth + 10.0, images, K, w2c, log_var=log_var)
+        out["total"].backward()
+        assert torch.isfinite(out["total"]) and float(out["reconstr"]) < 1e5
+        assert float(log_var.grad.sum()) < 0  # descending raises log Σ²
+
     def test_use_aleatoric_false_ignores_log_var(self):
         images, K, w2c, depth = _scene()
         off = PhotometricConfig(use_aleatoric=False)

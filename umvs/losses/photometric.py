@@ -53,9 +53,12 @@ FINITE_SAMPLE_THRESHOLD = 0.999
 #: and it keeps ``K·T·X`` finite in float32 (a depth near 3e38 would overflow).
 MAX_DEPTH = 1e12
 
-#: ``log Σ²`` is clamped to ±this before ``exp``: keeps ``exp(−log Σ²)·error`` finite
-#: in float32 (e^30 ≈ 1e13) while leaving any sensible uncertainty untouched.
-LOG_VAR_LIMIT = 30.0
+#: ``log Σ²`` is clamped to ±this in Eq. 8's value (σ² in [4.5e-5, 2.2e4] for image
+#: errors of at most a few units), with the gradient passed straight through. Where the
+#: photometric error is exactly 0 (black background) Eq. 8 drives log Σ² to −∞; a hard
+#: clamp at ±30 there froze the head (zero gradient) while a later depth change put a
+#: real error under an exp(30) ≈ 1e13 weight: post-training's loss reached 4e4-4e8.
+LOG_VAR_LIMIT = 10.0
 
 
 @dataclass(frozen=True)
@@ -176,7 +179,8 @@ def photometric_loss(
     if log_var is not None and config.use_aleatoric:
         # Eq. 8: M'_j = ½ exp(−log Σ²) M_j, plus ½ log Σ².
         log_var_ok = torch.isfinite(log_var)
-        log_var = torch.nan_to_num(log_var, nan=0.0, posinf=0.0, neginf=0.0).clamp(-LOG_VAR_LIMIT, LOG_VAR_LIMIT)
+        log_var = torch.nan_to_num(log_var, nan=0.0, posinf=0.0, neginf=0.0)
+        log_var = log_var + (log_var.clamp(-LOG_VAR_LIMIT, LOG_VAR_LIMIT) - log_var).detach()  # straight-through
         pixel_error = 0.5 * torch.exp(-log_var) * pixel_error + 0.5 * config.aleatoric_log_var_weight * log_var
         pixel_valid = pixel_valid & log_var_ok
     reconstr = _masked_mean(pixel_error, pixel_valid)
