@@ -189,7 +189,7 @@ class TestAleatoric:
         log_var = torch.full_like(depth, -50.0, requires_grad=True)
         out = photometric_loss(depth + 10.0, images, K, w2c, log_var=log_var)
         out["total"].backward()
-        assert torch.isfinite(out["total"]) and float(out["reconstr"]) < 1e5
+        assert torch.isfinite(out["total"]) and float(out["reconstr"].detach()) < 1e5
         assert float(log_var.grad.sum()) < 0  # descending raises log Σ²
 
     def test_use_aleatoric_false_ignores_log_var(self):

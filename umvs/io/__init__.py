@@ -2,13 +2,9 @@
 
 from __future__ import annotations
 
-import importlib
-from typing import Any
+from umvs.lazy import lazy_exports
 
-# Submodules load on first use (PEP 562), as in umvs.models: importing the package
-# imports none of them, so a submodule imported on its own (pytest collecting its
-# doctests under --import-mode=importlib) is never executed twice, which would give
-# two copies of its classes and functions.
+# Submodules load on first use (umvs.lazy explains why).
 _EXPORTS = {
     "Camera": "cams",
     "read_cam": "cams",
@@ -27,13 +23,4 @@ _EXPORTS = {
 __all__ = sorted(_EXPORTS)
 
 
-def __getattr__(name: str) -> Any:
-    if name not in _EXPORTS:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    value = getattr(importlib.import_module(f"{__name__}.{_EXPORTS[name]}"), name)
-    globals()[name] = value
-    return value
-
-
-def __dir__() -> list[str]:
-    return sorted(set(globals()) | set(_EXPORTS))
+__getattr__, __dir__ = lazy_exports(__name__, _EXPORTS, globals())

@@ -28,6 +28,7 @@ import torch.nn as nn
 
 from umvs.config import from_dict
 from umvs.errors import ConfigError, DatasetFormatError, MissingFileError
+from umvs.lazy import lazy_exports
 
 # Submodules load on first use (PEP 562): importing the package imports none of them,
 # so a submodule imported on its own (pytest collecting its doctests) is never
@@ -52,16 +53,7 @@ _EXPORTS = {
 __all__ = sorted([*_EXPORTS, "build_model", "load_backbone_checkpoint"])
 
 
-def __getattr__(name: str) -> Any:
-    if name not in _EXPORTS:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    value = getattr(importlib.import_module(f"{__name__}.{_EXPORTS[name]}"), name)
-    globals()[name] = value
-    return value
-
-
-def __dir__() -> list[str]:
-    return sorted(set(globals()) | set(_EXPORTS))
+__getattr__, __dir__ = lazy_exports(__name__, _EXPORTS, globals())
 
 
 #: name → (module, backbone class, config class) under umvs.models.
