@@ -299,7 +299,7 @@ class CasMVSNet(nn.Module):
         """Estimated peak memory of :meth:`head` per stacked sample (chunking)."""
         conv0 = trunk.stage1_unet["conv0"]
         batch = conv0.shape[0]
-        floats = HEAD_FLOATS_PER_VOXEL * conv0.numel() // conv0.shape[1]
+        floats = self.stage1_bytes_per_sample(trunk) // conv0.element_size()
         for index in range(1, len(STAGES)):
             features = trunk.features[STAGES[index]]
             channels, height, width = features.shape[-3:]
