@@ -122,7 +122,7 @@ def mc_sample(
     backbone = model.backbone
     if cascade not in CASCADE_MODES:
         raise ConfigError("cascade", " or ".join(repr(m) for m in CASCADE_MODES), repr(cascade))
-    if cascade == "stage1" and not hasattr(backbone, "refine"):
+    if cascade == "stage1" and not hasattr(backbone, "stage1_head"):
         raise ConfigError("cascade", "'full' for a backbone without later stages (MVSNet)", repr(cascade))
     batch = images.shape[0]
     with torch.no_grad(), mc_mode(model):
