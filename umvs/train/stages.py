@@ -79,8 +79,8 @@ class Task:
     def step(self, model: torch.nn.Module, batch: dict, global_step: int) -> dict[str, torch.Tensor]:
         raise NotImplementedError
 
-    def predict(self, model: torch.nn.Module, batch: dict) -> dict[str, torch.Tensor]:
-        return model(batch["images"], batch["K"], batch["world_to_cam"], batch["depth_values"])
+    def predict(self, model: torch.nn.Module, batch: dict, **model_kwargs) -> dict[str, torch.Tensor]:
+        return model(batch["images"], batch["K"], batch["world_to_cam"], batch["depth_values"], **model_kwargs)
 
     @property
     def depth_scale(self) -> float:
@@ -171,7 +171,7 @@ class PosttrainTask(PretrainTask):
         # photometric error Eq. 8 weighs: read off a masked (black) rectangle, the head
         # predicts the near-zero variance it learned on black background, and
         # exp(-log Σ²) times the clean image's real error there blew the loss up to ~1e8.
-        outputs = model(images, K, batch["world_to_cam"], batch["depth_values"], log_var_images=batch["images"])
+        outputs = self.predict(model, {**batch, "images": images, "K": K}, log_var_images=batch["images"])
         stage1 = self.loss(outputs, self.with_flows(batch))  # photometric terms on the clean images
         depth = quarter_outputs(outputs, self.depth_scale)["depth"]
         terms = uncertainty_loss(depth, batch["pseudo_depth"], batch["uncertainty"], self.config.loss.self_training, stage1["total"])
