@@ -8,7 +8,7 @@ import torch.nn.functional as F
 
 from umvs.errors import ConfigError, ShapeError
 from umvs.losses.flow_unsup import FlowLossConfig, unsupervised_flow_loss
-from umvs.models.pwcnet import Correlation, PWCLite, PWCLiteConfig, estimate_flow, upsample_flow
+from umvs.models.pwcnet import Correlation, PWCLite, PWCLiteConfig, estimate_flow, normalize_features, upsample_flow
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -138,6 +138,30 @@ def test_correlation_peaks_at_the_true_displacement():
     cost = Correlation(4)(feature1, feature2)[0, :, 4:8, 4:8]
     dx, dy = 2, -1
     assert (cost.argmax(dim=0) == (dy + 4) * 9 + (dx + 4)).all()
+
+
+def test_feature_normalisation_is_joint_and_ignores_a_common_scale_and_offset():
+    torch.manual_seed(3)
+    feature1, feature2 = torch.randn(2, 8, 6, 7, dtype=torch.float64), torch.randn(2, 8, 6, 7, dtype=torch.float64)
+    reference = normalize_features(feature1, feature2)
+    for got, want in zip(normalize_features(40.0 * feature1 + 3.0, 40.0 * feature2 + 3.0), reference):
+        torch.testing.assert_close(got, want)
+    # one scale for both images: their relative contrast survives (per-image scaling would erase it)
+    half1, half2 = normalize_features(feature1, 0.5 * feature2)
+    ratio = half2.std() / half1.std()
+    assert 0.45 < float(ratio) < 0.55
+    assert torch.isfinite(torch.cat(normalize_features(torch.ones(1, 4, 3, 3), torch.ones(1, 4, 3, 3)))).all()
+
+
+def test_arflow_unnormalised_correlation_is_an_option():
+    torch.manual_seed(0)
+    normalised = PWCLite(PWCLiteConfig(pyramid_channels=(8, 16, 24, 32, 48, 64)))
+    plain = PWCLite(PWCLiteConfig(pyramid_channels=(8, 16, 24, 32, 48, 64), normalize_features=False))
+    plain.load_state_dict(normalised.state_dict(), strict=True)
+    image1, image2 = torch.rand(1, 3, 64, 80), torch.rand(1, 3, 64, 80)
+    with torch.no_grad():
+        a, b = normalised(image1, image2, with_backward=False), plain(image1, image2, with_backward=False)
+    assert not torch.allclose(a["flow_fw"][0], b["flow_fw"][0])
 
 
 # --------------------------------------------------------------------------- both directions
