@@ -39,12 +39,15 @@ from umvs.train.trainer import train
 #: Relative depth agreement for "visible in the source view" (GT occlusion test).
 VISIBLE_REL_TOL = 0.01
 
+#: GT flow magnitudes (1/4-resolution pixels) by which the end-point error is also reported.
+FLOW_BINS_PX = ((0.0, 2.0), (2.0, 4.0), (4.0, 6.0), (6.0, math.inf))
+
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", default="outputs/bench_stage")
     parser.add_argument("--quick", action="store_true")
-    parser.add_argument("--flow-steps", type=int, default=300)
+    parser.add_argument("--flow-steps", type=int, default=500)
     parser.add_argument("--stage1-steps", type=int, default=200)
     args = parser.parse_args()
     torch.set_num_threads(2)
@@ -106,8 +109,15 @@ def flow_epe(checkpoint: Path, config) -> dict:
             epe = torch.linalg.norm(flow_fw[0, j - 1] - gt, dim=0)[visible]
             errors.append(epe.numpy())
             zero.append(torch.linalg.norm(gt, dim=0)[visible].numpy())
-    epe, zero_epe = float(np.concatenate(errors).mean()), float(np.concatenate(zero).mean())
-    return {"flow_epe_px": round(epe, 4), "zero_flow_epe_px": round(zero_epe, 4), "flow_epe_ratio": round(zero_epe / max(epe, 1e-9), 2)}
+    errors, zero = np.concatenate(errors), np.concatenate(zero)
+    epe, zero_epe = float(errors.mean()), float(zero.mean())
+    figures = {"flow_epe_px": round(epe, 4), "zero_flow_epe_px": round(zero_epe, 4), "flow_epe_ratio": round(zero_epe / max(epe, 1e-9), 2)}
+    for low, high in FLOW_BINS_PX:
+        selected = (zero >= low) & (zero < high)
+        name = f"flow_epe_gt_{low:g}_{high:g}px" if math.isfinite(high) else f"flow_epe_gt_over_{low:g}px"
+        figures[name] = round(float(errors[selected].mean()), 3) if selected.any() else None
+        figures[name.replace("flow_epe", "flow_share")] = round(float(selected.mean()), 3)
+    return figures
 
 
 def gt_flow(sample: dict, K: torch.Tensor, j: int, layout: DTUTrainLayout) -> tuple[torch.Tensor, torch.Tensor]:

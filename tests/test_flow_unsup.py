@@ -213,6 +213,25 @@ def test_loss_of_the_network_is_finite_with_gradients_for_all_parameters(step):
         assert parameter.grad.abs().sum() > 0, name
 
 
+@pytest.mark.parametrize("census_from", [None, 0])
+def test_decoded_levels_scored_at_their_own_resolution_skip_those_under_three_pixels(census_from):
+    """A 96×64 pair scored at the decoded resolutions: the 1/32 level is 2×3 pixels,
+    too small for SSIM's or census's 3×3 window, and contributes no photometric term."""
+    torch.manual_seed(0)
+    model = PWCLite(PWCLiteConfig(pyramid_channels=(8, 8, 16, 16, 24, 24), upsample=False))
+    image1, image2 = _shifted_pair(64, 96, 2, 1)
+    output = model(image1, image2)
+    assert tuple(output["flow_fw"][3].shape[-2:]) == (2, 3)
+    config = FlowLossConfig(census_from_step=census_from, occlusion=False)
+    terms = unsupervised_flow_loss(output, image1, image2, config, step=0)
+    assert torch.isfinite(terms["total"])
+    # changing the 2x3 level's flow changes nothing; changing the 4x6 level's does
+    tiny = {k: [f if i != 3 else f + 5.0 for i, f in enumerate(v)] for k, v in output.items()}
+    small = {k: [f if i != 2 else f + 5.0 for i, f in enumerate(v)] for k, v in output.items()}
+    assert torch.equal(unsupervised_flow_loss(tiny, image1, image2, config, step=0)["photometric"], terms["photometric"])
+    assert not torch.equal(unsupervised_flow_loss(small, image1, image2, config, step=0)["photometric"], terms["photometric"])
+
+
 def test_forward_only_needs_no_backward_flows():
     image1, image2 = _shifted_pair(16, 16, 1, 0)
     forward = {"flow_fw": [torch.zeros(1, 2, 16, 16)]}

@@ -54,6 +54,10 @@ GREY_WEIGHTS = (0.2989, 0.5870, 0.1140)  # ITU-R BT.601 luma
 #: Guards the division by the non-occluded fraction when (almost) everything is occluded.
 MIN_MASK_MEAN = 1e-6
 
+#: SSIM and census read 3×3 windows: a flow level smaller than this in either dimension
+#: (the 1/32 level of a 96×64 image scored at its own resolution) has no photometric term.
+PHOTOMETRIC_MIN_SIZE = 3
+
 
 @dataclass(frozen=True)
 class FlowLossConfig:
@@ -70,7 +74,8 @@ class FlowLossConfig:
         occlusion: mask occluded pixels (forward-backward check) out of the photometric term.
         occlusion_from_step: step from which the occlusion mask is used.
         occlusion_alpha1, occlusion_alpha2: the check's relative and absolute thresholds.
-        level_weights: photometric weight per output level, finest first.
+        level_weights: photometric weight per output level, finest first (a level
+            under 3 pixels high or wide has none: :data:`PHOTOMETRIC_MIN_SIZE`).
         smooth_level_weights: smoothness weight per output level, finest first.
         with_backward: also score the backward flow (image 2 from image 1) and average.
     """
@@ -143,7 +148,7 @@ def unsupervised_flow_loss(
             flow = flows[level]
             size = tuple(flow.shape[-2:])
             target_scaled = F.interpolate(target, size=size, mode="area")
-            if w_photo > 0:
+            if w_photo > 0 and min(size) >= PHOTOMETRIC_MIN_SIZE:
                 reconstructed = flow_warp(F.interpolate(source, size=size, mode="area"), flow)
                 level_mask = F.interpolate(mask, size=size, mode="nearest")
                 photometric = photometric + w_photo * _photometric(target_scaled, reconstructed, level_mask, config, census)

@@ -62,6 +62,19 @@ class DataSection:
     loader_workers: int = 0
 
 
+#: Adam's learning rate for stage 0 (ARFlow: 2e-4 on KITTI, 4e-4 on Sintel; the depth
+#: networks' 1e-3 learned flows more slowly from scratch here).
+FLOW_LR = 3e-4
+
+#: RGB2Flow's outputs during stage 0. ARFlow upsamples every decoded flow ×4 and scores
+#: the 1/64..1/4 flows against images at strides 16..1; scoring each at its own
+#: resolution (PWC-Net's and UnFlow's multi-scale loss; ``upsample=False``) gives the
+#: coarse flows the wide basin of coarse images. From scratch on the default synthetic
+#: set that learned flows beyond 6 quarter-pixels within 300 steps, where ARFlow's
+#: scoring had not started to. ``estimate_flow`` returns full-resolution flows either way.
+TRAIN_FLOW_UPSAMPLED = False
+
+
 @dataclass(frozen=True)
 class ModelSection:
     """The depth network (stages 1 and 3, references) and the flow network (stage 0)."""
@@ -69,7 +82,7 @@ class ModelSection:
     name: Literal["mvsnet", "casmvsnet"] = "mvsnet"
     mvsnet: MVSNetConfig = field(default_factory=MVSNetConfig)
     casmvsnet: CasMVSNetConfig = field(default_factory=CasMVSNetConfig)
-    flow: PWCLiteConfig = field(default_factory=PWCLiteConfig)
+    flow: PWCLiteConfig = field(default_factory=lambda: PWCLiteConfig(upsample=TRAIN_FLOW_UPSAMPLED))
 
     def backbone_config(self):
         return self.mvsnet if self.name == "mvsnet" else self.casmvsnet
@@ -230,7 +243,7 @@ def preset(name: str, stage: str = "pretrain", **changes) -> TrainConfig:
         # ARFlow trains PWC-Lite at a constant learning rate; the paper's halving every
         # 2 epochs is the depth networks' schedule (and at the tiny preset's 36-item
         # epochs it would cut the rate 16x within 300 steps).
-        config = dataclasses.replace(config, optim=dataclasses.replace(config.optim, lr_decay=1.0))
+        config = dataclasses.replace(config, optim=dataclasses.replace(config.optim, lr=FLOW_LR, lr_decay=1.0))
     return replace(config, **changes) if changes else config
 
 
@@ -266,7 +279,7 @@ def _tiny_cpu(stage: str) -> TrainConfig:
         model=ModelSection(
             name="mvsnet",
             mvsnet=MVSNetConfig(num_depths=32),
-            flow=PWCLiteConfig(pyramid_channels=(8, 16, 24, 32, 48, 64)),
+            flow=PWCLiteConfig(pyramid_channels=(8, 16, 24, 32, 48, 64), upsample=TRAIN_FLOW_UPSAMPLED),
         ),
         # Census and the occlusion mask are ARFlow's late-training switches; a run of a
         # few hundred steps never reaches them (and an occlusion mask switched on while
