@@ -1,8 +1,10 @@
 """Measurements of the self-supervision signals on synthetic scenes (CPU, one process):
 
-* ``rgb2flow`` -- train PWC-Lite without labels for a few hundred steps, then the
-  end-point error against the ground-truth flow (Depth2Flow of GT depth, on pixels
-  the GT geometry says are visible in the source) versus the zero-flow baseline;
+* ``rgb2flow`` -- train PWC-Lite without labels (800 steps by default, about 15 min on
+  2 cores), then the end-point error against the ground-truth flow (Depth2Flow of GT
+  depth, on pixels the GT geometry says are visible in the source) versus the
+  zero-flow baseline, overall and by GT flow magnitude. Unsupervised flow learns
+  large displacements late: on 2 cores, 500 steps gave 2.17×, 800 gave 6.06×;
 * ``stage1`` -- 200 steps of L'_pc + λ·L_fc from scratch (flows from that RGB2Flow
   model), depth error against GT (used only to measure) before and after.
 
@@ -47,7 +49,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", default="outputs/bench_stage")
     parser.add_argument("--quick", action="store_true")
-    parser.add_argument("--flow-steps", type=int, default=500)
+    parser.add_argument("--flow-steps", type=int, default=800)
     parser.add_argument("--stage1-steps", type=int, default=200)
     args = parser.parse_args()
     torch.set_num_threads(2)

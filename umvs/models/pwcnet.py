@@ -72,7 +72,8 @@ FEATURE_NORM_EPS = 1e-8
 
 @dataclass(frozen=True)
 class PWCLiteConfig:
-    """PWC-Lite (ARFlow) hyper-parameters; the defaults are ARFlow's.
+    """PWC-Lite (ARFlow) hyper-parameters; the defaults are ARFlow's but ``normalize_features``
+    (training configs also set ``upsample=False``: :data:`umvs.train.config.TRAIN_FLOW_UPSAMPLED`).
 
     Attributes:
         pyramid_channels: channels of the feature pyramid's levels, finest (1/2) first;

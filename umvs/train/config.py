@@ -62,16 +62,18 @@ class DataSection:
     loader_workers: int = 0
 
 
-#: Adam's learning rate for stage 0 (ARFlow: 2e-4 on KITTI, 4e-4 on Sintel; the depth
-#: networks' 1e-3 learned flows more slowly from scratch here).
+#: Adam's learning rate for stage 0 (ARFlow: 2e-4 on KITTI, 4e-4 on Sintel). The depth
+#: networks' 1e-3 was no faster here (1.25× against 1.26× at 300 steps) and is the rate
+#: at which supervised PWC-Lite training had not started to learn.
 FLOW_LR = 3e-4
 
 #: RGB2Flow's outputs during stage 0. ARFlow upsamples every decoded flow ×4 and scores
 #: the 1/64..1/4 flows against images at strides 16..1; scoring each at its own
 #: resolution (PWC-Net's and UnFlow's multi-scale loss; ``upsample=False``) gives the
 #: coarse flows the wide basin of coarse images. From scratch on the default synthetic
-#: set that learned flows beyond 6 quarter-pixels within 300 steps, where ARFlow's
-#: scoring had not started to. ``estimate_flow`` returns full-resolution flows either way.
+#: set, after 400 steps, flows beyond 6 quarter-pixels were at 2.4 px EPE (3.41× below
+#: zero flow overall); with ARFlow's scoring their error had barely moved (7.0 px) after
+#: 200-300. ``estimate_flow`` returns full-resolution flows either way.
 TRAIN_FLOW_UPSAMPLED = False
 
 
