@@ -8,7 +8,7 @@ import torch.nn.functional as F
 
 from umvs.errors import ConfigError, ShapeError
 from umvs.losses.flow_unsup import FlowLossConfig, unsupervised_flow_loss
-from umvs.models.pwcnet import Correlation, PWCLite, PWCLiteConfig, estimate_flow, normalize_features, upsample_flow
+from umvs.models.pwcnet import Correlation, PWCLite, PWCLiteConfig, estimate_flow, full_resolution, normalize_features, upsample_flow
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -261,3 +261,21 @@ def test_recovers_a_known_global_translation_after_a_short_fit():
     error = (mean_flow - shift).norm()
     assert error < 0.5, mean_flow
     assert error < 0.25 * shift.norm()  # clearly better than zero flow
+
+
+def test_the_flow_stage_predicts_full_resolution_flows_when_trained_on_decoded_levels():
+    from umvs.train.config import preset
+    from umvs.train.stages import make_task
+
+    config = preset("tiny_cpu", "flow")
+    assert not config.model.flow.upsample  # scored at the decoded resolutions in training
+    task = make_task(config)
+    torch.manual_seed(0)
+    model = task.build_model()
+    images = torch.rand(1, 3, 3, 64, 80)
+    with torch.no_grad():
+        flow = task.predict(model, {"images": images})["flow_fw"]
+        decoded = model(images[:, 0], images[:, 1], with_backward=False)["flow_fw"][0]
+    assert tuple(decoded.shape) == (1, 2, 16, 20) and tuple(flow.shape) == (1, 2, 64, 80)
+    torch.testing.assert_close(flow, upsample_flow(decoded, 4, (64, 80)))
+    assert full_resolution(flow, config.model.flow, (64, 80)) is flow

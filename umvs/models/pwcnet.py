@@ -228,11 +228,16 @@ def estimate_flow(model: PWCLite, image1: torch.Tensor, image2: torch.Tensor) ->
     finally:
         model.train(was_training)
     size = tuple(image1.shape[-2:])
-    flow_fw, flow_bw = output["flow_fw"][0], output["flow_bw"][0]
-    if tuple(flow_fw.shape[-2:]) != size:  # upsample=False: the 1/output_stride flow
-        factor = model.config.output_stride
-        flow_fw, flow_bw = upsample_flow(flow_fw, factor, size), upsample_flow(flow_bw, factor, size)
-    return flow_fw, flow_bw
+    return full_resolution(output["flow_fw"][0], model.config, size), full_resolution(output["flow_bw"][0], model.config, size)
+
+
+def full_resolution(flow: torch.Tensor, config: PWCLiteConfig, size: tuple[int, int]) -> torch.Tensor:
+    """The finest output flow of a :class:`PWCLite` with ``config`` at the image
+    ``size``: as it is with ``upsample``, else the decoded 1/``output_stride`` flow
+    upsampled (:func:`upsample_flow`)."""
+    if tuple(flow.shape[-2:]) == tuple(size):
+        return flow
+    return upsample_flow(flow, config.output_stride, size)
 
 
 def normalize_features(feature1: torch.Tensor, feature2: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

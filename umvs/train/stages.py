@@ -36,7 +36,7 @@ from umvs.losses.flow_unsup import unsupervised_flow_loss
 from umvs.losses.self_training import uncertainty_loss
 from umvs.losses.supervised import select_labeled_scenes, semi_supervised_loss, supervised_loss
 from umvs.models import build_model
-from umvs.models.pwcnet import PWCLite, upsample_flow
+from umvs.models.pwcnet import PWCLite, full_resolution
 from umvs.train.checkpoint import load_checkpoint, unwrap
 from umvs.train.config import MVSNET_DEPTH_SCALE, TrainConfig
 from umvs.train.flows import flows_for_views
@@ -108,10 +108,7 @@ class FlowTask(Task):
         """The full-resolution flow from each reference to its first source view."""
         image1, image2 = reference_source_pairs(batch["images"][:, :2])
         flow = model(image1, image2, with_backward=False)["flow_fw"][0]
-        size = tuple(image1.shape[-2:])
-        if tuple(flow.shape[-2:]) != size:  # upsample=False: the finest decoded (1/4) flow
-            flow = upsample_flow(flow, unwrap(model).config.output_stride, size)
-        return {"flow_fw": flow}
+        return {"flow_fw": full_resolution(flow, unwrap(model).config, tuple(image1.shape[-2:]))}
 
 
 class PretrainTask(Task):
