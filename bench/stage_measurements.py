@@ -31,11 +31,11 @@ from umvs.data.datasets import build_dataset
 from umvs.eval.depth_metrics import depth_errors
 from umvs.io.layouts import DTUTrainLayout
 from umvs.io.pfm import read_pfm
-from umvs.models.pwcnet import PWCLite
-from umvs.train.checkpoint import load_checkpoint
+from umvs.models.outputs import at_scale, flow_scale
 from umvs.train.config import preset
 from umvs.train.flows import flows_for_views
-from umvs.train.stages import make_task, quarter_outputs, to_device
+from umvs.train.loading import load_model
+from umvs.train.stages import GT_SCALE, make_task, to_device
 from umvs.train.trainer import train
 
 #: Relative depth agreement for "visible in the source view" (GT occlusion test).
@@ -96,15 +96,14 @@ def stage_config(stage, data: Path, out: Path, name: str, steps: int, **changes)
 def flow_epe(checkpoint: Path, config) -> dict:
     """Mean end-point error (1/4-resolution pixels) of the trained flow and of zero
     flow against Depth2Flow of GT depth, on source-visible pixels."""
-    model = PWCLite(config.model.flow)
-    model.load_state_dict(load_checkpoint(checkpoint)["model"])
+    model = load_model(checkpoint, kind="flow").model
     dataset = build_dataset(replace(config.data.train, load_gt=True, light="random"))
     layout = DTUTrainLayout(config.data.train.root)
     errors, zero = [], []
     for index in range(len(dataset)):
         sample = dataset[index]
         images = sample["images"].unsqueeze(0)
-        flow_fw, _ = flows_for_views(model, images, 0.25)
+        flow_fw, _ = flows_for_views(model, images, flow_scale(config.model.name))
         K = sample["K_stages"][0]
         for j in range(1, images.shape[1]):
             gt, visible = gt_flow(sample, K, j, layout)
@@ -147,15 +146,13 @@ def depth_error_of(config, checkpoint: Path | None) -> dict:
     untrained (seeded) network."""
     torch.manual_seed(config.runtime.seed)
     task = make_task(config)
-    model = task.build_model()
-    if checkpoint is not None:
-        model.load_state_dict(load_checkpoint(checkpoint)["model"])
+    model = task.build_model() if checkpoint is None else load_model(checkpoint, expect=config.model.name).model
     model.eval()
     dataset = task.val_dataset()
     maes = []
     for index in range(len(dataset)):
         batch = to_device(torch.utils.data.default_collate([dataset[index]]), torch.device("cpu"))
-        depth = quarter_outputs(task.predict(model, batch), task.depth_scale)["depth"][0]
+        depth = at_scale(task.predict(model, batch), task.depth_scale, GT_SCALE)["depth"][0]
         result = depth_errors(depth, batch["depth_gt"][0], batch["mask_gt"][0] > 0)
         if result["count"]:
             maes.append(result["mean_abs"])

@@ -13,7 +13,7 @@ import logging
 import sys
 from pathlib import Path
 
-from umvs.errors import UMVSError
+from umvs.errors import ConfigError, UMVSError
 
 #: Where the embedded demo writes everything, relative to the current folder.
 DEFAULT_DEMO_DIR = "outputs/demo"
@@ -85,6 +85,7 @@ def build_parser() -> argparse.ArgumentParser:
     trainer.add_argument("--out", default=None, help="override the output folder (runs/, MLflow store)")
     trainer.add_argument("--workers", type=int, default=None, help="Ray Train workers (0: one process, no Ray)")
     trainer.add_argument("--gpus-per-worker", type=float, default=None)
+    trainer.add_argument("--lambda-fc", type=float, default=None, help="λ of L_fc (0: L_pc only, no flows needed)")
     trainer.add_argument("--resume", default=None, metavar="NAME", help="continue the run NAME from its last checkpoint")
     trainer.add_argument("--init", default=None, help="start from this checkpoint (posttrain: the stage-1 model)")
     trainer.add_argument("--flow-cache", default=None, help="pretrain: the flow cache folder")
@@ -188,6 +189,7 @@ def _train(args: argparse.Namespace) -> int:
     import time
 
     from jobs.common import pipeline_from_args, stage_config
+    from jobs.config import uses_flow_depth
     from umvs.train.trainer import train
 
     pipeline = pipeline_from_args(args)
@@ -201,9 +203,9 @@ def _train(args: argparse.Namespace) -> int:
         changes["flow_checkpoint"] = args.flow_checkpoint
     if args.epochs:
         changes["schedule"] = {"epochs": args.epochs}
-    if args.stage == "pretrain" and not (args.flow_cache or args.flow_checkpoint):
-        changes["loss"] = {"use_flow_depth": False}
-        print("umvs train: no --flow-cache or --flow-checkpoint: training with L_pc only (no L_fc)", file=sys.stderr)
+    if args.stage in ("pretrain", "posttrain", "semisupervised") and not (args.flow_cache or args.flow_checkpoint):
+        if uses_flow_depth(pipeline.stage_configs()[args.stage]):
+            raise ConfigError("--flow-cache", f"a flow cache or --flow-checkpoint for the L_fc of {args.stage} (or --lambda-fc 0 to train without it)", None)
     config = stage_config(pipeline, args.stage, **changes)
     print(f"training {args.stage} as run {config.runtime.name} ({config.runtime.workers} workers); storage {config.runtime.storage}")
     result = train(config, address=args.address)

@@ -12,8 +12,9 @@ import re
 from pathlib import Path
 from typing import Any
 
-from jobs.config import PipelineConfig, load_pipeline_config
+from jobs.config import ALL_SCANS, PipelineConfig, load_pipeline_config
 from umvs.config import replace, to_dict
+from umvs.data.datasets import DTU_STANDARD_LIGHT
 from umvs.errors import DatasetFormatError, MissingFileError
 from umvs.io.layouts import DTUTrainLayout
 from umvs.train.checkpoint import CHECKPOINT_FILE, load_checkpoint
@@ -79,10 +80,6 @@ def data_paths(pipeline: PipelineConfig) -> DataPaths:
     return DataPaths(train_root, layout, test_root, eval_root)
 
 
-#: DTU's standard light, used where one fixed lighting is wanted (flows, labels).
-STANDARD_LIGHT = 3
-
-
 def fixed_light(paths: DataPaths) -> dict:
     """Dataset overrides for one fixed lighting of the training set: DTU's standard
     light where it exists, else the first one on disk; none for the test layout."""
@@ -91,7 +88,7 @@ def fixed_light(paths: DataPaths) -> dict:
     layout = DTUTrainLayout(paths.train_root)
     scans = layout.scans()
     lights = layout.lights(scans[0], 0) if scans else []
-    return {"light": STANDARD_LIGHT if STANDARD_LIGHT in lights or not lights else lights[0]}
+    return {"light": DTU_STANDARD_LIGHT if DTU_STANDARD_LIGHT in lights or not lights else lights[0]}
 
 
 def out_paths(pipeline: PipelineConfig) -> OutPaths:
@@ -111,13 +108,10 @@ def stage_config(pipeline: PipelineConfig, stage: str, *, parent_run_id: str | N
     resources and overrides, plus ``changes``."""
     paths = data_paths(pipeline)
     base = preset(pipeline.preset, stage)
-    train = replace(base.data.train, root=str(paths.train_root), layout=paths.train_layout)
-    if paths.train_layout == "test":
-        train = replace(train, light=3)  # the test layout has one image per view
-    val = replace(base.data.val, root=str(paths.test_root), layout="test") if base.data.val is not None else None
+    train, val, test = stage_datasets(pipeline, base.data, paths)
     config = dataclasses.replace(
         base,
-        data=dataclasses.replace(base.data, train=train, val=val),
+        data=dataclasses.replace(base.data, train=train, val=val, test=test),
         runtime=dataclasses.replace(
             base.runtime,
             name=run_name(pipeline, stage),
@@ -130,10 +124,56 @@ def stage_config(pipeline: PipelineConfig, stage: str, *, parent_run_id: str | N
             parent_run_id=parent_run_id,
         ),
     )
-    overrides = getattr(pipeline.stages, stage)
+    overrides = pipeline.stage_overrides(stage)
     if overrides:
         config = replace(config, **overrides)
     return replace(config, **changes) if changes else config
+
+
+def stage_datasets(pipeline: PipelineConfig, data, paths: DataPaths) -> tuple:
+    """The preset's training, validation and evaluation sets on the pipeline's data
+    folder, with its scan lists.
+
+    Validation in the training layout (the DTU presets' ``val.txt``) reads the
+    training folder; without one, the test folder with every scan it holds.
+    """
+    train = replace(data.train, root=str(paths.train_root), layout=paths.train_layout)
+    if paths.train_layout == "test":
+        train = replace(train, light=DTU_STANDARD_LIGHT)  # the test layout has one image per view
+    val = data.val
+    if val is not None and val.layout == "dtu_train" and paths.train_layout == "dtu_train":
+        val = replace(val, root=str(paths.train_root), **fixed_light(paths))
+    elif val is not None:
+        val = replace(val, root=str(paths.test_root), layout="test", scan_list=val.scan_list if val.layout == "test" else None)
+    test = replace(data.test or data.val or data.train, root=str(paths.test_root), layout="test")
+    lists = {"train": pipeline.train_list, "val": pipeline.val_list, "test": pipeline.test_list}
+    train, val, test = (_with_list(config, lists[split]) for config, split in ((train, "train"), (val, "val"), (test, "test")))
+    return train, val, test
+
+
+def _with_list(config, scan_list: str | None):
+    if config is None or scan_list is None:
+        return config
+    if scan_list == ALL_SCANS:
+        return replace(config, scans=None, scan_list=None)
+    return replace(config, scans=None, scan_list=str(Path(scan_list).resolve()))
+
+
+def flow_cache_changes(pipeline: PipelineConfig, stage: str) -> dict:
+    """The TrainConfig changes that give ``stage`` the pipeline's flow cache for L_fc.
+
+    Raises:
+        MissingFileError: the stage's loss has L_fc (λ > 0) and no flow cache exists
+            (run the ``flow`` step first, or set ``lambda_fc: 0``).
+    """
+    from jobs.config import uses_flow_depth
+
+    cache = out_paths(pipeline).flow_cache
+    if (cache / "manifest.json").is_file():
+        return {"data": {"flow_cache": str(cache)}}
+    if uses_flow_depth(pipeline.stage_configs()[stage]):
+        raise MissingFileError(cache / "manifest.json", f"the flow cache of the flow step for the L_fc of {stage} (or lambda_fc: 0 in the config to train without it)")
+    return {}
 
 
 def finished_checkpoint(config: TrainConfig) -> Path | None:
@@ -164,6 +204,9 @@ def job_parser(description: str) -> argparse.ArgumentParser:
     parser.add_argument("--out", default=None, help="override the output folder")
     parser.add_argument("--workers", type=int, default=None, help="override Ray Train workers per stage")
     parser.add_argument("--gpus-per-worker", type=float, default=None)
+    parser.add_argument("--lambda-fc", type=float, default=None, help="λ of L_fc (0: train without RGB2Flow flows)")
+    for split in ("train", "val", "test"):
+        parser.add_argument(f"--{split}-list", default=None, metavar="FILE", help=f"scan list of the {split} set ('all': every scan on disk)")
     parser.add_argument("--address", default=None, help="Ray cluster address (default: local Ray, or RAY_ADDRESS)")
     parser.add_argument("-v", "--verbose", action="store_true")
     return parser
@@ -180,7 +223,9 @@ def run_main(description: str, run, argv=None) -> int:
 
 def pipeline_from_args(args: argparse.Namespace) -> PipelineConfig:
     pipeline = load_pipeline_config(args.config)
-    changes = {k: v for k, v in {"data": args.data, "out": args.out, "workers": args.workers, "gpus_per_worker": args.gpus_per_worker}.items() if v is not None}
+    given = {"data": args.data, "out": args.out, "workers": args.workers, "gpus_per_worker": args.gpus_per_worker, "lambda_fc": getattr(args, "lambda_fc", None)}
+    given.update({f"{split}_list": getattr(args, f"{split}_list", None) for split in ("train", "val", "test")})
+    changes = {k: v for k, v in given.items() if v is not None}
     return replace(pipeline, **changes) if changes else pipeline
 
 

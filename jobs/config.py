@@ -45,9 +45,29 @@ class StageOverrides:
     semisupervised: dict = field(default_factory=dict)
 
 
+#: ``train_list: all``: every scan on disk, whatever the preset's list.
+ALL_SCANS = "all"
+
+#: MC-Dropout samplers of a cascade (:func:`umvs.models.mc_dropout.mc_sample`).
+CASCADE_MODES = ("full", "stage1")
+
+#: What each step needs from an earlier step of the same run.
+STEP_NEEDS = {"label": ("pretrain",), "posttrain": ("pretrain", "label")}
+
+#: Steps whose model ``evaluate`` scores (one of them must run with it).
+EVALUATED_STEPS = ("pretrain", "posttrain", "supervised")
+
+
 @dataclass(frozen=True)
 class LabelSection:
-    """The MC-Dropout pseudo-labelling job (stage 2)."""
+    """The MC-Dropout pseudo-labelling job (stage 2).
+
+    Attributes:
+        T: MC-Dropout samples per view (Eq. 10).
+        xi: ξ of the certainty mask exp(-U) > ξ (Eq. 11).
+        cascade: a cascade's sampler: ``full`` (exact) or ``stage1`` (stage 1 sampled,
+            stages 2-3 once around the mean; approximate, several times cheaper).
+    """
 
     T: int = 20
     seed: int = 0
@@ -56,6 +76,17 @@ class LabelSection:
     workers: int = 1
     threads_per_worker: int = 1
     batch_size: int = 1
+
+    def __post_init__(self):
+        if self.cascade not in CASCADE_MODES:
+            raise ConfigError("label.cascade", "one of " + ", ".join(CASCADE_MODES), repr(self.cascade))
+        if self.T < 1:
+            raise ConfigError("label.T", "a positive number of MC-Dropout samples", self.T)
+        if not 0 <= self.xi < 1:
+            raise ConfigError("label.xi", "a number in [0, 1)", self.xi)
+        for name in ("workers", "threads_per_worker", "batch_size"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"label.{name}", "a positive integer", getattr(self, name))
 
 
 @dataclass(frozen=True)
@@ -91,7 +122,13 @@ class PipelineConfig:
         experiment: MLflow experiment.
         name: prefix of run names (``<name>-flow``, ``<name>-pretrain``, ...).
         workers, gpus_per_worker, cpus_per_worker: Ray Train workers of every stage.
-        steps: which steps the chain runs.
+        train_list, val_list, test_list: scan lists (one scan a line) of the training,
+            validation and evaluation sets; ``None``: the preset's (MVSNet's DTU split
+            for the DTU presets, every scan for ``tiny_cpu``); ``all``: every scan on disk.
+        lambda_fc: λ of L_fc in L'_ssp (Eq. 9) for every stage that uses it;
+            ``None``: the preset's. ``0`` trains without L_fc and so without RGB2Flow.
+        steps: which steps the chain runs; a step needs the steps it reads from
+            (:data:`STEP_NEEDS`), and L_fc needs ``flow``.
         stages, label, evaluate: the steps' own settings.
     """
 
@@ -104,6 +141,10 @@ class PipelineConfig:
     workers: int = 2
     gpus_per_worker: float = 0.0
     cpus_per_worker: float = 1.0
+    train_list: str | None = None
+    val_list: str | None = None
+    test_list: str | None = None
+    lambda_fc: float | None = None
     steps: tuple[str, ...] = STEPS
     stages: StageOverrides = field(default_factory=StageOverrides)
     label: LabelSection = field(default_factory=LabelSection)
@@ -115,6 +156,67 @@ class PipelineConfig:
             raise ConfigError("steps", "steps among " + ", ".join(STEPS), unknown)
         if self.workers < 0:
             raise ConfigError("workers", "a non-negative integer", self.workers)
+        if self.lambda_fc is not None and self.lambda_fc < 0:
+            raise ConfigError("lambda_fc", "a number >= 0 (0: no L_fc)", self.lambda_fc)
+        configs = self.stage_configs()
+        self._check_backbones(configs)
+        self._check_steps(configs)
+
+    def stage_configs(self) -> dict:
+        """The preset's TrainConfig of every stage with this file's overrides: checked
+        here, when the file is read, so that a bad key fails before any worker starts."""
+        from umvs.train.config import STAGES, preset
+
+        configs = {}
+        for stage in STAGES:
+            try:
+                configs[stage] = preset(self.preset, stage, **self.stage_overrides(stage))
+            except ConfigError as exc:
+                if exc.field == "preset":
+                    raise
+                raise ConfigError(f"stages.{stage}.{exc.field}", exc.expected_text, exc.got) from None
+        return configs
+
+    def stage_overrides(self, stage: str) -> dict:
+        """This file's changes to the preset's TrainConfig of ``stage`` (``lambda_fc`` included)."""
+        changes = dict(getattr(self.stages, stage))
+        if self.lambda_fc is not None:
+            changes = _merge(changes, {"loss": {"use_flow_depth": self.lambda_fc > 0, "flow_depth": {"weight": self.lambda_fc}}})
+        return changes
+
+    def _check_backbones(self, configs: dict) -> None:
+        backbone = configs["pretrain"].model.name
+        for stage in ("posttrain",):
+            if configs[stage].model.name != backbone:
+                raise ConfigError(f"stages.{stage}.model.name", f"the pre-trained backbone {backbone!r} (it starts from that model)", repr(configs[stage].model.name))
+        from umvs.models.outputs import stage_scales
+
+        if self.label.cascade != "full" and len(stage_scales(backbone)) == 1:
+            raise ConfigError("label.cascade", f"'full' for {backbone} (the 'stage1' sampler needs a cascade)", repr(self.label.cascade))
+
+    def _check_steps(self, configs: dict) -> None:
+        for step in self.steps:
+            for needed in STEP_NEEDS.get(step, ()):
+                if needed not in self.steps:
+                    raise ConfigError("steps", f"{needed!r} in the steps too ({step!r} reads its result)", list(self.steps))
+        if "evaluate" in self.steps and not any(step in self.steps for step in EVALUATED_STEPS):
+            raise ConfigError("steps", "a step whose model 'evaluate' scores (" + ", ".join(EVALUATED_STEPS) + ")", list(self.steps))
+        if "flow" not in self.steps:
+            for stage in ("pretrain", "posttrain"):
+                if stage in self.steps and uses_flow_depth(configs[stage]):
+                    raise ConfigError("steps", f"'flow' for the L_fc of {stage} (or lambda_fc: 0 to train without it)", list(self.steps))
+
+
+def uses_flow_depth(config) -> bool:
+    """Does this TrainConfig's loss include λ·L_fc (λ > 0)?"""
+    return bool(config.loss.use_flow_depth and config.loss.flow_depth.weight > 0)
+
+
+def _merge(base: dict, changes: dict) -> dict:
+    out = dict(base)
+    for key, value in changes.items():
+        out[key] = _merge(out[key], value) if isinstance(value, dict) and isinstance(out.get(key), dict) else value
+    return out
 
 
 def load_pipeline_config(path: str | os.PathLike | None) -> PipelineConfig:

@@ -18,23 +18,23 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from jobs.common import data_paths, job_parser, out_paths, pipeline_from_args, run_name, setup_logging, tracking_uri
+from jobs.common import data_paths, job_parser, out_paths, pipeline_from_args, run_name, setup_logging, stage_config, tracking_uri
 from jobs.config import PipelineConfig
 from jobs.stage import record
 from umvs.config import from_dict, replace, to_dict
 from umvs.data.datasets import build_dataset
 from umvs.eval.depth_metrics import depth_errors
-from umvs.eval.fusion import PredictionLayout, fuse_scene, write_depth_predictions
+from umvs.eval.fusion import fuse_scene, write_depth_predictions
 from umvs.eval.plots import depth_panel, plot_sparsification
 from umvs.eval.pointcloud import dtu_metrics
 from umvs.errors import UMVSError
 from umvs.eval.uncertainty import sparsification
 from umvs.io.layouts import scan_number
-from umvs.models import build_model
 from umvs.models.mc_dropout import mc_sample
-from umvs.train.checkpoint import load_checkpoint
+from umvs.models.outputs import at_scale
+from umvs.train.loading import load_model
 from umvs.train.config import TrainConfig
-from umvs.train.stages import make_task, quarter_outputs
+from umvs.train.stages import GT_SCALE, make_task
 from umvs.train.tracking import MLflowTracker, close_run, open_run
 
 log = logging.getLogger(__name__)
@@ -54,12 +54,15 @@ def evaluate_model(pipeline: PipelineConfig, name: str, checkpoint: str, *, pare
     started = time.perf_counter()
     paths = data_paths(pipeline)
     settings = pipeline.evaluate
-    state = load_checkpoint(checkpoint)
-    train_config = from_dict(TrainConfig, state["config"])
-    model = build_model(train_config.model.name, train_config.model.backbone_config())
-    model.load_state_dict(state["model"])
-    model.eval()
-    dataset_config = replace(train_config.data.val or train_config.data.train, root=str(paths.test_root), layout="test", load_gt=True, num_views=settings.num_views)
+    loaded = load_model(checkpoint, tracking_uri=tracking_uri(pipeline))
+    model = loaded.model
+    train_config = from_dict(TrainConfig, loaded.train_config)
+    # the model's data settings (hypotheses, sizes), the pipeline's evaluation scans
+    scans = stage_config(pipeline, "pretrain").data.test
+    data = train_config.data
+    dataset_config = replace(
+        data.test or data.val or data.train, root=str(paths.test_root), layout="test", scans=scans.scans, scan_list=scans.scan_list, load_gt=True, num_views=settings.num_views
+    )
     if settings.scans is not None:
         dataset_config = replace(dataset_config, scans=settings.scans)
     dataset = build_dataset(dataset_config)
@@ -98,16 +101,18 @@ def predict_all(model, task, dataset, predictions: Path, mc_samples: int, tracke
     for index in tqdm(range(len(dataset)), desc=f"predict {name}", unit="view"):
         sample = dataset[index]
         batch = torch.utils.data.default_collate([sample])
-        out = quarter_outputs(task.predict(model, batch), task.depth_scale)
-        depth, confidence = out["depth"][0], out["confidence"][0]
+        out = task.predict(model, batch)
+        depth, confidence = out["depth"][0], out["confidence"][0]  # at the model's depth_scale
         uncertainty = None
         if mc_samples:
             result = mc_sample(model, batch["images"], batch["K"], batch["world_to_cam"], batch["depth_values"], T=mc_samples, seed=index)
-            step = result.uncertainty.shape[-1] // depth.shape[-1]  # CasMVSNet's U is at full resolution
-            uncertainty = result.uncertainty[0][::step, ::step]
+            uncertainty = result.uncertainty[0]
         scene, view = sample["scene"], int(sample["ref_view"])
         write_depth_predictions(predictions, scene, view, depth, confidence, uncertainty)
         if bool(sample.get("has_gt", False)):
+            # scored at the ground truth's resolution (``depth_gt`` is at ¼)
+            at_gt = at_scale({"depth": depth, "uncertainty": uncertainty}, task.depth_scale, GT_SCALE)
+            depth, uncertainty = at_gt["depth"], at_gt["uncertainty"]
             gt, mask = sample["depth_gt"], sample["mask_gt"] > 0
             interval = float(batch["depth_values"][0, 1] - batch["depth_values"][0, 0])
             errors = depth_errors(depth, gt, mask, interval=interval)
@@ -158,10 +163,6 @@ def fuse_and_score(pipeline: PipelineConfig, scans, predictions: Path, paths, tr
         if per_scan[key]:
             metrics[f"cloud/{key}"] = float(np.nanmean(per_scan[key]))
     return metrics
-
-
-def point_cloud_path(pipeline: PipelineConfig, model: str, scan: str) -> Path:
-    return PredictionLayout(out_paths(pipeline).predictions(model)).point_cloud(scan)
 
 
 def main(argv=None) -> int:

@@ -10,15 +10,15 @@ import sys
 
 import torch
 
-from jobs.common import data_paths, fixed_light, out_paths, run_main, stage_config
+from jobs.common import data_paths, fixed_light, out_paths, run_main, stage_config, tracking_uri
 from jobs.config import PipelineConfig
 from jobs.stage import record, run_stage
 from umvs.config import replace
 from umvs.data.datasets import build_dataset
 from umvs.io.flowcache import FlowCache
-from umvs.models.pwcnet import PWCLite
-from umvs.train.checkpoint import checkpoint_hash, load_checkpoint
-from umvs.train.config import MVSNET_DEPTH_SCALE
+from umvs.train.checkpoint import checkpoint_hash
+from umvs.train.loading import load_model
+from umvs.models.outputs import flow_scale
 from umvs.train.flows import build_flow_cache
 
 def run(pipeline: PipelineConfig, *, parent_run_id: str | None = None, address: str | None = None) -> dict:
@@ -37,11 +37,10 @@ def ensure_flow_cache(pipeline: PipelineConfig, checkpoint: str):
         return root
     config = stage_config(pipeline, "pretrain")
     train = replace(config.data.train, **fixed_light(data_paths(pipeline)))
-    flow_model = PWCLite(config.model.flow)
-    flow_model.load_state_dict(load_checkpoint(checkpoint)["model"])
-    flow_model.eval().to("cuda" if torch.cuda.is_available() else "cpu")
+    flow_model = load_model(checkpoint, kind="flow", tracking_uri=tracking_uri(pipeline)).model
+    flow_model.to("cuda" if torch.cuda.is_available() else "cpu")
     print(f"[flow] caching flows of every training pair into {root}", flush=True)
-    build_flow_cache(flow_model, build_dataset(replace(train, load_gt=False)), str(root), MVSNET_DEPTH_SCALE, model_hash=model_hash)
+    build_flow_cache(flow_model, build_dataset(replace(train, load_gt=False)), str(root), flow_scale(config.model.name), model_hash=model_hash)
     return root
 
 

@@ -9,7 +9,7 @@ from __future__ import annotations
 import sys
 import time
 
-from jobs.common import data_paths, fixed_light, job_parser, out_paths, pipeline_from_args, setup_logging, tracking_uri
+from jobs.common import data_paths, fixed_light, job_parser, out_paths, pipeline_from_args, setup_logging, stage_config, tracking_uri
 from jobs.config import PipelineConfig
 from jobs.stage import record
 from labeling.job import run_label_job
@@ -19,7 +19,8 @@ def run(pipeline: PipelineConfig, checkpoint: str, *, parent_run_id: str | None 
     label = pipeline.label
     started = time.perf_counter()
     print(f"[label] T={label.T} MC-Dropout passes per view with {label.workers} actor(s) into {out_paths(pipeline).labels}", flush=True)
-    overrides = fixed_light(paths)
+    train = stage_config(pipeline, "pretrain").data.train
+    overrides = {**fixed_light(paths), "scans": train.scans, "scan_list": train.scan_list}  # the scans post-training reads
     result = run_label_job(
         checkpoint,
         paths.train_root,

@@ -8,18 +8,15 @@ from __future__ import annotations
 
 import sys
 
-from jobs.common import job_parser, out_paths, pipeline_from_args, setup_logging
+from jobs.common import flow_cache_changes, job_parser, out_paths, pipeline_from_args, setup_logging
 from jobs.config import PipelineConfig
 from jobs.stage import run_stage
 
 
 def run(pipeline: PipelineConfig, init_checkpoint: str, *, parent_run_id: str | None = None, address: str | None = None, lineage: dict | None = None) -> dict:
-    paths = out_paths(pipeline)
-    changes = {"data": {"label_set": str(paths.labels)}, "init_checkpoint": init_checkpoint}
-    if (paths.flow_cache / "manifest.json").is_file():
-        changes["data"]["flow_cache"] = str(paths.flow_cache)
-    else:
-        changes["loss"] = {"use_flow_depth": False}
+    changes = flow_cache_changes(pipeline, "posttrain")
+    changes["data"] = {**changes.get("data", {}), "label_set": str(out_paths(pipeline).labels)}
+    changes["init_checkpoint"] = init_checkpoint
     return run_stage(pipeline, "posttrain", parent_run_id=parent_run_id, address=address, runtime={"tags": lineage or {}}, **changes)
 
 

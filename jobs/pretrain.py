@@ -7,16 +7,14 @@ from __future__ import annotations
 
 import sys
 
-from jobs.common import out_paths, run_main
+from jobs.common import flow_cache_changes, run_main
 from jobs.config import PipelineConfig
 from jobs.stage import run_stage
 
 
 def run(pipeline: PipelineConfig, *, parent_run_id: str | None = None, address: str | None = None, flow_run_id: str | None = None) -> dict:
-    cache = out_paths(pipeline).flow_cache
-    changes = {"data": {"flow_cache": str(cache)}} if (cache / "manifest.json").is_file() else {"loss": {"use_flow_depth": False}}
     tags = {"umvs.flow_run": flow_run_id} if flow_run_id else {}
-    return run_stage(pipeline, "pretrain", parent_run_id=parent_run_id, address=address, runtime={"tags": tags}, **changes)
+    return run_stage(pipeline, "pretrain", parent_run_id=parent_run_id, address=address, runtime={"tags": tags}, **flow_cache_changes(pipeline, "pretrain"))
 
 
 def main(argv=None) -> int:

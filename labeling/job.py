@@ -43,6 +43,7 @@ import numpy as np
 
 from umvs.config import from_dict, to_dict
 from umvs.data.datasets import DTU_STANDARD_LIGHT, DatasetConfig, MVSDataset, dataset_summary
+from umvs.models.outputs import stage_scales
 from umvs.errors import ConfigError, DatasetFormatError, UMVSError
 from umvs.io import labelset
 from umvs.io.layouts import DTUTrainLayout
@@ -248,9 +249,11 @@ def label_dataset_config(data: str | os.PathLike | DatasetConfig, label_model: L
             "root": str(root),
             "layout": layout,
             "num_views": DEFAULT_NUM_VIEWS,
-            "num_stages": 3 if label_model.name == "casmvsnet" else 1,
             **({"num_depths": label_model.backbone_config["num_depths"]} if "num_depths" in label_model.backbone_config else {}),
             **{key: train[key] for key in INHERITED_DATA_FIELDS if key in train},
+            # the resolution contract: the model's stages, whatever the training data said
+            "num_stages": len(stage_scales(label_model.name)),
+            "stage_scales": list(stage_scales(label_model.name)),
             "light": _default_light(root) if layout == "dtu_train" else DTU_STANDARD_LIGHT,
         }
     values.update(dict(overrides or {}))

@@ -273,7 +273,7 @@ def test_checkpoint_of_another_backbone_is_refused_before_anything_is_written(da
     torch.save({"model": cascade.backbone.state_dict()}, bare)  # a public cascade-stereo checkpoint
     with pytest.raises(DatasetFormatError, match=f"{bare}: expected the parameters of MVSNet"):
         run_label_job(bare, data, out, model="mvsnet", T=T, progress=False)
-    with pytest.raises(ConfigError, match="has no config.model.name"):
+    with pytest.raises(ConfigError, match="describes no network"):
         run_label_job(bare, data, out, T=T, progress=False)
     assert not out.exists()
 

@@ -58,10 +58,11 @@ def from_dict(cls: type[T], data: Mapping[str, Any] | None, *, prefix: str = "",
     values = {name: _coerce(hints[name], data[name], prefix + name, source) for name in fields if name in data}
     try:
         return cls(**values)
-    except ConfigError as exc:  # a component's own range check: give it its full dotted key
-        if not prefix or exc.field.startswith(prefix):
+    except ConfigError as exc:  # a component's own range check: its full dotted key and the file
+        field = exc.field if not prefix or exc.field.startswith(prefix) else prefix + exc.field
+        if field == exc.field and (exc.source or not source):
             raise
-        raise ConfigError(prefix + exc.field, exc.expected_text, exc.got, exc.source or source) from None
+        raise ConfigError(field, exc.expected_text, exc.got, exc.source or source) from None
 
 
 def replace(config: T, **changes: Any) -> T:

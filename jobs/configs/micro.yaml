@@ -13,7 +13,7 @@ stages:
   pretrain:
     schedule: {epochs: 1, max_steps_per_epoch: 2, val_max_batches: 1}
     data: {train: {num_depths: 16}, val: {num_depths: 16}}
-    model: {mvsnet: {num_depths: 16}, flow: {pyramid_channels: [8, 8, 16, 16, 24, 24]}}
+    model: {mvsnet: {num_depths: 16}}
   posttrain:
     schedule: {epochs: 1, max_steps_per_epoch: 2, val_max_batches: 1}
     data: {train: {num_depths: 16}, val: {num_depths: 16}}

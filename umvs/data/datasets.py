@@ -51,6 +51,7 @@ from umvs.io.pfm import read_pfm
 __all__ = [
     "CASCADE_STAGE_SCALES",
     "DEPTH_SCALE",
+    "DTU_LISTS",
     "DTU_STANDARD_LIGHT",
     "DTU_TRAIN_CAM_SCALE",
     "NO_LIGHT",
@@ -61,6 +62,7 @@ __all__ = [
     "build_dataset",
     "dataset_summary",
     "depth_hypotheses",
+    "dtu_scan_list",
     "resample_image",
     "target_size",
 ]
@@ -81,6 +83,10 @@ DTU_RAW_SHAPE = (1200, 1600)
 DTU_TRAIN_IMAGE_SHAPE = (512, 640)
 DTU_RAW_FACTOR = 2
 DTU_RAW_CROP = (44, 80)
+#: MVSNet's DTU split (``lists/dtu/{train,val,test}.txt`` of MVSNet_pytorch): 79
+#: training, 18 validation and 22 evaluation scans.
+DTU_LISTS = Path(__file__).resolve().parent / "lists" / "dtu"
+DTU_SPLITS = ("train", "val", "test")
 #: Tolerance when rounding sizes and sample positions that should be integers.
 _EPS = 1e-6
 
@@ -176,15 +182,31 @@ class DatasetConfig:
         return (DEPTH_SCALE,) if self.num_stages == 1 else CASCADE_STAGE_SCALES
 
 
+def dtu_scan_list(split: str) -> str:
+    """The shipped scan list of MVSNet's DTU ``split`` (``train``, ``val``, ``test``)."""
+    if split not in DTU_SPLITS:
+        raise ConfigError("split", "one of " + ", ".join(DTU_SPLITS), repr(split))
+    return str(DTU_LISTS / f"{split}.txt")
+
+
 #: Named presets; set ``root`` with ``umvs.config.replace(PRESETS[name], root=...)``.
+#: The DTU presets read MVSNet's split, so that no evaluation scan is trained on.
 PRESETS: dict[str, DatasetConfig] = {
-    "mvsnet_dtu_train": DatasetConfig(layout="dtu_train", num_views=7, num_depths=192, interval_scale=1.06, light="random"),
-    "casmvsnet_dtu_train": DatasetConfig(
-        layout="dtu_train", num_views=7, num_depths=192, interval_scale=1.06, light="random", num_stages=3
+    "mvsnet_dtu_train": DatasetConfig(
+        layout="dtu_train", scan_list=dtu_scan_list("train"), num_views=7, num_depths=192, interval_scale=1.06, light="random"
     ),
-    "mvsnet_dtu_test": DatasetConfig(layout="test", num_views=5, num_depths=192, interval_scale=1.0, max_size=(1600, 1200)),
+    "casmvsnet_dtu_train": DatasetConfig(
+        layout="dtu_train", scan_list=dtu_scan_list("train"), num_views=7, num_depths=192, interval_scale=1.06, light="random", num_stages=3
+    ),
+    "mvsnet_dtu_val": DatasetConfig(layout="dtu_train", scan_list=dtu_scan_list("val"), num_views=5, num_depths=192, interval_scale=1.06),
+    "casmvsnet_dtu_val": DatasetConfig(
+        layout="dtu_train", scan_list=dtu_scan_list("val"), num_views=5, num_depths=192, interval_scale=1.06, num_stages=3
+    ),
+    "mvsnet_dtu_test": DatasetConfig(
+        layout="test", scan_list=dtu_scan_list("test"), num_views=5, num_depths=192, interval_scale=1.0, max_size=(1600, 1200)
+    ),
     "casmvsnet_dtu_test": DatasetConfig(
-        layout="test", num_views=5, num_depths=192, interval_scale=1.0, num_stages=3, max_size=(1600, 1200)
+        layout="test", scan_list=dtu_scan_list("test"), num_views=5, num_depths=192, interval_scale=1.0, num_stages=3, max_size=(1600, 1200)
     ),
     "tiny_cpu": DatasetConfig(layout="test", num_views=3, num_depths=32, interval_scale=1.0, max_size=(160, 128)),
 }
@@ -639,13 +661,29 @@ def _select_scans(config: DatasetConfig, source) -> list[str]:
         scans = list(config.scans)
     elif config.scan_list is not None:
         scans = _read_scan_list(Path(config.scan_list))
+        missing = [scan for scan in scans if not _scan_on_disk(source, scan)]
+        if missing:
+            shown = ", ".join(missing[:5]) + (f" (+{len(missing) - 5} more)" if len(missing) > 5 else "")
+            raise DatasetFormatError(
+                config.scan_list,
+                f"scans that are in {source.root} (set data.scan_list, or --train-list / --test-list, to the scans you have)",
+                found=f"{len(missing)} of {len(scans)} not on disk: {shown}",
+            )
     else:
         scans = source.all_scans()
     if not scans:
-        raise DatasetFormatError(source.root, "at least one scan", found="none")
+        raise DatasetFormatError(config.scan_list or source.root, "at least one scan", found="none")
     for scan in scans:
         source.check_scan(scan)
     return scans
+
+
+def _scan_on_disk(source, scan: str) -> bool:
+    try:
+        source.check_scan(scan)
+    except MissingFileError:
+        return False
+    return True
 
 
 def _read_scan_list(path: Path) -> list[str]:

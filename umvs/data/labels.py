@@ -20,7 +20,7 @@ import torch
 from torch.utils.data import Dataset
 
 from umvs.data.datasets import MVSDataset
-from umvs.errors import MissingFileError, ShapeError
+from umvs.errors import DatasetFormatError, MissingFileError, ShapeError
 from umvs.io.labelset import DEFAULT_CACHED_SCENES, MANIFEST_FILE, LabelSet
 
 __all__ = ["WithPseudoLabels", "expected_label_shape"]
@@ -54,6 +54,7 @@ class WithPseudoLabels(Dataset):
         self.dataset = dataset
         self.labels = LabelSet(label_set_root, max_cached_scenes=max_cached_scenes)
         self.depth_scale = float(dataset.config.stage_scale_values()[-1])
+        self._check_scale()
         missing = sorted({(item.scene, item.ref_view) for item in dataset.items if not self.labels.has(item.scene, item.ref_view)})
         if missing:
             shown = ", ".join(f"{scene} view {view}" for scene, view in missing[:5]) + (f" (+{len(missing) - 5} more)" if len(missing) > 5 else "")
@@ -62,6 +63,17 @@ class WithPseudoLabels(Dataset):
                 f"a pseudo label for every (scene, reference view) of the dataset at {dataset.config.root}",
                 found=f"{len(missing)} without: {shown}",
             )
+
+    def _check_scale(self) -> None:
+        """The manifest's label resolution is the one the consumer's model predicts."""
+        for scene in sorted({item.scene for item in self.dataset.items}):
+            recorded = self.labels.manifest["scenes"].get(scene, {}).get("depth_scale")
+            if recorded is not None and abs(float(recorded) - self.depth_scale) > 1e-6:
+                raise DatasetFormatError(
+                    self.labels.root / MANIFEST_FILE,
+                    f"labels at scale {self.depth_scale:g} of the images (the final depth of the model trained on them)",
+                    found=f"scene {scene} labelled at scale {float(recorded):g}",
+                )
 
     # ----------------------------------------------------------------- passthrough
 

@@ -3,11 +3,11 @@ L'_ssp = L'_pc + λ·L_fc (Eq. 9) when the model predicts log Σ²."""
 
 from __future__ import annotations
 
-from typing import Any, Mapping
+from typing import Any, Mapping, Sequence
 
 import torch
 
-from umvs.errors import ShapeError, UMVSError
+from umvs.errors import ConfigError, ShapeError, UMVSError
 from umvs.losses.flow_depth import FlowDepthConfig, flow_depth_loss
 from umvs.losses.photometric import PhotometricConfig, downsample_views, photometric_loss
 
@@ -70,3 +70,27 @@ def self_supervised_loss(
         total = total + flow_cfg.weight * fc["total"]  # Eq. 7 / 9: + λ L_fc
     losses["total"] = total
     return losses
+
+
+def cascade_loss(stage_terms: Sequence[Mapping[str, torch.Tensor]], weights: Sequence[float]) -> dict[str, torch.Tensor]:
+    """A cascade's loss: ``Σ_s w_s · total_s`` over its stages, coarse to fine
+    (cascade-stereo's ``dlossw``); the terms of stage ``s`` prefixed ``"stage{s}/"``.
+    One stage: its terms as they are (the weights are not used).
+
+    Example:
+        >>> one, two = {"total": torch.tensor(1.0)}, {"total": torch.tensor(3.0)}
+        >>> out = cascade_loss([one, two], (0.5, 2.0))
+        >>> out["total"].item(), sorted(out)
+        (6.5, ['stage1/total', 'stage2/total', 'total'])
+    """
+    if len(stage_terms) == 1:
+        return dict(stage_terms[0])
+    if len(weights) != len(stage_terms):
+        raise ConfigError("loss.stage_weights", f"{len(stage_terms)} weights, one per stage of the cascade", list(weights))
+    out: dict[str, torch.Tensor] = {}
+    total = None
+    for index, (terms, weight) in enumerate(zip(stage_terms, weights)):
+        out.update({f"stage{index + 1}/{name}": value for name, value in terms.items()})
+        total = weight * terms["total"] if total is None else total + weight * terms["total"]
+    out["total"] = total
+    return out

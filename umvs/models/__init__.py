@@ -48,6 +48,11 @@ _EXPORTS = {
     "DepthHypothesesError": "modules",
     "MVSNet": "mvsnet",
     "MVSNetConfig": "mvsnet",
+    "at_scale": "outputs",
+    "depth_scale": "outputs",
+    "flow_scale": "outputs",
+    "stage_outputs": "outputs",
+    "stage_scales": "outputs",
 }
 
 __all__ = sorted([*_EXPORTS, "build_model", "load_backbone_checkpoint"])

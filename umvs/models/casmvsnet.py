@@ -191,6 +191,9 @@ class CasMVSNet(nn.Module):
 
     #: image sizes must be multiples of this: stage 1's feature stride × U-Net stride.
     stride = STAGE_STRIDES[0] * UNET_STRIDE
+    #: the resolution contract (:mod:`umvs.models.outputs`): ``stage1..3`` at ¼, ½, 1;
+    #: the top-level ``depth`` / ``confidence`` are stage 3's.
+    stage_scales = tuple(1.0 / stride for stride in STAGE_STRIDES)
 
     def __init__(self, config: CasMVSNetConfig = CasMVSNetConfig()):
         super().__init__()

@@ -191,6 +191,8 @@ class MVSNet(nn.Module):
 
     #: image sizes must be multiples of this: feature stride × U-Net stride.
     stride = FEATURE_STRIDE * UNET_STRIDE
+    #: the resolution contract (:mod:`umvs.models.outputs`): one output, ``depth`` at ¼.
+    stage_scales = (1.0 / FEATURE_STRIDE,)
 
     def __init__(self, config: MVSNetConfig = MVSNetConfig()):
         super().__init__()

@@ -43,9 +43,12 @@ def save_checkpoint(
     step: int,
     config: dict,
     extra: dict | None = None,
+    network: dict | None = None,
 ) -> Path:
     """Write ``folder/checkpoint.pt`` atomically and return its path. ``model`` may be
-    wrapped in DDP; the saved names are those of the bare module."""
+    wrapped in DDP; the saved names are those of the bare module. ``network``
+    (``{"name", "config"}``, :func:`umvs.train.loading.network_spec`) describes the
+    network so that :func:`umvs.train.loading.load_model` rebuilds it."""
     content = {
         "version": CHECKPOINT_VERSION,
         "model": unwrap(model).state_dict(),
@@ -57,6 +60,8 @@ def save_checkpoint(
         "config": config,
         "extra": extra or {},
     }
+    if network is not None:
+        content["network"] = network
     path = Path(folder) / CHECKPOINT_FILE
     with atomic_path(path) as tmp:
         torch.save(content, tmp)

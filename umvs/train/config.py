@@ -49,6 +49,7 @@ class DataSection:
         train: the training dataset.
         val: held-out scenes for validation (GT depth error where GT exists, only to
             measure); ``None`` skips validation.
+        test: the evaluation set (test layout) that ``jobs.evaluate`` scores.
         flow_cache: a flow cache folder (stage 1); ``None`` computes flows on the fly
             with the RGB2Flow model of ``TrainConfig.flow_checkpoint``.
         label_set: the pseudo-label set folder (stage 3).
@@ -57,6 +58,7 @@ class DataSection:
 
     train: DatasetConfig = field(default_factory=DatasetConfig)
     val: DatasetConfig | None = None
+    test: DatasetConfig | None = None
     flow_cache: str | None = None
     label_set: str | None = None
     loader_workers: int = 0
@@ -97,11 +99,14 @@ class LossSection:
     Attributes:
         use_flow_depth: add λ·L_fc (Eq. 6) to stage 1 (``False``: L_pc only, the
             ablation's row (a)).
+        stage_weights: a cascade's per-stage loss weights, coarse to fine
+            (cascade-stereo's ``dlossw``); a one-stage backbone ignores them.
     """
 
     photometric: PhotometricConfig = field(default_factory=PhotometricConfig)
     flow_depth: FlowDepthConfig = field(default_factory=FlowDepthConfig)
     use_flow_depth: bool = True
+    stage_weights: tuple[float, ...] = (0.5, 1.0, 2.0)
     self_training: SelfTrainingConfig = field(default_factory=SelfTrainingConfig)
     supervised: SupervisedConfig = field(default_factory=SupervisedConfig)
     semi: SemiSupervisedConfig = field(default_factory=SemiSupervisedConfig)
@@ -224,9 +229,12 @@ class TrainConfig:
     init_checkpoint: str | None = None
     flow_checkpoint: str | None = None
 
+    def __post_init__(self):
+        from umvs.models.outputs import stage_scales
 
-#: The depth map's scale relative to the input image (MVSNet works at 1/4).
-MVSNET_DEPTH_SCALE = 0.25
+        stages = len(stage_scales(self.model.name))
+        if stages > 1 and len(self.loss.stage_weights) != stages:
+            raise ConfigError("loss.stage_weights", f"{stages} weights, one per stage of {self.model.name}", list(self.loss.stage_weights))
 
 
 def preset(name: str, stage: str = "pretrain", **changes) -> TrainConfig:
@@ -256,7 +264,7 @@ def preset_names() -> list[str]:
 def _mvsnet_dtu(stage: str) -> TrainConfig:
     epochs = 10  # the paper: 10 epochs of pre-training, 10 of post-training
     return TrainConfig(
-        data=DataSection(train=DATASET_PRESETS["mvsnet_dtu_train"], val=DATASET_PRESETS["mvsnet_dtu_test"]),
+        data=DataSection(train=DATASET_PRESETS["mvsnet_dtu_train"], val=DATASET_PRESETS["mvsnet_dtu_val"], test=DATASET_PRESETS["mvsnet_dtu_test"]),
         model=ModelSection(name="mvsnet"),
         schedule=ScheduleSection(epochs=epochs, batch_size=4 if stage != "flow" else 8, log_every=50),
         runtime=RuntimeSection(workers=4, gpus_per_worker=1.0, cpus_per_worker=4.0),
@@ -266,7 +274,9 @@ def _mvsnet_dtu(stage: str) -> TrainConfig:
 def _casmvsnet_dtu(stage: str) -> TrainConfig:
     epochs = 16  # the paper: 16 + 16 for CasMVSNet
     return TrainConfig(
-        data=DataSection(train=DATASET_PRESETS["casmvsnet_dtu_train"], val=DATASET_PRESETS["casmvsnet_dtu_test"]),
+        data=DataSection(
+            train=DATASET_PRESETS["casmvsnet_dtu_train"], val=DATASET_PRESETS["casmvsnet_dtu_val"], test=DATASET_PRESETS["casmvsnet_dtu_test"]
+        ),
         model=ModelSection(name="casmvsnet"),
         schedule=ScheduleSection(epochs=epochs, batch_size=2 if stage != "flow" else 8, log_every=50),
         runtime=RuntimeSection(workers=4, gpus_per_worker=1.0, cpus_per_worker=4.0),
@@ -277,7 +287,7 @@ def _tiny_cpu(stage: str) -> TrainConfig:
     tiny_train = replace(DATASET_PRESETS["tiny_cpu"], layout="dtu_train", light="random", num_views=3, num_depths=32)
     tiny_val = replace(DATASET_PRESETS["tiny_cpu"], layout="test", num_views=3, num_depths=32)
     return TrainConfig(
-        data=DataSection(train=tiny_train, val=tiny_val),
+        data=DataSection(train=tiny_train, val=tiny_val, test=tiny_val),
         model=ModelSection(
             name="mvsnet",
             mvsnet=MVSNetConfig(num_depths=32),

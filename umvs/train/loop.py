@@ -22,7 +22,8 @@ from umvs.config import to_dict
 from umvs.train.checkpoint import CHECKPOINT_FILE, load_checkpoint, save_checkpoint, unwrap
 from umvs.train.config import TrainConfig
 from umvs.train.runtime import LocalRuntime, hash_seed
-from umvs.train.stages import Task, depth_error_maps, make_task, to_device
+from umvs.models.outputs import subsample_step
+from umvs.train.stages import GT_SCALE, Task, depth_error_maps, make_task, to_device
 from umvs.train.tracking import NullTracker
 
 log = logging.getLogger(__name__)
@@ -78,7 +79,7 @@ def run_training(config: TrainConfig, runtime: LocalRuntime, tracker: NullTracke
         metrics.update(epoch=epoch, step=global_step, lr=optimizer.param_groups[0]["lr"])
         metrics["ddp/params_in_sync"] = float(runtime.params_in_sync(model))  # a collective: every rank
         tracker.log_metrics({f"epoch/{k}": v for k, v in metrics.items() if k not in ("epoch", "step")}, step=epoch)
-        report_epoch(runtime, tracker, metrics, model, optimizer, scheduler, scaler, epoch, global_step, config)
+        report_epoch(runtime, tracker, metrics, model, optimizer, scheduler, scaler, epoch, global_step, config, task.network_spec(model))
     return metrics
 
 
@@ -148,7 +149,8 @@ def validate(task: Task, model, dataset, config: TrainConfig, device, tracker, e
             if isinstance(value, (int, float)) and np.isfinite(value):
                 errors[key].append(float(value))
         if index == 0 and epoch % config.schedule.image_every == 0:
-            reference = batch["images"][0, 0].permute(1, 2, 0).cpu().numpy()[::4, ::4]
+            step = subsample_step(1.0, GT_SCALE)  # the maps are at the ground truth's scale
+            reference = batch["images"][0, 0].permute(1, 2, 0).cpu().numpy()[::step, ::step]
             sigma = np.sqrt(maps["sigma2"][0]) if "sigma2" in maps else None
             panel = depth_panel(reference, maps["depth"][0], maps["depth_gt"][0], sigma, maps["mask_gt"][0])
             tracker.log_image(panel, f"images/epoch_{epoch:03d}_{batch['scene'][0]}_{int(batch['ref_view'][0])}.png")
@@ -156,14 +158,14 @@ def validate(task: Task, model, dataset, config: TrainConfig, device, tracker, e
     return {f"val/{k}": float(np.mean(v)) for k, v in errors.items()}
 
 
-def report_epoch(runtime, tracker, metrics, model, optimizer, scheduler, scaler, epoch, step, config: TrainConfig) -> None:
+def report_epoch(runtime, tracker, metrics, model, optimizer, scheduler, scaler, epoch, step, config: TrainConfig, network: dict | None = None) -> None:
     """Rank 0 writes the checkpoint and logs it; every rank calls ``report`` (a barrier)."""
     scalar_metrics = {k: v for k, v in metrics.items() if isinstance(v, (int, float))}
     if runtime.rank != 0:
         runtime.report(scalar_metrics, None, epoch)
         return
     with tempfile.TemporaryDirectory(prefix="umvs-ckpt-") as folder:
-        save_checkpoint(folder, model=model, optimizer=optimizer, scheduler=scheduler, scaler=scaler, epoch=epoch, step=step, config=to_dict(config), extra={"metrics": scalar_metrics})
+        save_checkpoint(folder, model=model, optimizer=optimizer, scheduler=scheduler, scaler=scaler, epoch=epoch, step=step, config=to_dict(config), extra={"metrics": scalar_metrics}, network=network)
         tracker.log_artifact(Path(folder) / CHECKPOINT_FILE, "checkpoint")
         runtime.report(scalar_metrics, Path(folder), epoch)
 

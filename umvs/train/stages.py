@@ -31,14 +31,17 @@ from umvs.data.augment import augment_views
 from umvs.data.datasets import MVSDataset, build_dataset
 from umvs.data.flows import WithCachedFlows
 from umvs.errors import ConfigError, DatasetFormatError
-from umvs.losses.combined import self_supervised_loss
+from umvs.losses.combined import cascade_loss, self_supervised_loss
 from umvs.losses.flow_unsup import unsupervised_flow_loss
 from umvs.losses.self_training import uncertainty_loss
 from umvs.losses.supervised import select_labeled_scenes, semi_supervised_loss, supervised_loss
 from umvs.models import build_model
+from umvs.models.outputs import at_scale, stage_outputs, stage_scales
 from umvs.models.pwcnet import PWCLite, full_resolution
-from umvs.train.checkpoint import load_checkpoint, unwrap
-from umvs.train.config import MVSNET_DEPTH_SCALE, TrainConfig
+from umvs.train.checkpoint import unwrap
+from umvs.train.loading import FLOW_NETWORK, load_model, network_spec
+from umvs.data.datasets import DEPTH_SCALE as GT_SCALE
+from umvs.train.config import TrainConfig
 from umvs.train.flows import flows_for_views
 
 #: Keys of a batch that are tensors to move to the device.
@@ -59,17 +62,30 @@ class Task:
     # -- model and data -------------------------------------------------------
 
     def build_model(self) -> torch.nn.Module:
-        model = build_model(self.config.model.name, self.config.model.backbone_config())
+        """The depth network: the one ``init_checkpoint`` describes (its backbone must
+        be ``model.name``), else a new one from ``model``."""
+        model = self.config.model
         if self.config.init_checkpoint:
-            model.load_state_dict(load_checkpoint(self.config.init_checkpoint)["model"], strict=True)
-        return model
+            loaded = load_model(self.config.init_checkpoint, expect=model.name, tracking_uri=self.config.runtime.mlflow_uri, backbone_config=model.backbone_config())
+            return loaded.model.train()
+        return build_model(model.name, model.backbone_config())
+
+    def network_spec(self, model: torch.nn.Module) -> dict:
+        """What a checkpoint of this stage stores to describe its network."""
+        return network_spec(self.config.model.name, unwrap(model).backbone.config)
 
     def train_dataset(self) -> Dataset:
-        return build_dataset(replace(self.config.data.train, load_gt=self.uses_gt))
+        return build_dataset(self.dataset_config(self.config.data.train, load_gt=self.uses_gt))
 
     def val_dataset(self) -> Dataset | None:
         val = self.config.data.val
-        return None if val is None else build_dataset(replace(val, load_gt=True))
+        return None if val is None else build_dataset(self.dataset_config(val, load_gt=True))
+
+    def dataset_config(self, config, *, load_gt: bool):
+        """``config`` with the model's stage scales, so that per-stage ground truth and
+        pseudo labels come at the resolutions of the model's outputs."""
+        scales = self.stage_scales
+        return replace(config, load_gt=load_gt, num_stages=len(scales), stage_scales=scales)
 
     def prepare(self, device: torch.device) -> None:
         """Load whatever the step needs besides the model (e.g. a frozen flow net)."""
@@ -83,19 +99,31 @@ class Task:
         return model(batch["images"], batch["K"], batch["world_to_cam"], batch["depth_values"], **model_kwargs)
 
     @property
+    def stage_scales(self) -> tuple[float, ...]:
+        """Resolutions of the model's depth outputs, coarse to fine (:mod:`umvs.models.outputs`)."""
+        return stage_scales(self.config.model.name)
+
+    @property
     def depth_scale(self) -> float:
         """Resolution of the final depth map relative to the input image."""
-        return MVSNET_DEPTH_SCALE if self.config.model.name == "mvsnet" else 1.0
+        return self.stage_scales[-1]
+
+    @property
+    def flow_scale(self) -> float:
+        """Resolution of the flows L_fc reads (stage 1 of a cascade)."""
+        return self.stage_scales[0]
 
 
 class FlowTask(Task):
     """Stage 0: RGB2Flow (PWC-Lite) trained without labels on (ref, src) pairs."""
 
     def build_model(self) -> torch.nn.Module:
-        model = PWCLite(self.config.model.flow)
         if self.config.init_checkpoint:
-            model.load_state_dict(load_checkpoint(self.config.init_checkpoint)["model"], strict=True)
-        return model
+            return load_model(self.config.init_checkpoint, kind="flow", tracking_uri=self.config.runtime.mlflow_uri).model.train()
+        return PWCLite(self.config.model.flow)
+
+    def network_spec(self, model):
+        return network_spec(FLOW_NETWORK, unwrap(model).config)
 
     def step(self, model, batch, global_step):
         image1, image2 = reference_source_pairs(batch["images"])
@@ -131,8 +159,8 @@ class PretrainTask(Task):
             raise ConfigError(
                 "flow_checkpoint", "a stage-0 checkpoint (or data.flow_cache, or loss.use_flow_depth: false) for L_fc", None
             )
-        self.flow_model = PWCLite(self.config.model.flow).to(device).eval()
-        self.flow_model.load_state_dict(load_checkpoint(self.config.flow_checkpoint)["model"], strict=True)
+        # RGB2Flow as its checkpoint describes it (not as this stage's config would)
+        self.flow_model = load_model(self.config.flow_checkpoint, kind="flow", tracking_uri=self.config.runtime.mlflow_uri).model.to(device).eval()
         for parameter in self.flow_model.parameters():
             parameter.requires_grad_(False)
 
@@ -143,17 +171,22 @@ class PretrainTask(Task):
     def with_flows(self, batch: dict) -> dict:
         if not self.config.loss.use_flow_depth or "flow_fw" in batch:
             return batch
-        flow_fw, flow_bw = flows_for_views(self.flow_model, batch["images"], MVSNET_DEPTH_SCALE)
+        flow_fw, flow_bw = flows_for_views(self.flow_model, batch["images"], self.flow_scale)
         return {**batch, "flow_fw": flow_fw, "flow_bw": flow_bw}
 
     def loss(self, outputs: dict, batch: dict) -> dict[str, torch.Tensor]:
+        """L'_ssp (Eq. 9) on every stage of the model at its own resolution, L_fc on
+        the stage at the flows' resolution (a cascade's stage 1), summed with
+        ``loss.stage_weights`` for a cascade."""
         flow_cfg = self.config.loss.flow_depth
         if not self.config.loss.use_flow_depth:
             flow_cfg = dataclasses.replace(flow_cfg, weight=0.0)
-            batch = {k: v for k, v in batch.items() if k not in ("flow_fw", "flow_bw")}
-        return self_supervised_loss(
-            quarter_outputs(outputs, self.depth_scale), batch, self.config.loss.photometric, flow_cfg, MVSNET_DEPTH_SCALE
-        )
+            batch = without_flows(batch)
+        terms = [
+            self_supervised_loss(stage, batch if scale == self.flow_scale else without_flows(batch), self.config.loss.photometric, flow_cfg, scale)
+            for scale, stage in zip(self.stage_scales, stage_outputs(outputs, self.stage_scales))
+        ]
+        return cascade_loss(terms, self.config.loss.stage_weights)
 
 
 class PosttrainTask(PretrainTask):
@@ -175,9 +208,25 @@ class PosttrainTask(PretrainTask):
         # exp(-log Σ²) times the clean image's real error there blew the loss up to ~1e8.
         outputs = self.predict(model, {**batch, "images": images, "K": K}, log_var_images=batch["images"])
         stage1 = self.loss(outputs, self.with_flows(batch))  # photometric terms on the clean images
-        depth = quarter_outputs(outputs, self.depth_scale)["depth"]
-        terms = uncertainty_loss(depth, batch["pseudo_depth"], batch["uncertainty"], self.config.loss.self_training, stage1["total"])
+        terms = self.label_loss(outputs, batch, stage1["total"])
         return {**terms, **{f"ssp/{k}": v for k, v in stage1.items()}}
+
+    def label_loss(self, outputs: dict, batch: dict, stage1_total: torch.Tensor) -> dict[str, torch.Tensor]:
+        """L_uc (Eq. 12) against the pseudo labels (at the final depth's resolution,
+        subsampled for a cascade's coarser stages) + ``stage1_weight`` × L'_ssp."""
+        config = self.config.loss.self_training
+        scales = self.stage_scales
+        labels = {"depth": batch["pseudo_depth"], "uncertainty": batch["uncertainty"]}
+        if len(scales) == 1:
+            return uncertainty_loss(outputs["depth"], labels["depth"], labels["uncertainty"], config, stage1_total)
+        terms = []
+        for scale, stage in zip(scales, stage_outputs(outputs, scales)):
+            label = at_scale(labels, self.depth_scale, scale)
+            terms.append(uncertainty_loss(stage["depth"], label["depth"], label["uncertainty"], config))
+        out = cascade_loss(terms, self.config.loss.stage_weights)
+        out["stage1"] = stage1_total.detach()
+        out["total"] = out["total"] + config.stage1_weight * torch.nan_to_num(stage1_total, nan=0.0, posinf=0.0, neginf=0.0)
+        return out
 
 
 class SupervisedTask(Task):
@@ -193,8 +242,16 @@ class SupervisedTask(Task):
         return dataset
 
     def step(self, model, batch, global_step):
-        depth = quarter_outputs(self.predict(model, batch), self.depth_scale)["depth"]
-        return supervised_loss(depth, batch["depth_gt"], batch.get("mask_gt"), self.config.loss.supervised)
+        """Smooth-L1 on every stage against the ground truth at its resolution."""
+        outputs = self.predict(model, batch)
+        scales = self.stage_scales
+        if len(scales) == 1:
+            return supervised_loss(outputs["depth"], batch["depth_gt"], batch.get("mask_gt"), self.config.loss.supervised)
+        terms = [
+            supervised_loss(stage["depth"], batch["depth_gt_stages"][index], batch["mask_gt_stages"][index], self.config.loss.supervised)
+            for index, stage in enumerate(stage_outputs(outputs, scales))
+        ]
+        return cascade_loss(terms, self.config.loss.stage_weights)
 
 
 class SemiSupervisedTask(PretrainTask):
@@ -212,10 +269,19 @@ class SemiSupervisedTask(PretrainTask):
         return dataset
 
     def step(self, model, batch, global_step):
-        outputs = quarter_outputs(self.predict(model, batch), self.depth_scale)
+        """The semi-supervised loss on every stage at its resolution (ground truth of
+        that resolution, L_fc at the flows'), summed with ``loss.stage_weights``."""
         loss = self.config.loss
         flow_cfg = loss.flow_depth if loss.use_flow_depth else dataclasses.replace(loss.flow_depth, weight=0.0)
-        return semi_supervised_loss(outputs, self.with_flows(batch), loss.semi, loss.photometric, flow_cfg, MVSNET_DEPTH_SCALE)
+        batch = self.with_flows(batch) if loss.use_flow_depth else without_flows(batch)
+        scales = self.stage_scales
+        terms = []
+        for index, (scale, stage) in enumerate(zip(scales, stage_outputs(self.predict(model, batch), scales))):
+            stage_batch = batch if scale == self.flow_scale else without_flows(batch)
+            if len(scales) > 1 and "depth_gt_stages" in batch:
+                stage_batch = {**stage_batch, "depth_gt": batch["depth_gt_stages"][index], "mask_gt": batch["mask_gt_stages"][index]}
+            terms.append(semi_supervised_loss(stage, stage_batch, loss.semi, loss.photometric, flow_cfg, scale))
+        return cascade_loss(terms, loss.stage_weights)
 
 
 TASKS = {
@@ -271,14 +337,9 @@ def reference_source_pairs(images: torch.Tensor) -> tuple[torch.Tensor, torch.Te
     return reference.reshape(-1, *images.shape[2:]), images[:, 1:].reshape(-1, *images.shape[2:])
 
 
-def quarter_outputs(outputs: dict, depth_scale: float) -> dict:
-    """The model's outputs at 1/4 resolution, where the self-supervised losses, the
-    flow cache and the ground truth live: MVSNet's as they are, CasMVSNet's final
-    full-resolution depth sampled at ``[::4, ::4]`` (exact in the project's convention)."""
-    step = round(MVSNET_DEPTH_SCALE / depth_scale)
-    if step == 1:
-        return outputs
-    return {k: (v[..., ::step, ::step] if k in ("depth", "confidence", "log_var") else v) for k, v in outputs.items()}
+def without_flows(batch: dict) -> dict:
+    """``batch`` without its RGB2Flow flows (a stage that L_fc does not score)."""
+    return {k: v for k, v in batch.items() if k not in ("flow_fw", "flow_bw")}
 
 
 def to_device(batch: dict, device: torch.device) -> dict:
@@ -287,8 +348,8 @@ def to_device(batch: dict, device: torch.device) -> dict:
 
 def depth_error_maps(prediction: dict, batch: dict, depth_scale: float) -> dict[str, Any]:
     """Per-sample arrays for validation metrics and PNGs: predicted depth, GT, mask,
-    σ² (from log Σ²) at 1/4 resolution, as numpy."""
-    out = quarter_outputs(prediction, depth_scale)
+    σ² (from log Σ²) at the ground truth's resolution (``depth_gt``'s ¼), as numpy."""
+    out = at_scale(prediction, depth_scale, GT_SCALE)
     maps = {"depth": out["depth"].detach().float().cpu().numpy()}
     if "log_var" in out:
         maps["sigma2"] = np.exp(np.clip(out["log_var"].detach().float().cpu().numpy(), -30, 30))

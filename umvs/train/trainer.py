@@ -123,6 +123,8 @@ def check_inputs(config: TrainConfig) -> None:
     task = make_task(config)
     task.train_dataset()
     task.val_dataset()
+    if config.init_checkpoint:  # its backbone is the stage's, its weights load strictly
+        task.build_model()
 
 
 def _train_local(config: TrainConfig, run_id: str | None) -> TrainResult:

@@ -1,0 +1,164 @@
+"""Every shipped recipe runs: each YAML of ``jobs/configs/`` × both backbones, shrunk to
+the micro size through the keys a user has (``stages.<stage>``, ``*_list``, ``workers``),
+runs every step it lists for one step each (``workers: 0``: no Ray Train; labelling
+on the session's Ray), and the split, the resolution contract and the load-time
+checks hold for them. A new YAML is covered by adding the file."""
+
+from __future__ import annotations
+
+import copy
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+import yaml
+
+from jobs import pipeline as pipeline_job
+from jobs.common import stage_config
+from jobs.config import CONFIG_DIR, PipelineConfig, load_pipeline_config
+from umvs.config import from_dict
+from umvs.data.datasets import DTU_LISTS, build_dataset
+from umvs.errors import ConfigError, DatasetFormatError, UMVSError
+from umvs.io.labelset import LabelSet
+from umvs.models.outputs import depth_scale
+from umvs.train.config import STAGES
+from umvs.train.loading import load_model
+
+CONFIGS = sorted(CONFIG_DIR.glob("*.yaml"))
+BACKBONES = ("mvsnet", "casmvsnet")
+#: The micro size: one step of every stage, 16 (cascade: 16-8-8) hypotheses, 3 views.
+SMALL_DATA = {"num_views": 3, "num_depths": 16}
+SMALL_MODEL = {"mvsnet": {"num_depths": 16}, "casmvsnet": {"ndepths": [16, 8, 8]}, "flow": {"pyramid_channels": [8, 8, 16, 16, 24, 24]}}
+ONE_STEP = {"epochs": 1, "max_steps_per_epoch": 1, "val_max_batches": 1, "batch_size": 1}
+
+
+def micro_recipe(path: Path, backbone: str, data: Path, out: Path) -> dict:
+    """The YAML at ``path`` with a user's overrides that shrink it to the micro size."""
+    recipe = yaml.safe_load(path.read_text())
+    stages = copy.deepcopy(recipe.get("stages") or {})
+    for stage in STAGES:
+        override = stages.setdefault(stage, {})
+        override["schedule"] = {**override.get("schedule", {}), **ONE_STEP}
+        override["model"] = {**copy.deepcopy(SMALL_MODEL), "name": backbone}
+        override["data"] = {split: dict(SMALL_DATA) for split in ("train", "val", "test")}
+    recipe.update(
+        data=str(data), out=str(out), name=f"{path.stem}-{backbone}", workers=0, gpus_per_worker=0.0, cpus_per_worker=1.0,
+        train_list="all", val_list="all", test_list="all", stages=stages,
+        label={**(recipe.get("label") or {}), "T": 2, "workers": 1},
+        evaluate={"num_views": 3, "mc_samples": 2, "fusion": {"min_consistent_views": 1, "confidence_threshold": 0.0}},
+    )
+    return recipe
+
+
+@pytest.mark.parametrize("backbone", BACKBONES)
+@pytest.mark.parametrize("path", CONFIGS, ids=[p.stem for p in CONFIGS])
+def test_every_recipe_runs_every_step_with_both_backbones(path, backbone, micro_data, ray_session, tmp_path, one_thread):
+    pipeline = from_dict(PipelineConfig, micro_recipe(path, backbone, micro_data, tmp_path / "out"), source=str(path))
+    outcome = pipeline_job.run(pipeline)
+    steps = outcome["steps"]
+    assert set(steps) == set(pipeline.steps) - ({"supervised"} if not pipeline_job.has_ground_truth(pipeline) else set())
+    for name in ("pretrain", "posttrain", "supervised"):
+        if name in steps:
+            assert np.isfinite(steps[name]["metrics"]["train/total"]), (name, steps[name]["metrics"])
+            assert load_model(steps[name]["checkpoint"], expect=backbone).name == backbone
+    labels = LabelSet(steps["label"]["label_set"])  # at the final depth's resolution
+    record = labels.manifest["scenes"][labels.scenes[0]]
+    assert record["depth_scale"] == depth_scale(backbone)
+    assert labels.shape(labels.scenes[0])[0] == round(record["image_size"][0] * depth_scale(backbone))
+    for name, metrics in outcome["evaluation"].items():
+        assert np.isfinite(metrics["depth/mean_abs"]) and metrics["cloud/num_points"] > 0, (name, metrics)
+
+
+def test_dtu_presets_never_train_on_an_evaluation_scan(tmp_path):
+    lists = {split: (DTU_LISTS / f"{split}.txt").read_text().split() for split in ("train", "val", "test")}
+    assert [len(lists[s]) for s in ("train", "val", "test")] == [79, 18, 22]
+    assert not set(lists["train"]) & set(lists["test"]) and not set(lists["val"]) & set(lists["test"])
+    data = tmp_path / "dtu"
+    for folder in ("Cameras", "Rectified"):
+        (data / "dtu_train" / folder).mkdir(parents=True)
+    (data / "test").mkdir()
+    for name in ("mvsnet_dtu", "casmvsnet_dtu"):
+        pipeline = from_dict(PipelineConfig, {**yaml.safe_load((CONFIG_DIR / f"{name}.yaml").read_text()), "data": str(data)})
+        for stage in STAGES:
+            config = stage_config(pipeline, stage)
+            train = Path(config.data.train.scan_list).read_text().split()
+            assert train == lists["train"], (name, stage)
+            assert Path(config.data.val.scan_list).read_text().split() == lists["val"]
+            assert Path(config.data.test.scan_list).read_text().split() == lists["test"]
+
+
+def test_a_scan_list_naming_a_missing_scan_names_the_list(micro_data, tmp_path):
+    scan_list = tmp_path / "train.txt"
+    scan_list.write_text("scan1\nscan99\n")
+    config = stage_config(from_dict(PipelineConfig, {"preset": "mvsnet_dtu", "data": str(micro_data), "train_list": str(scan_list)}), "pretrain")
+    with pytest.raises(DatasetFormatError, match=r"train\.txt.*scan99"):
+        build_dataset(config.data.train)
+
+
+@pytest.mark.parametrize(
+    "change, field",
+    [
+        ({"stages": {"posttrain": {"schedul": {"epochs": 1}}}}, "stages.posttrain.schedul"),
+        ({"stages": {"posttrain": {"schedule": {"epochs": "two"}}}}, "stages.posttrain.schedule.epochs"),
+        ({"label": {"cascade": "stage2"}}, "label.cascade"),
+        ({"label": {"cascade": "stage1"}}, "label.cascade"),  # MVSNet has no later stages
+        ({"steps": ["label", "posttrain"]}, "steps"),  # no pretrain to label with
+        ({"steps": ["pretrain", "evaluate"]}, "steps"),  # L_fc without the flow step
+        ({"stages": {"posttrain": {"model": {"name": "casmvsnet"}}}}, "stages.posttrain.model.name"),
+        ({"stages": {"pretrain": {"loss": {"stage_weights": [1.0]}, "model": {"name": "casmvsnet"}}}}, "stages.pretrain.loss.stage_weights"),
+    ],
+)
+def test_a_config_is_checked_whole_when_it_is_read(change, field, tmp_path):
+    path = tmp_path / "bad.yaml"
+    path.write_text(yaml.safe_dump({"preset": "tiny_cpu", **change}))
+    with pytest.raises(ConfigError) as error:
+        load_pipeline_config(path)
+    assert error.value.field == field and str(path) in str(error.value)
+
+
+def test_lambda_fc_zero_trains_without_the_flow_step():
+    pipeline = from_dict(PipelineConfig, {"preset": "tiny_cpu", "steps": ["pretrain", "evaluate"], "lambda_fc": 0})
+    assert not pipeline.stage_configs()["pretrain"].loss.use_flow_depth
+
+
+def test_a_casmvsnet_checkpoint_is_refused_by_an_mvsnet_consumer(tmp_path, micro_data):
+    from umvs.models import build_model
+    from umvs.train.checkpoint import save_checkpoint
+    from umvs.train.loading import network_spec
+
+    model = build_model("casmvsnet", {"ndepths": [16, 8, 8]})
+    path = save_checkpoint(tmp_path, model=model, epoch=0, step=0, config={}, network=network_spec("casmvsnet", model.backbone.config))
+    with pytest.raises(ConfigError, match="casmvsnet"):
+        load_model(path, expect="mvsnet")
+    loaded = load_model(path)
+    assert loaded.name == "casmvsnet" and loaded.config.ndepths == (16, 8, 8)
+    assert all(torch.equal(a, b) for a, b in zip(loaded.model.state_dict().values(), model.state_dict().values()))
+    with pytest.raises(UMVSError, match="RGB2Flow"):
+        load_model(path, kind="flow")
+
+
+def test_labels_at_another_resolution_than_the_model_predicts_are_refused(micro_data, tmp_path):
+    from umvs.data.labels import WithPseudoLabels
+    from umvs.io import labelset
+    from umvs.io.labelset import SceneLabels
+    from umvs.train.config import preset
+    from umvs.train.stages import make_task
+
+    config = preset("tiny_cpu", "posttrain", model={"name": "casmvsnet"}, data={"train": {"root": str(micro_data / "dtu_train"), "layout": "dtu_train", "light": 0}})
+    dataset = make_task(config).dataset_config(config.data.train, load_gt=False)
+    dataset = build_dataset(dataset)
+    root = tmp_path / "labels"
+    manifest = labelset.open_label_set(root, {"checkpoint_hash": "c0ffee"}, config={})
+    height, width = dataset.image_size()
+    for scene in dataset.scans:
+        views = sorted({item.ref_view for item in dataset.items if item.scene == scene})
+        quarter = (len(views), height // 4, width // 4)  # an MVSNet label set
+        labels = SceneLabels.from_maps(
+            scene, ref_view=views, src_views=[[v] for v in views], depth=np.full(quarter, 500.0), uncertainty=np.zeros(quarter),
+            aleatoric_var=np.ones(quarter), xi=0.3, depth_min=[400.0] * len(views), depth_max=[900.0] * len(views), T=2, seed=0,
+            view_seed=views, checkpoint_hash="c0ffee",
+        )
+        manifest = labelset.commit_scene(root, manifest, labels, image_size=[height, width], depth_scale=0.25)
+    with pytest.raises(DatasetFormatError, match=r"manifest\.json.*scale 1 .*labelled at scale 0\.25"):
+        WithPseudoLabels(dataset, root)

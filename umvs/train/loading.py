@@ -1,0 +1,270 @@
+"""One loader for every trained network: :func:`load_model`.
+
+A checkpoint of ours describes its network (``checkpoint["network"]``: ``{"name",
+"config"}``, written by :mod:`umvs.train.loop`), so whoever consumes it -- the next
+training stage, the flow cache, labelling, evaluation -- builds exactly the network
+that was trained, never one from its own config. Older checkpoints of ours are read
+through their training config (``config.model``); a public MVSNet_pytorch /
+cascade-stereo checkpoint (``{'model': state_dict}``, no config) needs the backbone's
+name from the caller (``expect``) and uses the caller's backbone config.
+
+Specs: a ``checkpoint.pt`` file, a folder holding one (a Ray Train checkpoint),
+``runs:/<run_id>[/<artifact path>]``, or a bare MLflow run id (the training stages log
+their checkpoint to ``checkpoint/checkpoint.pt``).
+
+Example:
+    >>> parse_run_spec("runs:/0123456789abcdef0123456789abcdef")
+    ('0123456789abcdef0123456789abcdef', 'checkpoint/checkpoint.pt')
+    >>> parse_run_spec("/data/ckpt.pt") is None
+    True
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import re
+import shutil
+import tempfile
+from pathlib import Path
+from typing import Any, Mapping
+
+import torch
+
+from umvs.config import from_dict, to_dict
+from umvs.errors import ConfigError, DatasetFormatError, MissingFileError
+from umvs.models import BACKBONES, build_model, load_backbone_checkpoint
+from umvs.models.pwcnet import PWCLite, PWCLiteConfig
+from umvs.train.checkpoint import CHECKPOINT_FILE, checkpoint_hash, load_checkpoint
+
+__all__ = ["CHECKPOINT_ARTIFACT", "FLOW_NETWORK", "LoadedModel", "ResolvedCheckpoint", "load_model", "network_spec", "parse_run_spec", "resolve_checkpoint"]
+
+log = logging.getLogger(__name__)
+
+#: Where the training stages log the checkpoint in their MLflow run.
+CHECKPOINT_ARTIFACT = f"checkpoint/{CHECKPOINT_FILE}"
+#: The name of RGB2Flow's network in a checkpoint's ``network`` entry.
+FLOW_NETWORK = "pwclite"
+#: An MLflow run id: 32 lowercase hex digits.
+_RUN_ID = re.compile(r"^[0-9a-f]{32}$")
+#: Key prefixes of the two parts of an UncertaintyMVS state_dict, and DDP's.
+BACKBONE_PREFIX, ALEATORIC_PREFIX, DDP_PREFIX = "backbone.", "aleatoric.", "module."
+
+
+@dataclasses.dataclass
+class ResolvedCheckpoint:
+    """A checkpoint file on this machine and where it came from.
+
+    Attributes:
+        path: the local ``checkpoint.pt``.
+        spec: what the user gave (path, ``runs:/<id>`` or a run id).
+        run_id: the MLflow run that logged it (``None`` for a plain path).
+        temporary: ``path`` was downloaded into a temp folder (:meth:`cleanup` removes it).
+    """
+
+    path: Path
+    spec: str
+    run_id: str | None = None
+    temporary: bool = False
+
+    def cleanup(self) -> None:
+        if self.temporary:
+            shutil.rmtree(self.path.parent, ignore_errors=True)
+
+
+@dataclasses.dataclass
+class LoadedModel:
+    """A network rebuilt from a checkpoint, in eval mode on the CPU.
+
+    Attributes:
+        model: :class:`~umvs.models.aleatoric.UncertaintyMVS` or :class:`PWCLite`.
+        name: ``"mvsnet"``, ``"casmvsnet"`` or ``"pwclite"``.
+        config: the network's config dataclass.
+        path: the local checkpoint file.
+        run_id: the MLflow run it came from, if any.
+        checkpoint_hash: SHA-256 of its weights (:func:`checkpoint_hash`).
+        train_config: the checkpoint's training config (``{}`` for a public one).
+        aleatoric_trained: a depth checkpoint held the aleatoric head (a public one
+            does not: σ² is then the untrained head's 1 everywhere).
+    """
+
+    model: torch.nn.Module
+    name: str
+    config: Any
+    path: Path
+    run_id: str | None
+    checkpoint_hash: str
+    train_config: dict
+    aleatoric_trained: bool = True
+
+
+def network_spec(name: str, config: Any) -> dict:
+    """The ``network`` entry a checkpoint stores: ``{"name", "config"}`` (plain values)."""
+    return {"name": name, "config": to_dict(config)}
+
+
+def load_model(
+    spec: str | Path,
+    *,
+    kind: str = "depth",
+    expect: str | None = None,
+    tracking_uri: str | None = None,
+    backbone_config: Any = None,
+    backbone_overrides: Mapping[str, Any] | None = None,
+) -> LoadedModel:
+    """The network a checkpoint describes, with its weights loaded strictly.
+
+    Args:
+        spec: see the module docstring.
+        kind: ``"depth"`` (MVSNet / CasMVSNet with the aleatoric head) or ``"flow"``.
+        expect: the backbone the caller needs (``"mvsnet"``/``"casmvsnet"``); a
+            checkpoint of another backbone is refused. Required for a public
+            checkpoint without config.
+        tracking_uri: the MLflow store of a run id.
+        backbone_config: the backbone config for a public checkpoint (default: the
+            backbone's defaults); ignored when the checkpoint describes its network.
+        backbone_overrides: fields that do not change weight shapes (``num_depths``).
+
+    Raises:
+        MissingFileError: no such file, folder content or artifact.
+        ConfigError: another backbone than ``expect``, or none known.
+        DatasetFormatError: unreadable, or the weights do not load strictly (the
+            message lists missing, unexpected and mis-shaped keys).
+    """
+    resolved = resolve_checkpoint(str(spec), tracking_uri)
+    path = resolved.path
+    content = load_checkpoint(path)
+    train_config = dict(content["config"]) if isinstance(content.get("config"), Mapping) else {}
+    name, config = _described_network(path, content, kind)
+    if kind == "flow":
+        if name != FLOW_NETWORK:
+            raise ConfigError("checkpoint", f"an RGB2Flow ({FLOW_NETWORK}) checkpoint, not {path} (a {name})", name)
+        network = PWCLite(from_dict(PWCLiteConfig, config or {}, prefix="network.config."))
+        _load_strict(path, network, _strip_prefix(dict(content["model"]), DDP_PREFIX))
+        return LoadedModel(network.eval(), name, network.config, path, resolved.run_id, checkpoint_hash(path), train_config)
+    if name == FLOW_NETWORK:
+        raise ConfigError("checkpoint", f"a depth-network checkpoint ({' or '.join(BACKBONES)}), not the RGB2Flow checkpoint {path}", name)
+    if expect is not None and expect not in BACKBONES:
+        raise ConfigError("model.name", "one of " + ", ".join(BACKBONES), repr(expect))
+    if expect is not None and name is not None and expect != name:
+        raise ConfigError("model.name", f"the backbone of the checkpoint {path} ({name!r})", repr(expect))
+    name = name or expect
+    if name is None:
+        raise ConfigError("model", f"the backbone name ({' or '.join(BACKBONES)}): {path} describes no network", None)
+    if config is None:  # a public checkpoint: the caller's config
+        config = to_dict(backbone_config) if dataclasses.is_dataclass(backbone_config) else dict(backbone_config or {})
+    network = build_model(name, {**config, **dict(backbone_overrides or {})})
+    aleatoric_trained = _load_depth_weights(path, network, _strip_prefix(dict(content["model"]), DDP_PREFIX))
+    if not aleatoric_trained:
+        log.warning("%s holds a bare %s backbone: the aleatoric head is untrained (sigma^2 = 1 everywhere)", path, name)
+    return LoadedModel(network.eval(), name, network.backbone.config, path, resolved.run_id, checkpoint_hash(path), train_config, aleatoric_trained)
+
+
+def parse_run_spec(spec: str) -> tuple[str, str] | None:
+    """``(run_id, artifact_path)`` for ``runs:/<id>[/<path>]`` or a bare run id (that
+    is not an existing path), else ``None``."""
+    if spec.startswith("runs:/"):
+        parts = spec[len("runs:/"):].strip("/").split("/", 1)
+        return parts[0], parts[1] if len(parts) > 1 and parts[1] else CHECKPOINT_ARTIFACT
+    if _RUN_ID.match(spec) and not Path(spec).exists():
+        return spec, CHECKPOINT_ARTIFACT
+    return None
+
+
+def resolve_checkpoint(spec: str, tracking_uri: str | None = None) -> ResolvedCheckpoint:
+    """A checkpoint on this machine (see the module docstring for ``spec``).
+
+    Raises:
+        MissingFileError: no such file, folder content or artifact.
+        ConfigError: a run id without ``tracking_uri``.
+    """
+    spec = str(spec)
+    run = parse_run_spec(spec)
+    if run is None:
+        path = Path(spec)
+        if path.is_dir():
+            path = path / CHECKPOINT_FILE
+        if not path.is_file():
+            raise MissingFileError(path, f"a checkpoint file (or a folder with {CHECKPOINT_FILE}, or runs:/<run_id>)")
+        return ResolvedCheckpoint(path.resolve(), spec)
+    run_id, artifact = run
+    if not tracking_uri:
+        raise ConfigError("tracking_uri", f"the MLflow tracking URI that holds run {run_id}", None)
+    import mlflow.artifacts
+
+    folder = Path(tempfile.mkdtemp(prefix="umvs-checkpoint-"))
+    try:
+        local = mlflow.artifacts.download_artifacts(run_id=run_id, artifact_path=artifact, tracking_uri=tracking_uri, dst_path=str(folder))
+    except Exception as exc:  # MLflow raises its own exception types for missing runs/artifacts
+        shutil.rmtree(folder, ignore_errors=True)
+        raise MissingFileError(f"runs:/{run_id}/{artifact}", f"a checkpoint artifact in {tracking_uri}", found=f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}") from None
+    path = Path(local)
+    if path.is_dir():
+        path = path / CHECKPOINT_FILE
+    if not path.is_file():
+        shutil.rmtree(folder, ignore_errors=True)
+        raise MissingFileError(f"runs:/{run_id}/{artifact}", "a checkpoint file")
+    final = folder / CHECKPOINT_FILE
+    if path != final:
+        shutil.move(str(path), final)
+    return ResolvedCheckpoint(final, spec, run_id=run_id, temporary=True)
+
+
+# --------------------------------------------------------------------------- helpers
+
+
+def _described_network(path: Path, content: Mapping[str, Any], kind: str) -> tuple[str | None, dict | None]:
+    """``(name, config dict)`` from ``network``, else from the training config's
+    ``model`` section (older checkpoints of ours), else ``(None, None)``."""
+    network = content.get("network")
+    if isinstance(network, Mapping):
+        name, config = network.get("name"), network.get("config")
+        if name not in (*BACKBONES, FLOW_NETWORK) or not isinstance(config, Mapping):
+            raise DatasetFormatError(path, "network = {name: " + " | ".join((*BACKBONES, FLOW_NETWORK)) + ", config: {...}}", found=repr(dict(network))[:120])
+        return name, dict(config)
+    train = content.get("config")
+    model = train.get("model") if isinstance(train, Mapping) else None
+    if not isinstance(model, Mapping):
+        return (FLOW_NETWORK, None) if kind == "flow" else (None, None)
+    if kind == "flow" or train.get("stage") == "flow":
+        return FLOW_NETWORK, dict(model.get("flow") or {})
+    name = model.get("name")
+    if name not in BACKBONES:
+        raise DatasetFormatError(path, "config.model.name " + " or ".join(map(repr, BACKBONES)), found=repr(name))
+    return name, dict(model.get(name) or {})
+
+
+def _load_depth_weights(path: Path, network, state: dict) -> bool:
+    """Load ``state`` strictly into an UncertaintyMVS; True when it held the aleatoric head."""
+    whole = any(key.startswith(BACKBONE_PREFIX) for key in state)
+    if whole:
+        others = sorted(k for k in state if not k.startswith((BACKBONE_PREFIX, ALEATORIC_PREFIX)))
+        if others:
+            raise DatasetFormatError(path, "only backbone.* and aleatoric.* parameters", found="unexpected: " + ", ".join(others[:5]))
+    backbone_state = {k[len(BACKBONE_PREFIX):]: v for k, v in state.items() if k.startswith(BACKBONE_PREFIX)} if whole else state
+    try:
+        load_backbone_checkpoint(backbone_state, network)
+    except DatasetFormatError as exc:
+        raise DatasetFormatError(path, exc.expected, found=exc.found) from None
+    if whole:
+        aleatoric = {k[len(ALEATORIC_PREFIX):]: v for k, v in state.items() if k.startswith(ALEATORIC_PREFIX)}
+        _load_strict(path, network.aleatoric, aleatoric)
+    return whole
+
+
+def _load_strict(path: Path, module: torch.nn.Module, state: dict) -> None:
+    """``module.load_state_dict(state, strict=True)`` with an error naming the file and keys."""
+    expected = {key: tuple(value.shape) for key, value in module.state_dict().items()}
+    missing = sorted(set(expected) - set(state))
+    unexpected = sorted(set(state) - set(expected))
+    mis_shaped = sorted(k for k in set(expected) & set(state) if not isinstance(state[k], torch.Tensor) or tuple(state[k].shape) != expected[k])
+    if missing or unexpected or mis_shaped:
+        found = "; ".join(f"{label}: {', '.join(keys[:5])}" for label, keys in (("missing", missing), ("unexpected", unexpected), ("wrong shape", mis_shaped)) if keys)
+        raise DatasetFormatError(path, f"the parameters of {type(module).__name__}", found=found)
+    module.load_state_dict(state, strict=True)
+
+
+def _strip_prefix(state: dict, prefix: str) -> dict:
+    if state and all(key.startswith(prefix) for key in state):
+        return {key[len(prefix):]: value for key, value in state.items()}
+    return state
