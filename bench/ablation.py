@@ -93,7 +93,7 @@ def main() -> None:
     )
     label_figures = {}
     if args.backbone == "casmvsnet":
-        approximate = run_label(dataclasses.replace(pipeline, out=str(out / "runs_stage1_labels"), mlflow_uri=tracking_uri(pipeline), label=dataclasses.replace(pipeline.label, cascade="stage1")), trained["b_pc_fc"])
+        approximate = run_label(dataclasses.replace(pipeline, name="ablation-stage1", out=str(out / "runs_stage1_labels"), mlflow_uri=tracking_uri(pipeline), label=dataclasses.replace(pipeline.label, cascade="stage1")), trained["b_pc_fc"])
         label_figures = compare_label_sets(labels["label_set"], approximate["label_set"], pipeline.label.xi)
         label_figures.update(exact_s=labels["seconds"], stage1_s=approximate["seconds"])
         trained["c_umvs_stage1"] = stage(

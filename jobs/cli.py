@@ -86,6 +86,8 @@ def build_parser() -> argparse.ArgumentParser:
     trainer.add_argument("--workers", type=int, default=None, help="Ray Train workers (0: one process, no Ray)")
     trainer.add_argument("--gpus-per-worker", type=float, default=None)
     trainer.add_argument("--lambda-fc", type=float, default=None, help="λ of L_fc (0: L_pc only, no flows needed)")
+    for split in ("train", "val"):
+        trainer.add_argument(f"--{split}-list", default=None, metavar="FILE", help=f"scan list of the {split} set ('all': every scan on disk)")
     trainer.add_argument("--resume", default=None, metavar="NAME", help="continue the run NAME from its last checkpoint")
     trainer.add_argument("--init", default=None, help="start from this checkpoint (posttrain: the stage-1 model)")
     trainer.add_argument("--flow-cache", default=None, help="pretrain: the flow cache folder")

@@ -56,7 +56,7 @@ def evaluate_model(pipeline: PipelineConfig, name: str, checkpoint: str, *, pare
     settings = pipeline.evaluate
     loaded = load_model(checkpoint, tracking_uri=tracking_uri(pipeline))
     model = loaded.model
-    train_config = from_dict(TrainConfig, loaded.train_config)
+    train_config = replace(from_dict(TrainConfig, loaded.train_config), model={"name": loaded.name})  # the scales of the network loaded
     # the model's data settings (hypotheses, sizes), the pipeline's evaluation scans
     scans = stage_config(pipeline, "pretrain").data.test
     data = train_config.data

@@ -64,7 +64,7 @@ EXACT = PhotometricConfig(downsample_antialias=False)
 
 def test_total_is_eq7_and_terms_are_prefixed():
     batch, depth = _scene()
-    out = self_supervised_loss({"depth": depth + 10.0}, batch, EXACT, FlowDepthConfig(weight=0.1), SCALE)
+    out = self_supervised_loss({"depth": depth + 10.0}, batch, EXACT, FlowDepthConfig(weight=0.1), scale=SCALE)
     expected = {"pc/total", "pc/reconstr", "pc/ssim", "pc/smooth", "pc/valid_ratio", "fc/total", "fc/valid_ratio"}
     assert expected <= set(out)
     assert torch.allclose(out["total"], out["pc/total"] + 0.1 * out["fc/total"])
@@ -73,15 +73,15 @@ def test_total_is_eq7_and_terms_are_prefixed():
 
 def test_eq9_with_log_var():
     batch, depth = _scene()
-    with_var = self_supervised_loss({"depth": depth + 10.0, "log_var": torch.zeros_like(depth)}, batch, EXACT)
-    without = self_supervised_loss({"depth": depth + 10.0}, batch, EXACT)
+    with_var = self_supervised_loss({"depth": depth + 10.0, "log_var": torch.zeros_like(depth)}, batch, EXACT, scale=SCALE)
+    without = self_supervised_loss({"depth": depth + 10.0}, batch, EXACT, scale=SCALE)
     assert torch.allclose(with_var["pc/reconstr"], 0.5 * without["pc/reconstr"])
     assert torch.allclose(with_var["fc/total"], without["fc/total"])
 
 
 def test_zero_at_the_true_depth_with_exact_downsampling():
     batch, depth = _scene()
-    out = self_supervised_loss({"depth": depth}, batch, EXACT)
+    out = self_supervised_loss({"depth": depth}, batch, EXACT, scale=SCALE)
     assert out["pc/valid_ratio"] > 0.5
     assert out["total"] < 1e-9, {k: float(v) for k, v in out.items()}
 
@@ -90,14 +90,14 @@ def test_zero_at_the_true_depth_with_exact_downsampling():
 def test_true_depth_beats_two_planes_off(antialias):
     batch, depth = _scene()
     photometric = PhotometricConfig(downsample_antialias=antialias)
-    at = lambda d: float(self_supervised_loss({"depth": d}, batch, photometric)["total"])  # noqa: E731
+    at = lambda d: float(self_supervised_loss({"depth": d}, batch, photometric, scale=SCALE)["total"])  # noqa: E731
     assert at(depth) < at(depth - 20.0) and at(depth) < at(depth + 20.0)
 
 
 def test_without_flows_it_is_the_photometric_loss():
     batch, depth = _scene()
     del batch["flow_fw"], batch["flow_bw"]
-    out = self_supervised_loss({"depth": depth + 10.0}, batch, EXACT)
+    out = self_supervised_loss({"depth": depth + 10.0}, batch, EXACT, scale=SCALE)
     assert "fc/total" not in out and torch.equal(out["total"], out["pc/total"])
 
 
@@ -113,7 +113,7 @@ def test_gradients_reach_every_parameter_through_each_term(term):
     else:
         photometric = PhotometricConfig(reconstr_weight=0.0, ssim_weight=0.0, smooth_weight=0.0)
         flow = FlowDepthConfig()
-    self_supervised_loss(outputs, batch, photometric, flow)["total"].backward()
+    self_supervised_loss(outputs, batch, photometric, flow, scale=SCALE)["total"].backward()
     for name, param in net.named_parameters():
         assert param.grad is not None and torch.isfinite(param.grad).all() and param.grad.abs().sum() > 0, name
 
@@ -125,7 +125,7 @@ def test_bad_input_stays_finite():
     batch["flow_fw"] = batch["flow_fw"].clone()
     batch["flow_fw"][0, 0, :, 2:4, 2:4] = math.inf
     depth = (depth + 5.0).requires_grad_(True)
-    out = self_supervised_loss({"depth": depth, "log_var": torch.zeros_like(depth)}, batch)
+    out = self_supervised_loss({"depth": depth, "log_var": torch.zeros_like(depth)}, batch, scale=SCALE)
     assert all(torch.isfinite(v) for v in out.values())
     out["total"].backward()
     assert torch.isfinite(depth.grad).all()
@@ -134,8 +134,8 @@ def test_bad_input_stays_finite():
 def test_errors():
     batch, depth = _scene()
     with pytest.raises(ShapeError, match="outputs\\['depth'\\]"):
-        self_supervised_loss({"depth": depth[:, :-1]}, batch)
+        self_supervised_loss({"depth": depth[:, :-1]}, batch, scale=SCALE)
     with pytest.raises(UMVSError, match="flow_bw"):
-        self_supervised_loss({"depth": depth}, {k: v for k, v in batch.items() if k != "flow_bw"})
+        self_supervised_loss({"depth": depth}, {k: v for k, v in batch.items() if k != "flow_bw"}, scale=SCALE)
     with pytest.raises(UMVSError, match="world_to_cam"):
-        self_supervised_loss({"depth": depth}, {k: v for k, v in batch.items() if k != "world_to_cam"})
+        self_supervised_loss({"depth": depth}, {k: v for k, v in batch.items() if k != "world_to_cam"}, scale=SCALE)

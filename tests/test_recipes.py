@@ -15,8 +15,9 @@ import torch
 import yaml
 
 from jobs import pipeline as pipeline_job
-from jobs.common import stage_config
+from jobs.common import flow_cache_changes, stage_config
 from jobs.config import CONFIG_DIR, PipelineConfig, load_pipeline_config
+from jobs.stage import run_stage
 from umvs.config import from_dict
 from umvs.data.datasets import DTU_LISTS, build_dataset
 from umvs.errors import ConfigError, DatasetFormatError, UMVSError
@@ -34,8 +35,12 @@ ONE_STEP = {"epochs": 1, "max_steps_per_epoch": 1, "val_max_batches": 1, "batch_
 
 
 def micro_recipe(path: Path, backbone: str, data: Path, out: Path) -> dict:
-    """The YAML at ``path`` with a user's overrides that shrink it to the micro size."""
+    """The YAML at ``path`` with a user's overrides that shrink it to the micro size:
+    one scan to train on (scan1), one to validate and evaluate on (scan2)."""
     recipe = yaml.safe_load(path.read_text())
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "train.txt").write_text("scan1\n")
+    (out / "test.txt").write_text("scan2\n")
     stages = copy.deepcopy(recipe.get("stages") or {})
     for stage in STAGES:
         override = stages.setdefault(stage, {})
@@ -44,7 +49,7 @@ def micro_recipe(path: Path, backbone: str, data: Path, out: Path) -> dict:
         override["data"] = {split: dict(SMALL_DATA) for split in ("train", "val", "test")}
     recipe.update(
         data=str(data), out=str(out), name=f"{path.stem}-{backbone}", workers=0, gpus_per_worker=0.0, cpus_per_worker=1.0,
-        train_list="all", val_list="all", test_list="all", stages=stages,
+        train_list=str(out / "train.txt"), val_list=str(out / "test.txt"), test_list=str(out / "test.txt"), stages=stages,
         label={**(recipe.get("label") or {}), "T": 2, "workers": 1},
         evaluate={"num_views": 3, "mc_samples": 2, "fusion": {"min_consistent_views": 1, "confidence_threshold": 0.0}},
     )
@@ -58,7 +63,9 @@ def test_every_recipe_runs_every_step_with_both_backbones(path, backbone, micro_
     outcome = pipeline_job.run(pipeline)
     steps = outcome["steps"]
     assert set(steps) == set(pipeline.steps) - ({"supervised"} if not pipeline_job.has_ground_truth(pipeline) else set())
-    for name in ("pretrain", "posttrain", "supervised"):
+    # the one stage no pipeline step runs, with the flows the pipeline cached
+    steps["semisupervised"] = run_stage(pipeline, "semisupervised", **flow_cache_changes(pipeline, "semisupervised"))
+    for name in ("pretrain", "posttrain", "supervised", "semisupervised"):
         if name in steps:
             assert np.isfinite(steps[name]["metrics"]["train/total"]), (name, steps[name]["metrics"])
             assert load_model(steps[name]["checkpoint"], expect=backbone).name == backbone
@@ -162,3 +169,20 @@ def test_labels_at_another_resolution_than_the_model_predicts_are_refused(micro_
         manifest = labelset.commit_scene(root, manifest, labels, image_size=[height, width], depth_scale=0.25)
     with pytest.raises(DatasetFormatError, match=r"manifest\.json.*scale 1 .*labelled at scale 0\.25"):
         WithPseudoLabels(dataset, root)
+
+
+def test_semi_supervised_cascade_hides_every_stage_of_the_unlabelled_scenes_gt(micro_data):
+    from umvs.train.config import preset
+    from umvs.train.stages import make_task
+
+    train = {"root": str(micro_data / "dtu_train"), "layout": "dtu_train", "light": 0, "num_views": 3}
+    config = preset("tiny_cpu", "semisupervised", model={"name": "casmvsnet"}, data={"train": train}, loss={"use_flow_depth": False, "semi": {"labeled_fraction": 0.5}})
+    dataset = make_task(config).train_dataset()
+    seen = {}
+    for index in range(len(dataset)):
+        sample = dataset[index]
+        assert len(sample["depth_gt_stages"]) == 3  # the cascade's stages, whatever the preset's data said
+        has_gt = bool(sample["has_gt"])
+        assert all(bool((stage > 0).any()) == has_gt for stage in sample["depth_gt_stages"])
+        seen[sample["scene"]] = has_gt
+    assert sorted(seen.values()) == [False, True]

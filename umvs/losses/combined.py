@@ -17,8 +17,8 @@ def self_supervised_loss(
     batch: Mapping[str, Any],
     photometric_cfg: PhotometricConfig = PhotometricConfig(),
     flow_cfg: FlowDepthConfig = FlowDepthConfig(),
-    scale: float = 0.25,
     *,
+    scale: float,
     sample_mask: torch.Tensor | None = None,
 ) -> dict[str, torch.Tensor]:
     """Eq. 7 / Eq. 9.
@@ -31,7 +31,8 @@ def self_supervised_loss(
             ``(B, V-1, 2, h, w)`` at the depth's resolution (RGB2Flow). Without flows
             the loss is the photometric term alone.
         photometric_cfg, flow_cfg: weights (λ is ``flow_cfg.weight``).
-        scale: resolution of the depth relative to the images (MVSNet: 0.25).
+        scale: resolution of the depth relative to the images: the stage's scale in
+            the model's resolution contract (:mod:`umvs.models.outputs`).
         sample_mask: ``(B,)`` bool; samples where False contribute nothing.
 
     Returns:

@@ -104,7 +104,8 @@ def semi_supervised_loss(
     semi_cfg: SemiSupervisedConfig = SemiSupervisedConfig(),
     photometric_cfg: PhotometricConfig = PhotometricConfig(),
     flow_cfg: FlowDepthConfig = FlowDepthConfig(),
-    scale: float = 0.25,
+    *,
+    scale: float,
 ) -> dict[str, torch.Tensor]:
     """Supervised loss on the samples with ``batch["has_gt"]``, self-supervised loss
     (Eq. 7/9, :func:`umvs.losses.combined.self_supervised_loss`) on the others.
@@ -133,7 +134,7 @@ def semi_supervised_loss(
     losses.update({f"sup/{name}": value for name, value in sup.items()})
 
     unlabeled = torch.ones_like(has_gt) if semi_cfg.self_supervised_on_labeled else ~has_gt
-    ssl = self_supervised_loss(outputs, batch, photometric_cfg, flow_cfg, scale, sample_mask=unlabeled)
+    ssl = self_supervised_loss(outputs, batch, photometric_cfg, flow_cfg, scale=scale, sample_mask=unlabeled)
     losses.update({f"ssl/{name}": value for name, value in ssl.items()})
 
     losses["total"] = semi_cfg.supervised_weight * sup["total"] + semi_cfg.self_supervised_weight * ssl["total"]

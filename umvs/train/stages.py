@@ -183,7 +183,7 @@ class PretrainTask(Task):
             flow_cfg = dataclasses.replace(flow_cfg, weight=0.0)
             batch = without_flows(batch)
         terms = [
-            self_supervised_loss(stage, batch if scale == self.flow_scale else without_flows(batch), self.config.loss.photometric, flow_cfg, scale)
+            self_supervised_loss(stage, batch if scale == self.flow_scale else without_flows(batch), self.config.loss.photometric, flow_cfg, scale=scale)
             for scale, stage in zip(self.stage_scales, stage_outputs(outputs, self.stage_scales))
         ]
         return cascade_loss(terms, self.config.loss.stage_weights)
@@ -280,7 +280,7 @@ class SemiSupervisedTask(PretrainTask):
             stage_batch = batch if scale == self.flow_scale else without_flows(batch)
             if len(scales) > 1 and "depth_gt_stages" in batch:
                 stage_batch = {**stage_batch, "depth_gt": batch["depth_gt_stages"][index], "mask_gt": batch["mask_gt_stages"][index]}
-            terms.append(semi_supervised_loss(stage, stage_batch, loss.semi, loss.photometric, flow_cfg, scale))
+            terms.append(semi_supervised_loss(stage, stage_batch, loss.semi, loss.photometric, flow_cfg, scale=scale))
         return cascade_loss(terms, loss.stage_weights)
 
 
@@ -327,6 +327,9 @@ class OnlyLabeledScenesHaveGT(Dataset):
             for key in ("depth_gt", "mask_gt"):
                 if key in sample:
                     sample[key] = torch.zeros_like(sample[key])
+            for key in ("depth_gt_stages", "mask_gt_stages"):
+                if key in sample:
+                    sample[key] = [torch.zeros_like(stage) for stage in sample[key]]
         return sample
 
 
