@@ -34,8 +34,8 @@ from umvs.io.importers.common import POINT_PERCENTILES
 from umvs.io.layouts import TestLayout as Layout  # aliased: pytest would try to collect Test*
 from umvs.io.pairs import read_pairs
 
-#: The real Middlebury sets of the project's shared folder, beside the repository.
-MIDDLEBURY = Path(__file__).resolve().parents[2] / "shared" / "data" / "real" / "middlebury_sparse_ring"
+#: The real Middlebury sets the repository ships (data/real/).
+MIDDLEBURY = Path(__file__).resolve().parents[1] / "data" / "real" / "middlebury_sparse_ring"
 #: The bounding boxes printed in each set's README.txt (and SOURCE.md), typed in here
 #: so that the README parser is checked against them too.
 README_BBOX = {
