@@ -3,7 +3,10 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 export VENV
 
-.PHONY: setup demo test bench clean
+.PHONY: setup demo test lint format bench clean
+
+#: Every Python tree the lint gate covers.
+LINTED := umvs jobs labeling cluster tests bench
 
 $(VENV)/.installed: pyproject.toml scripts/bootstrap.sh
 	bash scripts/bootstrap.sh
@@ -15,6 +18,17 @@ demo: $(VENV)/.installed
 
 test: $(VENV)/.installed
 	$(PY) -m pytest -q umvs jobs cluster labeling tests
+
+# The gate every change passes: ruff (pyflakes, pycodestyle, isort, bugbear), ruff's
+# formatting, mypy on the library. `make format` applies ruff's fixes and formatting.
+lint: $(VENV)/.installed
+	$(VENV)/bin/ruff check $(LINTED)
+	$(VENV)/bin/ruff format --check $(LINTED)
+	$(VENV)/bin/mypy
+
+format: $(VENV)/.installed
+	$(VENV)/bin/ruff check --fix $(LINTED)
+	$(VENV)/bin/ruff format $(LINTED)
 
 bench: $(VENV)/.installed
 	$(PY) bench/synthetic.py

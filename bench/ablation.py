@@ -75,7 +75,9 @@ def main() -> None:
     holdout = json.loads((data / "synthetic.json").read_text())["scans"]["holdout"] or None
     epochs = 1 if args.quick else args.epochs
     steps = {"max_steps_per_epoch": 2} if args.quick else {}
-    pipeline = replace(load_pipeline_config("micro" if args.quick else "tiny_cpu"), data=str(data), out=str(out / "runs"), workers=0, name="ablation")
+    pipeline = replace(
+        load_pipeline_config("micro" if args.quick else "tiny_cpu"), data=str(data), out=str(out / "runs"), workers=0, name="ablation"
+    )
     pipeline = replace(pipeline, evaluate={"scans": holdout, "mc_samples": 0}, stages=backbone_overrides(args.backbone))
     schedule = {"schedule": {"epochs": epochs, **steps}}
     started = time.perf_counter()
@@ -89,22 +91,51 @@ def main() -> None:
     }
     labels = run_label(pipeline, trained["b_pc_fc"])
     trained["c_umvs"] = stage(
-        pipeline, "posttrain", "c", schedule, init_checkpoint=trained["b_pc_fc"], data={"flow_cache": cache, "label_set": labels["label_set"]}
+        pipeline,
+        "posttrain",
+        "c",
+        schedule,
+        init_checkpoint=trained["b_pc_fc"],
+        data={"flow_cache": cache, "label_set": labels["label_set"]},
     )
     label_figures = {}
     if args.backbone == "casmvsnet":
-        approximate = run_label(dataclasses.replace(pipeline, name="ablation-stage1", out=str(out / "runs_stage1_labels"), mlflow_uri=tracking_uri(pipeline), label=dataclasses.replace(pipeline.label, cascade="stage1")), trained["b_pc_fc"])
+        approximate = run_label(
+            dataclasses.replace(
+                pipeline,
+                name="ablation-stage1",
+                out=str(out / "runs_stage1_labels"),
+                mlflow_uri=tracking_uri(pipeline),
+                label=dataclasses.replace(pipeline.label, cascade="stage1"),
+            ),
+            trained["b_pc_fc"],
+        )
         label_figures = compare_label_sets(labels["label_set"], approximate["label_set"], pipeline.label.xi)
         label_figures.update(exact_s=labels["seconds"], stage1_s=approximate["seconds"])
         trained["c_umvs_stage1"] = stage(
-            pipeline, "posttrain", "c1", schedule, init_checkpoint=trained["b_pc_fc"], data={"flow_cache": cache, "label_set": approximate["label_set"]}
+            pipeline,
+            "posttrain",
+            "c1",
+            schedule,
+            init_checkpoint=trained["b_pc_fc"],
+            data={"flow_cache": cache, "label_set": approximate["label_set"]},
         )
     trained["d_supervised"] = stage(pipeline, "supervised", "d", schedule)
-    trained["e_semi"] = stage(pipeline, "semisupervised", "e", schedule, data={"flow_cache": cache}, loss={"semi": {"labeled_fraction": args.labeled_fraction}})
+    trained["e_semi"] = stage(
+        pipeline, "semisupervised", "e", schedule, data={"flow_cache": cache}, loss={"semi": {"labeled_fraction": args.labeled_fraction}}
+    )
     results = evaluate.run(pipeline, trained)
 
     print_table(results)
-    figures = {"bench": "ablation", "backbone": args.backbone, "machine": f"{os.cpu_count()} cores CPU", "preset": preset, "epochs": epochs, "holdout_scans": holdout, "seconds": round(time.perf_counter() - started, 1)}
+    figures = {
+        "bench": "ablation",
+        "backbone": args.backbone,
+        "machine": f"{os.cpu_count()} cores CPU",
+        "preset": preset,
+        "epochs": epochs,
+        "holdout_scans": holdout,
+        "seconds": round(time.perf_counter() - started, 1),
+    }
     figures["rows"] = {row: {k: results[row].get(k) for k in COLUMNS} for row in ROWS if row in results}
     if label_figures:
         figures["stage1_labels_vs_exact"] = label_figures
@@ -135,7 +166,11 @@ def compare_label_sets(exact_root: str, approximate_root: str, xi: float) -> dic
             intersection += int((mask_a & mask_b).sum())
             union += int((mask_a | mask_b).sum())
     delta = np.concatenate(deltas)
-    return {"mean_abs_delta_intervals": float(delta.mean()), "median_abs_delta_intervals": float(np.median(delta)), "certain_mask_iou": intersection / max(union, 1)}
+    return {
+        "mean_abs_delta_intervals": float(delta.mean()),
+        "median_abs_delta_intervals": float(np.median(delta)),
+        "certain_mask_iou": intersection / max(union, 1),
+    }
 
 
 def stage(pipeline, stage_name: str, tag: str, schedule: dict, **changes) -> str:

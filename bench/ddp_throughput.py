@@ -45,7 +45,13 @@ def main() -> None:
                 data={"train": {"root": str(root / "data" / "dtu_train")}, "val": None},
                 loss={"use_flow_depth": False},
                 schedule={"epochs": args.epochs, "log_every": 1000},
-                runtime={"name": f"ddp{workers}x{threads}", "storage": str(root / "runs"), "workers": workers, "cpus_per_worker": float(threads), "threads_per_worker": threads},
+                runtime={
+                    "name": f"ddp{workers}x{threads}",
+                    "storage": str(root / "runs"),
+                    "workers": workers,
+                    "cpus_per_worker": float(threads),
+                    "threads_per_worker": threads,
+                },
             )
             started = time.perf_counter()
             result = train(config)

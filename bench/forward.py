@@ -28,7 +28,6 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import torch  # noqa: E402
-
 from benchcase import build_case, loadavg, proc_status_kb  # noqa: E402
 
 QUICK = {"size": "320x256", "views": 3, "depths": 48}
@@ -56,8 +55,15 @@ def main(argv=None) -> None:
         devices.append("cuda")
     for device in devices:
         for backbone in args.backbones.split(","):
-            case = {"backbone": backbone, "width": width, "height": height, "views": args.views, "depths": args.depths,
-                    "repeats": args.repeats, "threads": torch.get_num_threads()}
+            case = {
+                "backbone": backbone,
+                "width": width,
+                "height": height,
+                "views": args.views,
+                "depths": args.depths,
+                "repeats": args.repeats,
+                "threads": torch.get_num_threads(),
+            }
             if device == "cpu":
                 report["cpu"][backbone] = _cpu_case(case)
             else:
@@ -75,9 +81,7 @@ def _forward(model, inputs, amp=False):
 
 
 def _cpu_case(case):
-    completed = subprocess.run(
-        [sys.executable, __file__, "--worker", json.dumps(case)], capture_output=True, text=True, check=False
-    )
+    completed = subprocess.run([sys.executable, __file__, "--worker", json.dumps(case)], capture_output=True, text=True, check=False)
     if completed.returncode != 0:
         tail = completed.stderr.strip().splitlines()[-1] if completed.stderr.strip() else f"exit {completed.returncode}"
         return {"error": tail}

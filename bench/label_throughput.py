@@ -55,8 +55,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--sizes", nargs="*", default=None, help="subset of 160x128 640x512")
     parser.add_argument("--work", default=None, help="folder for data and label sets (default: a temp folder)")
     parser.add_argument("--batch-size", type=int, default=None, help="items per actor call (default: per resolution, see QUICK)")
-    parser.add_argument("--omp-wait-policy", default="PASSIVE", choices=["PASSIVE", "ACTIVE", "inherit"],
-                        help="OMP_WAIT_POLICY for this process and the Ray workers it starts (default: %(default)s)")
+    parser.add_argument(
+        "--omp-wait-policy",
+        default="PASSIVE",
+        choices=["PASSIVE", "ACTIVE", "inherit"],
+        help="OMP_WAIT_POLICY for this process and the Ray workers it starts (default: %(default)s)",
+    )
     args = parser.parse_args(argv)
     if args.omp_wait_policy != "inherit":
         # Spinning OpenMP threads collapse on a machine shared with other jobs (measured
@@ -71,8 +75,17 @@ def main(argv: list[str] | None = None) -> int:
     sizes = args.sizes or list(settings)
     work = Path(args.work or tempfile.mkdtemp(prefix="umvs-bench-label-"))
     ray.init(num_cpus=threads, include_dashboard=False, log_to_driver=False, object_store_memory=256 * 1024**2)
-    figures = {"bench": "labeling", "quick": bool(args.quick), "threads": threads, "cpu": platform.processor() or platform.machine(),
-               "cores": os.cpu_count(), "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY", "default"), "torch": torch.__version__, "ray": ray.__version__, "sizes": {}}
+    figures = {
+        "bench": "labeling",
+        "quick": bool(args.quick),
+        "threads": threads,
+        "cpu": platform.processor() or platform.machine(),
+        "cores": os.cpu_count(),
+        "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY", "default"),
+        "torch": torch.__version__,
+        "ray": ray.__version__,
+        "sizes": {},
+    }
     try:
         for size in sizes:
             *shape, batch_size = settings[size]
@@ -83,9 +96,18 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-def bench_size(folder: Path, width: int, height: int, num_depths: int, T: int, views: int, scenes: int, threads: int, batch_size: int | None = None) -> dict:
+def bench_size(
+    folder: Path, width: int, height: int, num_depths: int, T: int, views: int, scenes: int, threads: int, batch_size: int | None = None
+) -> dict:
     data, checkpoint = make_inputs(folder, width, height, num_depths, views, scenes)
-    out = {"image": [width, height], "num_depths": num_depths, "T": T, "views": views * scenes, "num_views": NUM_VIEWS, "batch_size": batch_size}
+    out = {
+        "image": [width, height],
+        "num_depths": num_depths,
+        "T": T,
+        "views": views * scenes,
+        "num_views": NUM_VIEWS,
+        "batch_size": batch_size,
+    }
     for count in dict.fromkeys((1, threads)):
         key = f"plain_{count}t"
         out[key] = plain_loop(data, checkpoint, num_depths, T, count)
@@ -95,13 +117,24 @@ def bench_size(folder: Path, width: int, height: int, num_depths: int, T: int, v
         out[key] = ray_job(data, checkpoint, num_depths, T, actors, actor_threads, folder / f"labels_{actors}x{actor_threads}", batch_size)
         print(f"{width}x{height} {key}: {out[key]}", file=sys.stderr)
     # Ray over the plain loop at the same total threads (1 and all), start-up excluded / included
-    pairs = {"1x1_vs_plain_1t": ("ray_1x1", "plain_1t"), f"1x{threads}_vs_plain_{threads}t": (f"ray_1x{threads}", f"plain_{threads}t"),
-             f"{threads}x1_vs_plain_{threads}t": (f"ray_{threads}x1", f"plain_{threads}t")}
-    out["ray_vs_plain"] = {name: {"steady": _ratio(out[a]["steady_views_per_s"], out[b]["views_per_s"]),
-                                  "end_to_end": _ratio(out[a]["views_per_s"], out[b]["views_per_s"])} for name, (a, b) in pairs.items() if a in out and b in out}
+    pairs = {
+        "1x1_vs_plain_1t": ("ray_1x1", "plain_1t"),
+        f"1x{threads}_vs_plain_{threads}t": (f"ray_1x{threads}", f"plain_{threads}t"),
+        f"{threads}x1_vs_plain_{threads}t": (f"ray_{threads}x1", f"plain_{threads}t"),
+    }
+    out["ray_vs_plain"] = {
+        name: {
+            "steady": _ratio(out[a]["steady_views_per_s"], out[b]["views_per_s"]),
+            "end_to_end": _ratio(out[a]["views_per_s"], out[b]["views_per_s"]),
+        }
+        for name, (a, b) in pairs.items()
+        if a in out and b in out
+    }
     if threads > 1:
-        out["actors_2_vs_1"] = {"steady": _ratio(out[f"ray_{threads}x1"]["steady_views_per_s"], out["ray_1x1"]["steady_views_per_s"]),
-                                "end_to_end": _ratio(out[f"ray_{threads}x1"]["views_per_s"], out["ray_1x1"]["views_per_s"])}
+        out["actors_2_vs_1"] = {
+            "steady": _ratio(out[f"ray_{threads}x1"]["steady_views_per_s"], out["ray_1x1"]["steady_views_per_s"]),
+            "end_to_end": _ratio(out[f"ray_{threads}x1"]["views_per_s"], out["ray_1x1"]["views_per_s"]),
+        }
     return out
 
 
@@ -119,12 +152,23 @@ def make_inputs(folder: Path, width: int, height: int, num_depths: int, views: i
 
     root = folder / "data"
     if not (root / "test").is_dir():
-        generate(preset("micro", num_scenes=scenes, num_views=views, lights=("neutral",), train_size=(width, height), test_size=(width, height),
-                        num_depths=num_depths), root)
+        generate(
+            preset(
+                "micro",
+                num_scenes=scenes,
+                num_views=views,
+                lights=("neutral",),
+                train_size=(width, height),
+                test_size=(width, height),
+                num_depths=num_depths,
+            ),
+            root,
+        )
     torch.manual_seed(0)
     model = build_model("mvsnet", MVSNetConfig(num_depths=num_depths))
-    checkpoint = save_checkpoint(folder / "checkpoint", model=model, epoch=0, step=0,
-                                 config={"model": {"name": "mvsnet", "mvsnet": {"num_depths": num_depths}}})
+    checkpoint = save_checkpoint(
+        folder / "checkpoint", model=model, epoch=0, step=0, config={"model": {"name": "mvsnet", "mvsnet": {"num_depths": num_depths}}}
+    )
     return root / "test", checkpoint
 
 
@@ -152,20 +196,39 @@ def plain_loop(data: Path, checkpoint: Path, num_depths: int, T: int, threads: i
     finally:
         torch.set_num_threads(previous)
     views = len(dataset.items)
-    return {"setup_s": round(setup, 3), "loop_s": round(loop, 3), "views_per_s": round(views / loop, 4),
-            "views_per_s_incl_setup": round(views / (loop + setup), 4)}
+    return {
+        "setup_s": round(setup, 3),
+        "loop_s": round(loop, 3),
+        "views_per_s": round(views / loop, 4),
+        "views_per_s_incl_setup": round(views / (loop + setup), 4),
+    }
 
 
 def ray_job(data: Path, checkpoint: Path, num_depths: int, T: int, actors: int, threads: int, out: Path, batch_size: int | None) -> dict:
     from labeling.job import DEFAULT_BATCH_SIZE, run_label_job
 
     started = time.perf_counter()
-    result = run_label_job(checkpoint, data, out, workers=actors, threads_per_worker=threads, cpus_per_worker=float(threads), T=T,
-                           batch_size=batch_size or DEFAULT_BATCH_SIZE,
-                           dataset_overrides={"num_views": NUM_VIEWS}, progress=False)
+    result = run_label_job(
+        checkpoint,
+        data,
+        out,
+        workers=actors,
+        threads_per_worker=threads,
+        cpus_per_worker=float(threads),
+        T=T,
+        batch_size=batch_size or DEFAULT_BATCH_SIZE,
+        dataset_overrides={"num_views": NUM_VIEWS},
+        progress=False,
+    )
     call = time.perf_counter() - started
-    return {"call_s": round(call, 3), "wall_s": round(result.wall_s, 3), "startup_s": round(result.startup_s, 3),
-            "views_per_s": round(result.views_per_s, 4), "steady_views_per_s": round(result.steady_views_per_s, 4), "workers_seen": result.workers}
+    return {
+        "call_s": round(call, 3),
+        "wall_s": round(result.wall_s, 3),
+        "startup_s": round(result.startup_s, 3),
+        "views_per_s": round(result.views_per_s, 4),
+        "steady_views_per_s": round(result.steady_views_per_s, 4),
+        "workers_seen": result.workers,
+    }
 
 
 if __name__ == "__main__":

@@ -34,8 +34,8 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import torch  # noqa: E402
-
 from benchcase import build_case, loadavg, proc_status_kb  # noqa: E402
+
 from umvs.models import mc_sample, mc_sample_naive  # noqa: E402
 
 QUICK = {"size": "160x128", "views": 3, "depths": 48}
@@ -61,9 +61,18 @@ def main(argv=None) -> None:
         "results": {},
     }
     for backbone in args.backbones.split(","):
-        case = {"backbone": backbone, "width": width, "height": height, "views": args.views, "depths": args.depths,
-                "T": args.T, "device": str(device), "threads": torch.get_num_threads(), "budget": args.budget,
-                "forward_repeats": args.forward_repeats}
+        case = {
+            "backbone": backbone,
+            "width": width,
+            "height": height,
+            "views": args.views,
+            "depths": args.depths,
+            "T": args.T,
+            "device": str(device),
+            "threads": torch.get_num_threads(),
+            "budget": args.budget,
+            "forward_repeats": args.forward_repeats,
+        }
         result = _time_cases(case)
         result["peak_mb"] = _peak_memory(case) if device.type == "cpu" else result.pop("cuda_peak_mb")
         report["results"][backbone] = result
@@ -124,9 +133,7 @@ def _peak_memory(case):
     peaks = {}
     for kind in _kinds(case):
         worker = dict(case, kind=kind)
-        completed = subprocess.run(
-            [sys.executable, __file__, "--worker", json.dumps(worker)], capture_output=True, text=True, check=False
-        )
+        completed = subprocess.run([sys.executable, __file__, "--worker", json.dumps(worker)], capture_output=True, text=True, check=False)
         if completed.returncode != 0:
             peaks[kind] = f"failed: {completed.stderr.strip().splitlines()[-1] if completed.stderr else completed.returncode}"
             continue

@@ -68,7 +68,15 @@ def main() -> None:
     figures.update(flow_epe(flow_result.checkpoint, flow_config))
 
     started = time.perf_counter()
-    stage1 = stage_config("pretrain", data, out, "bench_stage1", stage1_steps, flow_checkpoint=str(flow_result.checkpoint / "checkpoint.pt"), loss={"use_flow_depth": True})
+    stage1 = stage_config(
+        "pretrain",
+        data,
+        out,
+        "bench_stage1",
+        stage1_steps,
+        flow_checkpoint=str(flow_result.checkpoint / "checkpoint.pt"),
+        loss={"use_flow_depth": True},
+    )
     before = depth_error_of(stage1, None)
     result = train(stage1)
     figures["stage1_train_s"] = round(time.perf_counter() - started, 1)
@@ -90,7 +98,9 @@ def stage_config(stage, data: Path, out: Path, name: str, steps: int, **changes)
     )
     items = len(make_task(config).train_dataset())
     per_epoch = min(steps, items)
-    return replace(config, schedule={"epochs": math.ceil(steps / per_epoch), "max_steps_per_epoch": per_epoch, "log_every": 25, "val_max_batches": 0})
+    return replace(
+        config, schedule={"epochs": math.ceil(steps / per_epoch), "max_steps_per_epoch": per_epoch, "log_every": 25, "val_max_batches": 0}
+    )
 
 
 def flow_epe(checkpoint: Path, config) -> dict:

@@ -34,7 +34,11 @@ def main() -> None:
         summary = synthetic.generate(config, root)
         generate_s = time.perf_counter() - started
 
-        dataset = build_dataset(replace(PRESETS["mvsnet_dtu_train"], root=str(root / "dtu_train"), num_views=min(7, config.num_views), num_depths=config.num_depths))
+        dataset = build_dataset(
+            replace(
+                PRESETS["mvsnet_dtu_train"], root=str(root / "dtu_train"), num_views=min(7, config.num_views), num_depths=config.num_depths
+            )
+        )
         loader = torch.utils.data.DataLoader(dataset, batch_size=args.batch, shuffle=True, generator=torch.Generator().manual_seed(0))
         started = time.perf_counter()
         batch = next(iter(loader))

@@ -197,7 +197,9 @@ def check_address(address: str | None, timeout_s: float = DEFAULT_TIMEOUT_S, *, 
         with socket.create_connection((parts.hostname, parts.port), timeout=timeout_s):
             pass
     except socket.timeout:
-        raise ClusterUnreachableError(url, expected, f"no answer to a TCP connect within {timeout_s:g} s (host down, or a firewall drops it)") from None
+        raise ClusterUnreachableError(
+            url, expected, f"no answer to a TCP connect within {timeout_s:g} s (host down, or a firewall drops it)"
+        ) from None
     except OSError as exc:
         hint = " (is the head running? Its dashboard needs ray[default] installed on the head)"
         raise ClusterUnreachableError(url, expected, f"cannot connect: {exc.strerror or exc}{hint}") from None
@@ -213,16 +215,22 @@ def _probe_version(url: str, expected: str, timeout_s: float, token: str | None)
     except urllib.error.HTTPError as exc:
         if exc.code in (401, 403):
             raise ClusterAuthError(url, _auth_hint(exc.code, token)) from None
-        raise ClusterUnreachableError(url, expected, f"{VERSION_ENDPOINT} answered HTTP {exc.code} (another server on this port?)") from None
+        raise ClusterUnreachableError(
+            url, expected, f"{VERSION_ENDPOINT} answered HTTP {exc.code} (another server on this port?)"
+        ) from None
     except (socket.timeout, TimeoutError):
-        raise ClusterUnreachableError(url, expected, f"the port accepts connections but gave no HTTP answer within {timeout_s:g} s") from None
+        raise ClusterUnreachableError(
+            url, expected, f"the port accepts connections but gave no HTTP answer within {timeout_s:g} s"
+        ) from None
     except (urllib.error.URLError, OSError) as exc:
         reason = getattr(exc, "reason", exc)
         raise ClusterUnreachableError(url, expected, f"the HTTP request failed: {reason}") from None
     try:
         return str(json.loads(body)["ray_version"])
     except (ValueError, KeyError, TypeError):
-        raise ClusterUnreachableError(url, expected, f"{VERSION_ENDPOINT} did not answer with a Ray version (another server on this port?)") from None
+        raise ClusterUnreachableError(
+            url, expected, f"{VERSION_ENDPOINT} did not answer with a Ray version (another server on this port?)"
+        ) from None
 
 
 def _auth_hint(status: int, token: str | None) -> str:
@@ -231,7 +239,9 @@ def _auth_hint(status: int, token: str | None) -> str:
     elif status == 403:
         what = "the cluster refused this client's auth token (a different cluster's token?)"
     else:
-        what = "the cluster refused the request's auth token (a cluster without token auth rejects any token: set RAY_AUTH_MODE=disabled here)"
+        what = (
+            "the cluster refused the request's auth token (a cluster without token auth rejects any token: set RAY_AUTH_MODE=disabled here)"
+        )
     return (
         f"{what}. Run `ray get-auth-token` on the head node and pass the token file "
         f"(--token-file), or put it in ~/.ray/auth_token or a file that {TOKEN_PATH_ENV} names"

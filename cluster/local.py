@@ -71,7 +71,14 @@ _BUILTIN_RESOURCES = ("CPU", "GPU", "memory", "object_store_memory")
 _FOREIGN_ENV = ("RAY_ADDRESS", "RAY_API_SERVER_ADDRESS", TOKEN_ENV)
 #: Per-node ports, each picked free on 127.0.0.1 (Ray's fixed defaults collide when two
 #: nodes or two clusters share a machine).
-_NODE_PORTS = ("node-manager-port", "object-manager-port", "metrics-export-port", "dashboard-agent-listen-port", "dashboard-agent-grpc-port", "runtime-env-agent-port")
+_NODE_PORTS = (
+    "node-manager-port",
+    "object-manager-port",
+    "metrics-export-port",
+    "dashboard-agent-listen-port",
+    "dashboard-agent-grpc-port",
+    "runtime-env-agent-port",
+)
 #: Marks the probe's answer among Ray's own output.
 _PROBE_MARK = "UMVS_NODES "
 #: A driver that waits for ``want`` alive nodes and prints them as one JSON line.
@@ -304,13 +311,17 @@ class LocalCluster:
         caller's own process never connects to the cluster)."""
         command = [sys.executable, "-c", _NODES_PROBE, self.address, str(want), str(timeout_s)]
         try:
-            done = subprocess.run(command, env=self.driver_env(), capture_output=True, text=True, timeout=timeout_s + 60, stdin=subprocess.DEVNULL)
+            done = subprocess.run(
+                command, env=self.driver_env(), capture_output=True, text=True, timeout=timeout_s + 60, stdin=subprocess.DEVNULL
+            )
         except subprocess.TimeoutExpired:
             raise ClusterUnreachableError(self.address, "a Ray GCS answering a driver", f"no answer within {timeout_s + 60:g} s") from None
         for line in done.stdout.splitlines():
             if line.startswith(_PROBE_MARK):
-                return json.loads(line[len(_PROBE_MARK):])
-        raise ClusterUnreachableError(self.address, "a Ray GCS answering a driver", "the driver failed:\n" + _tail(done.stdout + done.stderr))
+                return json.loads(line[len(_PROBE_MARK) :])
+        raise ClusterUnreachableError(
+            self.address, "a Ray GCS answering a driver", "the driver failed:\n" + _tail(done.stdout + done.stderr)
+        )
 
     def __enter__(self) -> "LocalCluster":
         return self.start()
@@ -377,7 +388,10 @@ class LocalCluster:
             self.record_path.unlink(missing_ok=True)
             return
         if previous.processes():
-            raise UMVSError(f"{self.record_path}: a cluster started from this root still runs at {previous.address}; run `python -m cluster.local down --root {self.root_dir}` first")
+            raise UMVSError(
+                f"{self.record_path}: a cluster started from this root still runs at {previous.address}; "
+                f"run `python -m cluster.local down --root {self.root_dir}` first"
+            )
         previous.stop()  # a stale record: clean its temp folder
 
     # -- starting ----------------------------------------------------------------------
@@ -434,9 +448,15 @@ class LocalCluster:
         except subprocess.TimeoutExpired:
             proc.kill()
             proc.wait()
-            raise ClusterStartError(f"`ray start` of the {role} node took longer than {self.start_timeout_s:g} s", log_path, _tail(log_path.read_text(errors="replace"))) from None
+            raise ClusterStartError(
+                f"`ray start` of the {role} node took longer than {self.start_timeout_s:g} s",
+                log_path,
+                _tail(log_path.read_text(errors="replace")),
+            ) from None
         if code != 0:
-            raise ClusterStartError(f"`ray start` of the {role} node exited with status {code}", log_path, _tail(log_path.read_text(errors="replace")))
+            raise ClusterStartError(
+                f"`ray start` of the {role} node exited with status {code}", log_path, _tail(log_path.read_text(errors="replace"))
+            )
 
     def _wait_ready(self) -> None:
         deadline = time.monotonic() + self.start_timeout_s
@@ -608,7 +628,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     up.add_argument("--head-port", type=int, default=0, help="GCS port; 0: any free port (default)")
     up.add_argument("--num-cpus-head", type=float, default=1.0)
     up.add_argument("--num-cpus-worker", type=float, default=1.0)
-    up.add_argument("--worker-resources", default=json.dumps(DEFAULT_WORKER_RESOURCES), help="custom resources of the worker node, as JSON (default: %(default)s)")
+    up.add_argument(
+        "--worker-resources",
+        default=json.dumps(DEFAULT_WORKER_RESOURCES),
+        help="custom resources of the worker node, as JSON (default: %(default)s)",
+    )
     up.add_argument("--token-file", default=None, help="the cluster's auth token file (default: <root>/auth_token, created)")
     up.add_argument("--no-dashboard", action="store_true", help="start without the dashboard (no Jobs API)")
     status = actions.add_parser("status", help="show the recorded cluster and its alive nodes")
@@ -677,12 +701,23 @@ def _print_status(info: dict, as_json: bool) -> None:
     print(f"processes       : {info['processes']}")
     for node in info.get("nodes", []):
         role = "head  " if node["is_head"] else "worker"
-        custom = {k: v for k, v in node["resources"].items() if k not in ("CPU", "GPU", "memory", "object_store_memory") and not k.startswith("node:")}
-        print(f"  {role} {node['node_id'][:12]}  CPU={node['resources'].get('CPU', 0):g}  GPU={node['resources'].get('GPU', 0):g}  {custom or ''}")
+        custom = {
+            k: v
+            for k, v in node["resources"].items()
+            if k not in ("CPU", "GPU", "memory", "object_store_memory") and not k.startswith("node:")
+        }
+        print(
+            f"  {role} {node['node_id'][:12]}  CPU={node['resources'].get('CPU', 0):g}  "
+            f"GPU={node['resources'].get('GPU', 0):g}  {custom or ''}"
+        )
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = add_arguments(argparse.ArgumentParser(prog="python -m cluster.local", description="A local multi-node Ray cluster: a head and a worker node on this machine."))
+    parser = add_arguments(
+        argparse.ArgumentParser(
+            prog="python -m cluster.local", description="A local multi-node Ray cluster: a head and a worker node on this machine."
+        )
+    )
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     try:

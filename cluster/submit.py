@@ -138,9 +138,19 @@ def submit(
     secret = resolve_token(token, token_file)
     url = check_address(address, timeout_s=connect_timeout_s, token=secret)["url"]
     client = _client(url, secret)
-    options = {"entrypoint_num_cpus": entrypoint_num_cpus, "entrypoint_num_gpus": entrypoint_num_gpus, "entrypoint_resources": entrypoint_resources}
+    options = {
+        "entrypoint_num_cpus": entrypoint_num_cpus,
+        "entrypoint_num_gpus": entrypoint_num_gpus,
+        "entrypoint_resources": entrypoint_resources,
+    }
     with _client_errors(url):
-        submission_id = client.submit_job(entrypoint=command, runtime_env=env, submission_id=job_id, metadata={"submitted_by": "umvs"}, **{k: v for k, v in options.items() if v is not None})
+        submission_id = client.submit_job(
+            entrypoint=command,
+            runtime_env=env,
+            submission_id=job_id,
+            metadata={"submitted_by": "umvs"},
+            **{k: v for k, v in options.items() if v is not None},
+        )
     logger.info("submitted job %s to %s", submission_id, url)
     if not follow:
         with _client_errors(url):
@@ -269,11 +279,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     parser.add_argument("--address", default=None, help="the cluster's Jobs API, e.g. http://127.0.0.1:8265 (default: that)")
     parser.add_argument("--working-dir", default=".", help="folder uploaded as the job's working folder (default: %(default)s)")
     parser.add_argument("--no-working-dir", action="store_true", help="upload nothing (the code is on the nodes already)")
-    parser.add_argument("--runtime-env-json", default=None, help="more runtime environment as JSON, e.g. '{\"env_vars\": {\"X\": \"1\"}}'")
+    parser.add_argument("--runtime-env-json", default=None, help='more runtime environment as JSON, e.g. \'{"env_vars": {"X": "1"}}\'')
     parser.add_argument("--job-id", default=None, help="submission id (default: Ray picks one)")
     parser.add_argument("--no-follow", action="store_true", help="return after submitting; do not follow the log")
     parser.add_argument("--timeout", type=float, default=None, help="stop the followed job after this many seconds")
-    parser.add_argument("--token-file", default=None, help="the cluster's auth token file (default: RAY_AUTH_TOKEN(_PATH), ~/.ray/auth_token)")
+    parser.add_argument(
+        "--token-file", default=None, help="the cluster's auth token file (default: RAY_AUTH_TOKEN(_PATH), ~/.ray/auth_token)"
+    )
     parser.add_argument("--entrypoint-num-cpus", type=float, default=None)
     parser.add_argument("--entrypoint-num-gpus", type=float, default=None)
     parser.add_argument("--json", action="store_true", help="print the result as one JSON line at the end")
@@ -317,7 +329,9 @@ def run_from_args(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = add_arguments(argparse.ArgumentParser(prog="python -m cluster.submit", description="Submit a job to a Ray cluster and follow its log."))
+    parser = add_arguments(
+        argparse.ArgumentParser(prog="python -m cluster.submit", description="Submit a job to a Ray cluster and follow its log.")
+    )
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     try:

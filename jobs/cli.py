@@ -87,7 +87,9 @@ def build_parser() -> argparse.ArgumentParser:
     trainer.add_argument("--gpus-per-worker", type=float, default=None)
     trainer.add_argument("--lambda-fc", type=float, default=None, help="λ of L_fc (0: L_pc only, no flows needed)")
     for split in ("train", "val"):
-        trainer.add_argument(f"--{split}-list", default=None, metavar="FILE", help=f"scan list of the {split} set ('all': every scan on disk)")
+        trainer.add_argument(
+            f"--{split}-list", default=None, metavar="FILE", help=f"scan list of the {split} set ('all': every scan on disk)"
+        )
     trainer.add_argument("--resume", default=None, metavar="NAME", help="continue the run NAME from its last checkpoint")
     trainer.add_argument("--init", default=None, help="start from this checkpoint (posttrain: the stage-1 model)")
     trainer.add_argument("--flow-cache", default=None, help="pretrain: the flow cache folder")
@@ -106,7 +108,9 @@ def build_parser() -> argparse.ArgumentParser:
     labeler.add_argument("--T", type=int, default=20, help="MC-Dropout samples per view (default: %(default)s)")
     labeler.add_argument("--seed", type=int, default=0)
     labeler.add_argument(
-        "--cascade", choices=("full", "stage1"), default="full",
+        "--cascade",
+        choices=("full", "stage1"),
+        default="full",
         help="CasMVSNet: exact sampling of every stage (full) or stage-1 samples refined once (stage1, approximate, faster)",
     )
     labeler.add_argument("--mlflow-uri", default=None, help="tracking URI (default: none)")
@@ -207,7 +211,11 @@ def _train(args: argparse.Namespace) -> int:
         changes["schedule"] = {"epochs": args.epochs}
     if args.stage in ("pretrain", "posttrain", "semisupervised") and not (args.flow_cache or args.flow_checkpoint):
         if uses_flow_depth(pipeline.stage_configs()[args.stage]):
-            raise ConfigError("--flow-cache", f"a flow cache or --flow-checkpoint for the L_fc of {args.stage} (or --lambda-fc 0 to train without it)", None)
+            raise ConfigError(
+                "--flow-cache",
+                f"a flow cache or --flow-checkpoint for the L_fc of {args.stage} (or --lambda-fc 0 to train without it)",
+                None,
+            )
     config = stage_config(pipeline, args.stage, **changes)
     print(f"training {args.stage} as run {config.runtime.name} ({config.runtime.workers} workers); storage {config.runtime.storage}")
     result = train(config, address=args.address)

@@ -172,7 +172,10 @@ def flow_cache_changes(pipeline: PipelineConfig, stage: str) -> dict:
     if (cache / "manifest.json").is_file():
         return {"data": {"flow_cache": str(cache)}}
     if uses_flow_depth(pipeline.stage_configs()[stage]):
-        raise MissingFileError(cache / "manifest.json", f"the flow cache of the flow step for the L_fc of {stage} (or lambda_fc: 0 in the config to train without it)")
+        raise MissingFileError(
+            cache / "manifest.json",
+            f"the flow cache of the flow step for the L_fc of {stage} (or lambda_fc: 0 in the config to train without it)",
+        )
     return {}
 
 
@@ -206,7 +209,9 @@ def job_parser(description: str) -> argparse.ArgumentParser:
     parser.add_argument("--gpus-per-worker", type=float, default=None)
     parser.add_argument("--lambda-fc", type=float, default=None, help="λ of L_fc (0: train without RGB2Flow flows)")
     for split in ("train", "val", "test"):
-        parser.add_argument(f"--{split}-list", default=None, metavar="FILE", help=f"scan list of the {split} set ('all': every scan on disk)")
+        parser.add_argument(
+            f"--{split}-list", default=None, metavar="FILE", help=f"scan list of the {split} set ('all': every scan on disk)"
+        )
     parser.add_argument("--address", default=None, help="Ray cluster address (default: local Ray, or RAY_ADDRESS)")
     parser.add_argument("-v", "--verbose", action="store_true")
     return parser
@@ -223,7 +228,13 @@ def run_main(description: str, run, argv=None) -> int:
 
 def pipeline_from_args(args: argparse.Namespace) -> PipelineConfig:
     pipeline = load_pipeline_config(args.config)
-    given = {"data": args.data, "out": args.out, "workers": args.workers, "gpus_per_worker": args.gpus_per_worker, "lambda_fc": getattr(args, "lambda_fc", None)}
+    given = {
+        "data": args.data,
+        "out": args.out,
+        "workers": args.workers,
+        "gpus_per_worker": args.gpus_per_worker,
+        "lambda_fc": getattr(args, "lambda_fc", None),
+    }
     given.update({f"{split}_list": getattr(args, f"{split}_list", None) for split in ("train", "val", "test")})
     changes = {k: v for k, v in given.items() if v is not None}
     return replace(pipeline, **changes) if changes else pipeline

@@ -188,7 +188,11 @@ class PipelineConfig:
         backbone = configs["pretrain"].model.name
         for stage in ("posttrain",):
             if configs[stage].model.name != backbone:
-                raise ConfigError(f"stages.{stage}.model.name", f"the pre-trained backbone {backbone!r} (it starts from that model)", repr(configs[stage].model.name))
+                raise ConfigError(
+                    f"stages.{stage}.model.name",
+                    f"the pre-trained backbone {backbone!r} (it starts from that model)",
+                    repr(configs[stage].model.name),
+                )
         from umvs.models.outputs import stage_scales
 
         if self.label.cascade != "full" and len(stage_scales(backbone)) == 1:

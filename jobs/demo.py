@@ -49,7 +49,9 @@ def run(out_dir: Path, preset: str = "default", data: str | None = None, workers
         # Your images keep their size up to USER_DATA_MAX_SIZE (the synthetic preset's
         # 160x128 would squash a 4:3 photo into a few dozen depth pixels).
         size = {"max_size": list(USER_DATA_MAX_SIZE)}
-        changes["stages"] = {stage: {"data": {"train": size, "val": size}} for stage in ("flow", "pretrain", "posttrain", "supervised", "semisupervised")}
+        changes["stages"] = {
+            stage: {"data": {"train": size, "val": size}} for stage in ("flow", "pretrain", "posttrain", "supervised", "semisupervised")
+        }
     if workers is not None:
         changes["workers"] = workers
     outcome = pipeline_job.run(replace(pipeline, **changes), address=address)

@@ -23,17 +23,17 @@ from jobs.config import PipelineConfig
 from jobs.stage import record
 from umvs.config import from_dict, replace, to_dict
 from umvs.data.datasets import build_dataset
+from umvs.errors import UMVSError
 from umvs.eval.depth_metrics import depth_errors
 from umvs.eval.fusion import fuse_scene, write_depth_predictions
 from umvs.eval.plots import depth_panel, plot_sparsification
 from umvs.eval.pointcloud import dtu_metrics
-from umvs.errors import UMVSError
 from umvs.eval.uncertainty import sparsification
 from umvs.io.layouts import scan_number
 from umvs.models.mc_dropout import mc_sample
 from umvs.models.outputs import at_scale
-from umvs.train.loading import load_model
 from umvs.train.config import TrainConfig
+from umvs.train.loading import load_model
 from umvs.train.stages import GT_SCALE, make_task
 from umvs.train.tracking import MLflowTracker, close_run, open_run
 
@@ -61,7 +61,13 @@ def evaluate_model(pipeline: PipelineConfig, name: str, checkpoint: str, *, pare
     scans = stage_config(pipeline, "pretrain").data.test
     data = train_config.data
     dataset_config = replace(
-        data.test or data.val or data.train, root=str(paths.test_root), layout="test", scans=scans.scans, scan_list=scans.scan_list, load_gt=True, num_views=settings.num_views
+        data.test or data.val or data.train,
+        root=str(paths.test_root),
+        layout="test",
+        scans=scans.scans,
+        scan_list=scans.scan_list,
+        load_gt=True,
+        num_views=settings.num_views,
     )
     if settings.scans is not None:
         dataset_config = replace(dataset_config, scans=settings.scans)
@@ -69,7 +75,15 @@ def evaluate_model(pipeline: PipelineConfig, name: str, checkpoint: str, *, pare
     task = make_task(train_config)
     predictions = out_paths(pipeline).predictions(name)
     uri = tracking_uri(pipeline)
-    run_id = open_run(uri, pipeline.experiment, run_name(pipeline, f"evaluate-{name}"), "evaluate", {"model": name, "checkpoint": checkpoint, "evaluate": to_dict(settings)}, tags={"umvs.evaluated_model": name}, parent_run_id=parent_run_id)
+    run_id = open_run(
+        uri,
+        pipeline.experiment,
+        run_name(pipeline, f"evaluate-{name}"),
+        "evaluate",
+        {"model": name, "checkpoint": checkpoint, "evaluate": to_dict(settings)},
+        tags={"umvs.evaluated_model": name},
+        parent_run_id=parent_run_id,
+    )
     tracker = MLflowTracker(uri, run_id)
     status = "FAILED"
     try:
@@ -80,7 +94,9 @@ def evaluate_model(pipeline: PipelineConfig, name: str, checkpoint: str, *, pare
             curve = sparsification(np.concatenate(scored["errors"]), np.concatenate(scored["uncertainty"]))
             metrics["ause"] = float(curve["ause"])
             with tempfile.TemporaryDirectory() as folder:
-                plot = plot_sparsification({f"{name}: U (Eq. 10)": curve}, Path(folder) / f"sparsification_{name}.png", title=f"Sparsification, {name}")
+                plot = plot_sparsification(
+                    {f"{name}: U (Eq. 10)": curve}, Path(folder) / f"sparsification_{name}.png", title=f"Sparsification, {name}"
+                )
                 tracker.log_artifact(plot, "plots")
         metrics["seconds"] = round(time.perf_counter() - started, 1)
         tracker.log_metrics({k: v for k, v in metrics.items() if isinstance(v, (int, float))}, step=0)
@@ -151,7 +167,9 @@ def fuse_and_score(pipeline: PipelineConfig, scans, predictions: Path, paths, tr
             tracker.log_artifact(fused["ply_path"], "point_clouds")
         if paths.eval_root is not None and fused["num_points"]:
             try:
-                scores = dtu_metrics(fused["points"], scan_number(scan), paths.eval_root, pipeline.evaluate.dtu, name=str(fused["ply_path"]))
+                scores = dtu_metrics(
+                    fused["points"], scan_number(scan), paths.eval_root, pipeline.evaluate.dtu, name=str(fused["ply_path"])
+                )
             except UMVSError as exc:  # e.g. a poor model's few points all outside the observed volume
                 log.warning("no DTU metrics for %s: %s", scan, exc)
                 per_scan["unscored_scans"].append(scan)

@@ -1,7 +1,7 @@
 """Stage 0: RGB2Flow (PWC-Lite) trained without labels, then the flow cache.
 
-    python -m jobs.flow --config tiny_cpu
-    ray job submit --working-dir . -- python -m jobs.flow --config mvsnet_dtu
+python -m jobs.flow --config tiny_cpu
+ray job submit --working-dir . -- python -m jobs.flow --config mvsnet_dtu
 """
 
 from __future__ import annotations
@@ -16,10 +16,11 @@ from jobs.stage import record, run_stage
 from umvs.config import replace
 from umvs.data.datasets import build_dataset
 from umvs.io.flowcache import FlowCache
-from umvs.train.checkpoint import checkpoint_hash
-from umvs.train.loading import load_model
 from umvs.models.outputs import flow_scale
+from umvs.train.checkpoint import checkpoint_hash
 from umvs.train.flows import build_flow_cache
+from umvs.train.loading import load_model
+
 
 def run(pipeline: PipelineConfig, *, parent_run_id: str | None = None, address: str | None = None) -> dict:
     outcome = run_stage(pipeline, "flow", parent_run_id=parent_run_id, address=address)
@@ -40,7 +41,9 @@ def ensure_flow_cache(pipeline: PipelineConfig, checkpoint: str):
     flow_model = load_model(checkpoint, kind="flow", tracking_uri=tracking_uri(pipeline)).model
     flow_model.to("cuda" if torch.cuda.is_available() else "cpu")
     print(f"[flow] caching flows of every training pair into {root}", flush=True)
-    build_flow_cache(flow_model, build_dataset(replace(train, load_gt=False)), str(root), flow_scale(config.model.name), model_hash=model_hash)
+    build_flow_cache(
+        flow_model, build_dataset(replace(train, load_gt=False)), str(root), flow_scale(config.model.name), model_hash=model_hash
+    )
     return root
 
 

@@ -14,7 +14,15 @@ from jobs.config import PipelineConfig
 from jobs.stage import record
 from labeling.job import run_label_job
 
-def run(pipeline: PipelineConfig, checkpoint: str, *, parent_run_id: str | None = None, address: str | None = None, model_run_id: str | None = None) -> dict:
+
+def run(
+    pipeline: PipelineConfig,
+    checkpoint: str,
+    *,
+    parent_run_id: str | None = None,
+    address: str | None = None,
+    model_run_id: str | None = None,
+) -> dict:
     paths = data_paths(pipeline)
     label = pipeline.label
     started = time.perf_counter()
@@ -40,7 +48,12 @@ def run(pipeline: PipelineConfig, checkpoint: str, *, parent_run_id: str | None 
         model_run_id=model_run_id,
         parent_run_id=parent_run_id,
     )
-    outcome = {"label_set": str(out_paths(pipeline).labels), "run_id": result.run_id, "seconds": round(time.perf_counter() - started, 1), "summary": result.summary()}
+    outcome = {
+        "label_set": str(out_paths(pipeline).labels),
+        "run_id": result.run_id,
+        "seconds": round(time.perf_counter() - started, 1),
+        "summary": result.summary(),
+    }
     record(pipeline, "label", outcome)
     print(f"[label] done in {outcome['seconds']:.0f}s: {outcome['summary']}", flush=True)
     return outcome

@@ -12,7 +12,17 @@ import sys
 import time
 
 from jobs import evaluate, flow, label, posttrain, pretrain
-from jobs.common import config_params, data_paths, job_parser, out_paths, pipeline_from_args, run_name, setup_logging, tracking_uri, write_json
+from jobs.common import (
+    config_params,
+    data_paths,
+    job_parser,
+    out_paths,
+    pipeline_from_args,
+    run_name,
+    setup_logging,
+    tracking_uri,
+    write_json,
+)
 from jobs.config import PipelineConfig
 from jobs.stage import run_stage
 from umvs.train.tracking import close_run, open_run
@@ -33,7 +43,13 @@ def run(pipeline: PipelineConfig, *, address: str | None = None) -> dict:
         status = "FINISHED"
     finally:
         close_run(uri, parent, status)
-    outcome = {"steps": steps, "evaluation": steps.get("evaluate", {}), "seconds": round(time.perf_counter() - started, 1), "parent_run_id": parent, "tracking_uri": uri}
+    outcome = {
+        "steps": steps,
+        "evaluation": steps.get("evaluate", {}),
+        "seconds": round(time.perf_counter() - started, 1),
+        "parent_run_id": parent,
+        "tracking_uri": uri,
+    }
     write_json(out_paths(pipeline).root / "pipeline.json", outcome)
     return outcome
 
@@ -46,10 +62,22 @@ def run_steps(pipeline: PipelineConfig, parent: str, address: str | None) -> dic
     if "pretrain" in wanted:
         steps["pretrain"] = pretrain.run(pipeline, parent_run_id=parent, address=address, flow_run_id=steps.get("flow", {}).get("run_id"))
     if "label" in wanted and "pretrain" in steps:
-        steps["label"] = label.run(pipeline, steps["pretrain"]["checkpoint"], parent_run_id=parent, address=address, model_run_id=steps["pretrain"].get("run_id"))
+        steps["label"] = label.run(
+            pipeline, steps["pretrain"]["checkpoint"], parent_run_id=parent, address=address, model_run_id=steps["pretrain"].get("run_id")
+        )
     if "posttrain" in wanted and "label" in steps:
-        lineage = {"umvs.pretrain_run": steps["pretrain"].get("run_id"), "umvs.label_run": steps["label"].get("run_id"), "umvs.label_set": steps["label"]["label_set"]}
-        steps["posttrain"] = posttrain.run(pipeline, steps["pretrain"]["checkpoint"], parent_run_id=parent, address=address, lineage={k: v for k, v in lineage.items() if v})
+        lineage = {
+            "umvs.pretrain_run": steps["pretrain"].get("run_id"),
+            "umvs.label_run": steps["label"].get("run_id"),
+            "umvs.label_set": steps["label"]["label_set"],
+        }
+        steps["posttrain"] = posttrain.run(
+            pipeline,
+            steps["pretrain"]["checkpoint"],
+            parent_run_id=parent,
+            address=address,
+            lineage={k: v for k, v in lineage.items() if v},
+        )
     if "supervised" in wanted and has_ground_truth(pipeline):
         steps["supervised"] = run_stage(pipeline, "supervised", parent_run_id=parent, address=address)
     if "evaluate" in wanted:

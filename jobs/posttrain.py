@@ -13,7 +13,14 @@ from jobs.config import PipelineConfig
 from jobs.stage import run_stage
 
 
-def run(pipeline: PipelineConfig, init_checkpoint: str, *, parent_run_id: str | None = None, address: str | None = None, lineage: dict | None = None) -> dict:
+def run(
+    pipeline: PipelineConfig,
+    init_checkpoint: str,
+    *,
+    parent_run_id: str | None = None,
+    address: str | None = None,
+    lineage: dict | None = None,
+) -> dict:
     changes = flow_cache_changes(pipeline, "posttrain")
     changes["data"] = {**changes.get("data", {}), "label_set": str(out_paths(pipeline).labels)}
     changes["init_checkpoint"] = init_checkpoint

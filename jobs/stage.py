@@ -23,7 +23,11 @@ def run_stage(pipeline: PipelineConfig, stage: str, *, parent_run_id: str | None
         log.info("%s: finished run found at %s, skipping", stage, done)
         return {**previous, "checkpoint": str(done), "skipped": True}
     started = time.perf_counter()
-    print(f"[{stage}] training {config.model.name if stage != 'flow' else 'PWC-Lite'} on {config.data.train.root} with {config.runtime.workers} worker(s)", flush=True)
+    print(
+        f"[{stage}] training {config.model.name if stage != 'flow' else 'PWC-Lite'} on {config.data.train.root} "
+        f"with {config.runtime.workers} worker(s)",
+        flush=True,
+    )
     result = train(config, address=address)
     outcome = {
         "checkpoint": str(result.checkpoint / "checkpoint.pt") if result.checkpoint else None,

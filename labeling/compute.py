@@ -31,7 +31,7 @@ import torch
 from umvs.config import from_dict
 from umvs.data.datasets import DatasetConfig, MVSDataset
 from umvs.errors import ConfigError, DatasetFormatError
-from umvs.io.labelset import SceneLabels, TENSOR_COLUMNS
+from umvs.io.labelset import TENSOR_COLUMNS, SceneLabels
 from umvs.losses.self_training import SelfTrainingConfig, uncertainty_mask
 from umvs.models import build_model, mc_sample
 from umvs.models.mc_dropout import CASCADE_MODES, DEFAULT_MEMORY_BUDGET, DEFAULT_SAMPLES
@@ -84,7 +84,9 @@ def view_seed(label_seed: int, scene: str, ref_view: int) -> int:
     return int.from_bytes(digest[:8], "little") >> 1
 
 
-def label_sample(model, sample: Mapping[str, Any], config: LabelConfig, seed: int, device: torch.device | str = "cpu") -> dict[str, np.ndarray]:
+def label_sample(
+    model, sample: Mapping[str, Any], config: LabelConfig, seed: int, device: torch.device | str = "cpu"
+) -> dict[str, np.ndarray]:
     """Label one dataset sample: ``T`` MC-Dropout passes, then Eq. 10 and Eq. 11.
 
     Args:
@@ -137,8 +139,16 @@ class MCLabeler:
     (the wall-clock time the worker finished loading).
     """
 
-    def __init__(self, model_name: str, backbone_config: Mapping, state_dict: Mapping[str, torch.Tensor], dataset_config: Mapping,
-                 label_config: Mapping, use_gpu: bool = False, threads: int = 1):
+    def __init__(
+        self,
+        model_name: str,
+        backbone_config: Mapping,
+        state_dict: Mapping[str, torch.Tensor],
+        dataset_config: Mapping,
+        label_config: Mapping,
+        use_gpu: bool = False,
+        threads: int = 1,
+    ):
         torch.set_num_threads(max(1, int(threads)))
         self.device = torch.device("cuda" if use_gpu else "cpu")
         model = build_model(model_name, dict(backbone_config))
@@ -150,15 +160,21 @@ class MCLabeler:
         self.ready_at = time.time()  # wall clock: when this worker could start labelling
 
     def __call__(self, batch: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
-        rows = [self.label_item(int(i), str(s), int(r), int(v)) for i, s, r, v in zip(batch["index"], batch["scene"], batch["ref_view"], batch["view_seed"])]
+        rows = [
+            self.label_item(int(i), str(s), int(r), int(v))
+            for i, s, r, v in zip(batch["index"], batch["scene"], batch["ref_view"], batch["view_seed"])
+        ]
         return _columns(rows)
 
     def label_item(self, index: int, scene: str, ref_view: int, seed: int) -> dict[str, Any]:
         """One row for dataset item ``index`` (which must be ``(scene, ref_view)``)."""
         item = self.dataset.items[index] if 0 <= index < len(self.dataset.items) else None
         if item is None or item.scene != scene or item.ref_view != ref_view:
-            raise DatasetFormatError(self.dataset.config.root, f"item {index} to be scene {scene}, reference view {ref_view} (the data changed while labelling)",
-                                     found=None if item is None else f"{item.scene}, view {item.ref_view}")
+            raise DatasetFormatError(
+                self.dataset.config.root,
+                f"item {index} to be scene {scene}, reference view {ref_view} (the data changed while labelling)",
+                found=None if item is None else f"{item.scene}, view {item.ref_view}",
+            )
         started = time.perf_counter()
         sample = self.dataset[index]
         maps = label_sample(self.model, sample, self.config, seed, self.device)
@@ -203,8 +219,11 @@ def split_rows(batch: Mapping[str, np.ndarray]) -> list[dict[str, Any]]:
 
 def rows_to_scene_labels(scene: str, rows: Sequence[Mapping[str, Any]], config: LabelConfig, checkpoint_hash: str) -> SceneLabels:
     """The rows of one scene (any order) → :class:`~umvs.io.labelset.SceneLabels`."""
+
     def maps(name: str) -> np.ndarray:
-        return np.stack([np.frombuffer(row[name], dtype=TENSOR_COLUMNS[name]).reshape(int(row["height"]), int(row["width"])) for row in rows])
+        return np.stack(
+            [np.frombuffer(row[name], dtype=TENSOR_COLUMNS[name]).reshape(int(row["height"]), int(row["width"])) for row in rows]
+        )
 
     shapes = {(int(row["height"]), int(row["width"])) for row in rows}
     if len(shapes) != 1:

@@ -41,16 +41,16 @@ from typing import Any, Mapping
 
 import numpy as np
 
+from labeling.compute import LabelConfig, MCLabeler, rows_to_scene_labels, split_rows, view_seed
+from labeling.model import LabelModel, load_label_model, resolve_checkpoint
+from labeling.report import HISTOGRAM_EDGES, histogram_figure, map_images, total_histogram, uncertainty_histogram
 from umvs.config import from_dict, to_dict
 from umvs.data.datasets import DTU_STANDARD_LIGHT, DatasetConfig, MVSDataset, dataset_summary
-from umvs.models.outputs import stage_scales
 from umvs.errors import ConfigError, DatasetFormatError, UMVSError
 from umvs.io import labelset
 from umvs.io.layouts import DTUTrainLayout
 from umvs.io.pairs import read_pairs
-from labeling.compute import LabelConfig, MCLabeler, rows_to_scene_labels, split_rows, view_seed
-from labeling.model import LabelModel, load_label_model, resolve_checkpoint
-from labeling.report import HISTOGRAM_EDGES, histogram_figure, map_images, total_histogram, uncertainty_histogram
+from umvs.models.outputs import stage_scales
 
 __all__ = ["CRASH_EXIT_CODE", "LabelJobResult", "label_dataset_config", "label_identity", "run_label_job"]
 
@@ -62,7 +62,17 @@ DEFAULT_EXPERIMENT = "umvs"
 #: Reference + source views when neither the caller nor the checkpoint says (MVSNet's test setting).
 DEFAULT_NUM_VIEWS = 5
 #: Dataset fields a label job takes from the checkpoint's training data config.
-INHERITED_DATA_FIELDS = ("num_views", "num_depths", "interval_scale", "resize_to", "max_size", "divisible_by", "num_stages", "stage_scales", "repeat_sources")
+INHERITED_DATA_FIELDS = (
+    "num_views",
+    "num_depths",
+    "interval_scale",
+    "resize_to",
+    "max_size",
+    "divisible_by",
+    "num_stages",
+    "stage_scales",
+    "repeat_sources",
+)
 #: Dataset fields that do not change any label's content (left out of the identity, so
 #: a label set can grow by scenes and follow its data to another folder).
 NON_CONTENT_DATA_FIELDS = ("root", "scans", "scan_list", "seed", "load_gt")
@@ -111,12 +121,20 @@ class LabelJobResult:
     def summary(self) -> dict[str, Any]:
         """Plain figures for a CLI to print (no manifest)."""
         return {
-            "label_set": str(self.root), "label_set_id": self.label_set_id, "run_id": self.run_id,
-            "scenes_labelled": len(self.labelled), "scenes_skipped": len(self.skipped), "views": self.views,
-            "rows": self.manifest.get("num_rows"), "complete": self.manifest.get("complete"),
+            "label_set": str(self.root),
+            "label_set_id": self.label_set_id,
+            "run_id": self.run_id,
+            "scenes_labelled": len(self.labelled),
+            "scenes_skipped": len(self.skipped),
+            "views": self.views,
+            "rows": self.manifest.get("num_rows"),
+            "complete": self.manifest.get("complete"),
             "content_checksum": self.manifest.get("content_checksum"),
-            "wall_s": round(self.wall_s, 3), "startup_s": round(self.startup_s, 3),
-            "views_per_s": round(self.views_per_s, 4), "steady_views_per_s": round(self.steady_views_per_s, 4), "workers": self.workers,
+            "wall_s": round(self.wall_s, 3),
+            "startup_s": round(self.startup_s, 3),
+            "views_per_s": round(self.views_per_s, 4),
+            "steady_views_per_s": round(self.steady_views_per_s, 4),
+            "workers": self.workers,
         }
 
 
@@ -196,7 +214,9 @@ def run_label_job(
     finally:
         resolved.cleanup()
     if label_config.cascade != "full" and label_model.name != "casmvsnet":
-        raise ConfigError("cascade", f"'full' for a {label_model.name} checkpoint (only CasMVSNet has later stages)", repr(label_config.cascade))
+        raise ConfigError(
+            "cascade", f"'full' for a {label_model.name} checkpoint (only CasMVSNet has later stages)", repr(label_config.cascade)
+        )
     model_run_id = model_run_id or resolved.run_id
     dataset_config = label_dataset_config(data, label_model, dataset_overrides)
     dataset = MVSDataset(dataset_config)  # raises naming a missing image / cam file
@@ -205,18 +225,51 @@ def run_label_job(
     manifest = labelset.open_label_set(
         root,
         identity,
-        config={"label": to_dict(label_config), "dataset": to_dict(dataset_config), "model": identity["model"], "histogram_edges_log10": list(HISTOGRAM_EDGES)},
-        checkpoint={"spec": str(checkpoint), "hash": label_model.checkpoint_hash, "run_id": model_run_id, "aleatoric_trained": label_model.aleatoric_trained},
+        config={
+            "label": to_dict(label_config),
+            "dataset": to_dict(dataset_config),
+            "model": identity["model"],
+            "histogram_edges_log10": list(HISTOGRAM_EDGES),
+        },
+        checkpoint={
+            "spec": str(checkpoint),
+            "hash": label_model.checkpoint_hash,
+            "run_id": model_run_id,
+            "aleatoric_trained": label_model.aleatoric_trained,
+        },
         expected_scenes=dict(collections.Counter(item.scene for item in dataset.items)),
     )
     manifest = _clean_partial(root, manifest)
-    job = _Job(root, manifest, dataset, label_model, label_config, progress=progress, sample_images=sample_images, crash_after_scenes=crash_after_scenes)
-    job.open_tracking(tracking_uri, experiment, run_name, model_run_id, parent_run_id, params={
-        "label": to_dict(label_config), "dataset": dataset_summary_params(dataset), "model": identity["model"],
-        "execution": {"workers": workers, "gpus_per_worker": gpus_per_worker, "cpus_per_worker": cpus_per_worker,
-                      "threads_per_worker": threads_per_worker, "batch_size": batch_size},
-        "checkpoint": {"spec": str(checkpoint), "hash": label_model.checkpoint_hash},
-    })
+    job = _Job(
+        root,
+        manifest,
+        dataset,
+        label_model,
+        label_config,
+        progress=progress,
+        sample_images=sample_images,
+        crash_after_scenes=crash_after_scenes,
+    )
+    job.open_tracking(
+        tracking_uri,
+        experiment,
+        run_name,
+        model_run_id,
+        parent_run_id,
+        params={
+            "label": to_dict(label_config),
+            "dataset": dataset_summary_params(dataset),
+            "model": identity["model"],
+            "execution": {
+                "workers": workers,
+                "gpus_per_worker": gpus_per_worker,
+                "cpus_per_worker": cpus_per_worker,
+                "threads_per_worker": threads_per_worker,
+                "batch_size": batch_size,
+            },
+            "checkpoint": {"spec": str(checkpoint), "hash": label_model.checkpoint_hash},
+        },
+    )
     try:
         if job.pending_scenes:
             started_ray = _ensure_ray(address)
@@ -233,7 +286,9 @@ def run_label_job(
         raise
 
 
-def label_dataset_config(data: str | os.PathLike | DatasetConfig, label_model: LabelModel, overrides: Mapping[str, Any] | None = None) -> DatasetConfig:
+def label_dataset_config(
+    data: str | os.PathLike | DatasetConfig, label_model: LabelModel, overrides: Mapping[str, Any] | None = None
+) -> DatasetConfig:
     """The dataset config a label job reads: ``data`` as given, or a folder with the
     layout detected and the checkpoint's training data settings; then ``overrides``.
     Ground truth is never loaded; the DTU training layout uses one light (DTU's
@@ -266,7 +321,9 @@ def label_dataset_config(data: str | os.PathLike | DatasetConfig, label_model: L
     return config
 
 
-def label_identity(label_model: LabelModel, dataset_config: DatasetConfig, label_config: LabelConfig, device: str = "cpu") -> dict[str, Any]:
+def label_identity(
+    label_model: LabelModel, dataset_config: DatasetConfig, label_config: LabelConfig, device: str = "cpu"
+) -> dict[str, Any]:
     """What makes two label sets the same: schema, checkpoint weights, model config,
     T / seed / ξ, the device type (CUDA draws other dropout masks than the CPU from the
     same seeds), and the data settings that change labels (not the folder)."""
@@ -295,8 +352,17 @@ def dataset_summary_params(dataset: MVSDataset) -> dict[str, Any]:
 class _Job:
     """The driver's state: pending scenes, rows in flight, commits, tracking."""
 
-    def __init__(self, root: Path, manifest: dict, dataset: MVSDataset, label_model: LabelModel, label_config: LabelConfig,
-                 progress: bool, sample_images: int, crash_after_scenes: int | None):
+    def __init__(
+        self,
+        root: Path,
+        manifest: dict,
+        dataset: MVSDataset,
+        label_model: LabelModel,
+        label_config: LabelConfig,
+        progress: bool,
+        sample_images: int,
+        crash_after_scenes: int | None,
+    ):
         self.root, self.manifest, self.dataset = root, manifest, dataset
         self.label_model, self.label_config = label_model, label_config
         self.progress, self.sample_images, self.crash_after_scenes = progress, sample_images, crash_after_scenes
@@ -314,12 +380,24 @@ class _Job:
 
     # ----------------------------------------------------------------- tracking
 
-    def open_tracking(self, tracking_uri: str | None, experiment: str, run_name: str | None, model_run_id: str | None, parent_run_id: str | None, params: dict) -> None:
+    def open_tracking(
+        self,
+        tracking_uri: str | None,
+        experiment: str,
+        run_name: str | None,
+        model_run_id: str | None,
+        parent_run_id: str | None,
+        params: dict,
+    ) -> None:
         if not tracking_uri:
             return
         from umvs.train.tracking import MLflowTracker, open_run
 
-        tags = {"umvs.label_set_id": self.manifest["label_set_id"], "umvs.label_set": str(self.root), "umvs.checkpoint_hash": self.label_model.checkpoint_hash}
+        tags = {
+            "umvs.label_set_id": self.manifest["label_set_id"],
+            "umvs.label_set": str(self.root),
+            "umvs.checkpoint_hash": self.label_model.checkpoint_hash,
+        }
         if model_run_id:
             tags["umvs.model_run_id"] = model_run_id
         name = run_name or f"label-{self.manifest['label_set_id']}"
@@ -347,7 +425,12 @@ class _Job:
         cpus = _cpus_per_worker(ray.cluster_resources(), workers, gpus_per_worker, cpus_per_worker, threads)
         pending = set(self.pending_scenes)
         items = [
-            {"index": index, "scene": item.scene, "ref_view": item.ref_view, "view_seed": view_seed(self.label_config.seed, item.scene, item.ref_view)}
+            {
+                "index": index,
+                "scene": item.scene,
+                "ref_view": item.ref_view,
+                "view_seed": view_seed(self.label_config.seed, item.scene, item.ref_view),
+            }
             for index, item in enumerate(self.dataset.items)
             if item.scene in pending
         ]
@@ -378,7 +461,9 @@ class _Job:
         started, started_clock = time.perf_counter(), time.time()
         ready_at = float("inf")
         total = len(self.skipped) + len(self.pending_scenes)
-        with tqdm(total=total, initial=len(self.skipped), desc="label scenes", unit="scene", disable=not self.progress, file=sys.stderr) as bar:
+        with tqdm(
+            total=total, initial=len(self.skipped), desc="label scenes", unit="scene", disable=not self.progress, file=sys.stderr
+        ) as bar:
             try:
                 for batch in pipeline.iter_batches(batch_size=None, batch_format="numpy"):
                     if not self.first_row_s:
@@ -431,14 +516,17 @@ class _Job:
             return
         finite = np.isfinite(labels.uncertainty)
         step = len(self.manifest["scenes"])
-        self.tracker.log_metrics({
-            "scene_compute_s": seconds,
-            "scene_views": len(labels),
-            "scene_s_per_view": seconds / max(len(labels), 1),
-            "scene_mean_uncertainty": float(labels.uncertainty[finite].mean()) if finite.any() else float("nan"),
-            "scene_certain_fraction": float(labels.certain_mask.mean()),
-            "scene_mean_aleatoric_var": float(labels.aleatoric_var.mean()),
-        }, step=step)
+        self.tracker.log_metrics(
+            {
+                "scene_compute_s": seconds,
+                "scene_views": len(labels),
+                "scene_s_per_view": seconds / max(len(labels), 1),
+                "scene_mean_uncertainty": float(labels.uncertainty[finite].mean()) if finite.any() else float("nan"),
+                "scene_certain_fraction": float(labels.certain_mask.mean()),
+                "scene_mean_aleatoric_var": float(labels.aleatoric_var.mean()),
+            },
+            step=step,
+        )
         if len(self.labelled) <= self.sample_images:
             row = labels.row(int(labels.ref_view[0]))
             images = map_images(row["depth"], row["uncertainty"], row["certain_mask"], (row["depth_min"], row["depth_max"]))
@@ -457,17 +545,34 @@ class _Job:
         steady = self.views / steady_s if self.views and steady_s > 0 else 0.0
         if self.tracker is not None:
             counts = total_histogram(self.manifest["scenes"])
-            self.tracker.log_metrics({
-                "views_per_s": views_per_s, "steady_views_per_s": steady, "views": self.views, "wall_s": self.wall_s,
-                "first_row_s": self.first_row_s, "startup_s": self.startup_s,
-                "scenes_labelled": len(self.labelled), "scenes_skipped": len(self.skipped),
-                "label_set_rows": self.manifest["num_rows"], "workers_seen": len(self.workers),
-            }, step=len(self.manifest["scenes"]))
-            self.tracker.log_dict({"edges_log10": list(HISTOGRAM_EDGES), "total": counts,
-                                   "scenes": {s: r.get("u_hist") for s, r in sorted(self.manifest["scenes"].items())}}, "histograms/uncertainty.json")
+            self.tracker.log_metrics(
+                {
+                    "views_per_s": views_per_s,
+                    "steady_views_per_s": steady,
+                    "views": self.views,
+                    "wall_s": self.wall_s,
+                    "first_row_s": self.first_row_s,
+                    "startup_s": self.startup_s,
+                    "scenes_labelled": len(self.labelled),
+                    "scenes_skipped": len(self.skipped),
+                    "label_set_rows": self.manifest["num_rows"],
+                    "workers_seen": len(self.workers),
+                },
+                step=len(self.manifest["scenes"]),
+            )
+            self.tracker.log_dict(
+                {
+                    "edges_log10": list(HISTOGRAM_EDGES),
+                    "total": counts,
+                    "scenes": {s: r.get("u_hist") for s, r in sorted(self.manifest["scenes"].items())},
+                },
+                "histograms/uncertainty.json",
+            )
             self.tracker.log_image(histogram_figure(counts, f"label set {self.manifest['label_set_id']}"), "histograms/uncertainty.png")
             self.tracker.log_artifact(self.root / labelset.MANIFEST_FILE, "label_set")
-            self.tracker.set_tags({"umvs.label_set.complete": self.manifest["complete"], "umvs.label_set.checksum": self.manifest["content_checksum"]})
+            self.tracker.set_tags(
+                {"umvs.label_set.complete": self.manifest["complete"], "umvs.label_set.checksum": self.manifest["content_checksum"]}
+            )
             from umvs.train.tracking import close_run
 
             close_run(self.tracking_uri, self.run_id)
@@ -534,7 +639,12 @@ def _check_execution(workers, gpus, cpus, threads, batch_size, crash_after) -> N
     need(cpus is None or cpus > 0, "cpus_per_worker", "a positive number", cpus)
     need(isinstance(threads, int) and threads >= 1, "threads_per_worker", "an integer >= 1", threads)
     need(isinstance(batch_size, int) and batch_size >= 1, "batch_size", "an integer >= 1", batch_size)
-    need(crash_after is None or (isinstance(crash_after, int) and crash_after >= 1), "crash_after_scenes", "None or an integer >= 1", crash_after)
+    need(
+        crash_after is None or (isinstance(crash_after, int) and crash_after >= 1),
+        "crash_after_scenes",
+        "None or an integer >= 1",
+        crash_after,
+    )
 
 
 def _cpus_per_worker(resources: Mapping[str, float], workers: int, gpus: float, cpus: float | None, threads: int) -> float:

@@ -77,7 +77,7 @@ def map_images(depth: np.ndarray, uncertainty: np.ndarray, mask: np.ndarray, dep
         from umvs.eval.plots import DEPTH_CMAP, UNCERTAINTY_CMAP, colorize
     except ImportError:  # the evaluation package is optional here
         finite = log_u[np.isfinite(log_u)]
-        u_low, u_high = (np.percentile(finite, [2, 98]) if finite.size else (0.0, 1.0))
+        u_low, u_high = np.percentile(finite, [2, 98]) if finite.size else (0.0, 1.0)
         return {
             "depth": np.clip((depth - low) / max(high - low, 1e-12), 0.0, 1.0).astype(np.float32),
             "uncertainty": np.nan_to_num(np.clip((log_u - u_low) / max(u_high - u_low, 1e-12), 0.0, 1.0), nan=1.0).astype(np.float32),

@@ -6,12 +6,11 @@ import pytest
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
+from mvs_cases import random_inputs
 
 from umvs.errors import ConfigError, ShapeError
 from umvs.models import AleatoricNet, CasMVSNetConfig, MVSNetConfig, UncertaintyMVS, build_model
 from umvs.models.aleatoric import PAPER_CHANNELS
-
-from mvs_cases import random_inputs
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
@@ -62,10 +61,13 @@ def test_bad_image_shape():
         AleatoricNet()(torch.rand(1, 4, 8, 8))
 
 
-@pytest.mark.parametrize("name, config, num_depths, stride", [
-    ("mvsnet", MVSNetConfig(num_depths=8), 8, 4),
-    ("casmvsnet", CasMVSNetConfig(ndepths=(16, 8, 8)), 64, 1),
-])
+@pytest.mark.parametrize(
+    "name, config, num_depths, stride",
+    [
+        ("mvsnet", MVSNetConfig(num_depths=8), 8, 4),
+        ("casmvsnet", CasMVSNetConfig(ndepths=(16, 8, 8)), 64, 1),
+    ],
+)
 def test_wrapper_adds_log_var_at_the_depth_resolution(name, config, num_depths, stride):
     model = build_model(name, config).eval()
     assert isinstance(model, UncertaintyMVS)

@@ -19,8 +19,16 @@ from umvs.data.augment import (
 from umvs.errors import ConfigError, ShapeError
 
 V, H, W = 3, 32, 40
-ONLY_MASK = AugmentConfig(brightness=0.0, contrast=0.0, saturation=0.0, gamma_range=(1.0, 1.0), noise_std=0.0,
-                          mask_probability=1.0, mask_size_range=(0.25, 0.25), mask_fill=0.0)
+ONLY_MASK = AugmentConfig(
+    brightness=0.0,
+    contrast=0.0,
+    saturation=0.0,
+    gamma_range=(1.0, 1.0),
+    noise_std=0.0,
+    mask_probability=1.0,
+    mask_size_range=(0.25, 0.25),
+    mask_fill=0.0,
+)
 
 
 def _views(batch=None, seed=0):
@@ -109,15 +117,13 @@ class TestPhotometric:
 
     def test_jitter_ops_do_what_they_say(self):
         images, K = _views()
-        bright = AugmentConfig(brightness=0.5, contrast=0.0, saturation=0.0, gamma_range=(1.0, 1.0), noise_std=0.0,
-                               mask_probability=0.0)
+        bright = AugmentConfig(brightness=0.5, contrast=0.0, saturation=0.0, gamma_range=(1.0, 1.0), noise_std=0.0, mask_probability=0.0)
         out, _ = augment_views(images * 0.5, K, bright, seed=0)
         ratio = out / (images * 0.5)  # a single factor per view, in [0.5, 1.5]
         for view in range(V):
             assert torch.allclose(ratio[view], ratio[view].flatten()[0].expand_as(ratio[view]), atol=1e-5)
             assert 0.5 <= ratio[view].flatten()[0] <= 1.5
-        grey = AugmentConfig(brightness=0.0, contrast=0.0, saturation=0.0, gamma_range=(2.0, 2.0), noise_std=0.0,
-                             mask_probability=0.0)
+        grey = AugmentConfig(brightness=0.0, contrast=0.0, saturation=0.0, gamma_range=(2.0, 2.0), noise_std=0.0, mask_probability=0.0)
         assert torch.allclose(augment_views(images, K, grey, seed=0)[0], images**2, atol=1e-6)
 
     def test_errors(self):

@@ -7,14 +7,13 @@ from __future__ import annotations
 import pytest
 import torch
 import torch.nn.functional as F
+from mvs_cases import expand_architecture, random_inputs, random_state_dict, slanted_plane_scene
 
 from umvs.errors import ConfigError, ShapeError
 from umvs.models import CasMVSNet, CasMVSNetConfig, build_model, load_backbone_checkpoint
 from umvs.models.casmvsnet import centred_hypotheses, upsample_depth
 from umvs.models.dropout import dropout_layers
 from umvs.models.modules import DepthHypothesesError
-
-from mvs_cases import expand_architecture, random_inputs, random_state_dict, slanted_plane_scene
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 

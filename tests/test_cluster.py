@@ -172,7 +172,10 @@ def test_submit_cli_to_a_dead_address_exits_2_within_seconds():
     started = time.monotonic()
     done = subprocess.run(
         [sys.executable, "-m", "cluster.submit", "--address", f"127.0.0.1:{port}", "--", "python", "-c", "print(1)"],
-        cwd=REPO, capture_output=True, text=True, timeout=60,
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=60,
     )
     assert time.monotonic() - started < UNREACHABLE_LIMIT_S + 5.0  # + the interpreter's start
     assert done.returncode == 2
@@ -214,7 +217,11 @@ def _driver(cluster: LocalCluster, code: str, env: dict | None = None, timeout_s
     """Run ``code`` as a driver of ``cluster`` in its own process."""
     return subprocess.run(
         [sys.executable, "-c", textwrap.dedent(code), cluster.address],
-        env=cluster.driver_env() if env is None else env, capture_output=True, text=True, timeout=timeout_s, cwd=REPO,
+        env=cluster.driver_env() if env is None else env,
+        capture_output=True,
+        text=True,
+        timeout=timeout_s,
+        cwd=REPO,
     )
 
 
@@ -279,7 +286,9 @@ def test_jobs_api_is_installed():
 def test_submit_follows_a_job_to_success(cluster, tmp_path):
     (tmp_path / "hello.py").write_text("import sys\nprint('hello from the job', sys.argv[1])\n")
     out = io.StringIO()
-    result = submit(cluster.dashboard_url, ["python", "hello.py", "umvs"], working_dir=tmp_path, token=cluster.token, timeout_s=120, out=out)
+    result = submit(
+        cluster.dashboard_url, ["python", "hello.py", "umvs"], working_dir=tmp_path, token=cluster.token, timeout_s=120, out=out
+    )
     assert result["status"] == "SUCCEEDED"
     assert "hello from the job umvs" in result["logs_tail"] and "hello from the job umvs" in out.getvalue()
 
@@ -304,7 +313,14 @@ def test_submitted_job_runs_its_node_b_task_on_the_worker(cluster, tmp_path):
 
 def test_failing_job_raises_with_its_log_tail(cluster):
     with pytest.raises(JobFailedError) as caught:
-        submit(cluster.dashboard_url, ["python", "-c", "import sys; print('about to fail'); sys.exit(3)"], working_dir=None, token=cluster.token, timeout_s=120, out=io.StringIO())
+        submit(
+            cluster.dashboard_url,
+            ["python", "-c", "import sys; print('about to fail'); sys.exit(3)"],
+            working_dir=None,
+            token=cluster.token,
+            timeout_s=120,
+            out=io.StringIO(),
+        )
     assert caught.value.status == "FAILED"
     assert "about to fail" in caught.value.logs_tail and "about to fail" in str(caught.value)
 

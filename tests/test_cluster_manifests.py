@@ -33,7 +33,14 @@ def _launcher() -> dict:
 
 
 def _commands(config: dict) -> list[str]:
-    keys = ("initialization_commands", "setup_commands", "head_setup_commands", "worker_setup_commands", "head_start_ray_commands", "worker_start_ray_commands")
+    keys = (
+        "initialization_commands",
+        "setup_commands",
+        "head_setup_commands",
+        "worker_setup_commands",
+        "head_start_ray_commands",
+        "worker_start_ray_commands",
+    )
     return [command for key in keys for command in config.get(key, [])]
 
 
@@ -139,7 +146,9 @@ def test_kuberay_shared_volume_is_mounted_where_the_pipeline_writes(path):
         assert len(shared) == 1, f"{name}: the shared claim is not a volume"
         (container,) = pod["containers"]
         mounts = [m["mountPath"] for m in container["volumeMounts"] if m["name"] == shared[0]["name"]]
-        assert mounts and any(out.startswith(m.rstrip("/") + "/") for m in mounts), f"{name}: `out` ({out}) is not on the shared volume {mounts}"
+        assert mounts and any(out.startswith(m.rstrip("/") + "/") for m in mounts), (
+            f"{name}: `out` ({out}) is not on the shared volume {mounts}"
+        )
 
 
 def test_kuberay_manifests_track_the_installed_ray_and_one_image():

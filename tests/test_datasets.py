@@ -306,7 +306,7 @@ def test_dtu_raw_1600x1200_maps_are_halved_and_cropped(tmp_path):
     write_pfm(layout.depth_raw("scan1", 0), raw)
     dataset = MVSDataset(dtu_config(tmp_path, num_views=2, num_stages=3, divisible_by=32))
     sample = dataset[0]
-    expected = raw[88:88 + 1024:2, 160:160 + 1280:2]  # halve, then crop 44 rows and 80 columns
+    expected = raw[88 : 88 + 1024 : 2, 160 : 160 + 1280 : 2]  # halve, then crop 44 rows and 80 columns
     np.testing.assert_array_equal(sample["depth_gt_stages"][2].numpy(), expected)
     np.testing.assert_array_equal(sample["depth_gt"].numpy(), expected[::4, ::4])
     assert bool(sample["has_gt"]) and not bool(dataset[1]["has_gt"])

@@ -152,7 +152,10 @@ def scene(tmp_path_factory):
         write_cam(layout.cam(SCAN, view), camera)
         depths.append(depth)
         images.append(read_image(layout.image(SCAN, view)))  # what fusion will read (8 bit)
-    pairs = {ref: [(src, 1.0 / (1 + abs(src - ref))) for src in sorted(range(NUM_VIEWS), key=lambda s: abs(s - ref)) if src != ref] for ref in range(NUM_VIEWS)}
+    pairs = {
+        ref: [(src, 1.0 / (1 + abs(src - ref))) for src in sorted(range(NUM_VIEWS), key=lambda s: abs(s - ref)) if src != ref]
+        for ref in range(NUM_VIEWS)
+    }
     write_pairs(layout.pair_file(SCAN), pairs)
     # reference cloud: GT depth of every view at twice the resolution, back-projected
     stl = np.concatenate([_backproject(_render(c.scaled(2.0), 2 * WIDTH, 2 * HEIGHT)[0], c.scaled(2.0)) for c in cams])
@@ -160,7 +163,16 @@ def scene(tmp_path_factory):
     write_stl(eval_layout.stl(7), stl)
     write_obs_mask(eval_layout.obs_mask(7), _obs_mask(stl))
     write_plane(eval_layout.plane(7), np.array([0.0, 0.0, 1.0, -1.0]))  # above z = 1: the box, not the ground
-    return {"root": root, "layout": layout, "cams": cams, "depths": depths, "images": images, "pairs": pairs, "stl": stl, "eval": root / "eval"}
+    return {
+        "root": root,
+        "layout": layout,
+        "cams": cams,
+        "depths": depths,
+        "images": images,
+        "pairs": pairs,
+        "stl": stl,
+        "eval": root / "eval",
+    }
 
 
 def _write_gt_predictions(out, scene, scale=1, confidence=1.0):
@@ -231,10 +243,15 @@ def test_in_memory_fusion_matches_disk_fusion(scene, tmp_path):
 
 
 def _pair_tensors(scene, ref, src):
-    as_t = lambda a: torch.from_numpy(np.asarray(a, dtype=np.float64))[None]
+    def as_t(a):
+        return torch.from_numpy(np.asarray(a, dtype=np.float64))[None]
+
     cam_r, cam_s = scene["cams"][ref], scene["cams"][src]
     return (
-        as_t(scene["depths"][ref]), as_t(cam_r.K), as_t(scene["depths"][src]), as_t(cam_s.K),
+        as_t(scene["depths"][ref]),
+        as_t(cam_r.K),
+        as_t(scene["depths"][src]),
+        as_t(cam_s.K),
         relative_transform(as_t(cam_r.world_to_cam), as_t(cam_s.world_to_cam)),
     )
 

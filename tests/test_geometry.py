@@ -122,7 +122,9 @@ class TestPlaneSweep:
         volume = geometry.homography_warp(scene["src_img"][None], K, K, ref_to_src, hypotheses)
         assert volume.shape == (1, 3, 3, 24, 32)
         for i, d in enumerate(hypotheses[0]):
-            warped, _ = geometry.inverse_warp(scene["src_img"][None], torch.full((1, 24, 32), float(d), dtype=torch.float64), K, K, ref_to_src)
+            warped, _ = geometry.inverse_warp(
+                scene["src_img"][None], torch.full((1, 24, 32), float(d), dtype=torch.float64), K, K, ref_to_src
+            )
             assert torch.allclose(volume[:, :, i], warped, atol=1e-9)
 
     def test_homography_warp_identity_for_same_camera(self, scene):
@@ -145,7 +147,9 @@ class TestPlaneSweep:
         K = _intrinsics(8, 6, 5.0).unsqueeze(0)
         flip = torch.eye(4, dtype=torch.float64)
         flip[0, 0] = flip[2, 2] = -1.0  # source camera looks the other way
-        volume = geometry.homography_warp(torch.ones(1, 1, 6, 8, dtype=torch.float64), K, K, flip.unsqueeze(0), torch.tensor([[5.0]], dtype=torch.float64))
+        volume = geometry.homography_warp(
+            torch.ones(1, 1, 6, 8, dtype=torch.float64), K, K, flip.unsqueeze(0), torch.tensor([[5.0]], dtype=torch.float64)
+        )
         assert volume.abs().max() == 0
 
 
@@ -157,7 +161,9 @@ class TestDepthToFlow:
         _, depth = _render_plane(ref, K, height, width)
         flow = geometry.depth_to_flow(depth[None], K[None], K[None], geometry.relative_transform(ref, src)[None])
         # Independent route: world points from the ref camera, projected by src's P = K [R|t].
-        world = torch.linalg.inv(ref) @ torch.cat([geometry.backproject(depth[None], K[None]).reshape(3, -1), torch.ones(1, height * width, dtype=torch.float64)])
+        world = torch.linalg.inv(ref) @ torch.cat(
+            [geometry.backproject(depth[None], K[None]).reshape(3, -1), torch.ones(1, height * width, dtype=torch.float64)]
+        )
         projected = K @ (src @ world)[:3]
         expected = projected[:2] / projected[2:] - geometry.pixel_grid(height, width, dtype=torch.float64)[:2]
         assert torch.allclose(flow[0].reshape(2, -1), expected, atol=1e-8)

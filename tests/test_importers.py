@@ -48,7 +48,6 @@ SETS = sorted(README_BBOX)
 SAME_POSITION_DEG = 1.0
 
 
-
 # ------------------------------------------------------------------ helpers
 
 
@@ -202,8 +201,14 @@ def test_middlebury_images_copied_and_mapped(imported):
 def test_middlebury_world_scale_and_user_bbox(tmp_path, imported):
     out, _ = imported
     box = np.array(README_BBOX["templeSparseRing"])
-    summary = import_middlebury(MIDDLEBURY / "templeSparseRing" / "templeSR_par.txt", tmp_path, bbox=box.reshape(-1), world_scale=1000.0,
-                                scene="temple_mm", num_sources=4)
+    summary = import_middlebury(
+        MIDDLEBURY / "templeSparseRing" / "templeSR_par.txt",
+        tmp_path,
+        bbox=box.reshape(-1),
+        world_scale=1000.0,
+        scene="temple_mm",
+        num_sources=4,
+    )
     for vid in range(16):
         metres = read_cam(Layout(out).cam("templeSparseRing", vid))
         mm = read_cam(Layout(tmp_path).cam("temple_mm", vid))
@@ -403,8 +408,12 @@ def test_colmap_without_points_uses_poses_and_bbox(colmap_model, tmp_path):
     sparse, images_dir, points, truth = colmap_model
     (sparse / "points3D.txt").unlink()
     (sparse / "images.txt").write_text(
-        "\n".join(line if i % 2 == 0 else "" for i, line in enumerate(
-            [l for l in (sparse / "images.txt").read_text().splitlines() if not l.startswith("#")])) + "\n")
+        "\n".join(
+            line if i % 2 == 0 else ""
+            for i, line in enumerate([row for row in (sparse / "images.txt").read_text().splitlines() if not row.startswith("#")])
+        )
+        + "\n"
+    )
     with pytest.raises(DatasetFormatError, match="points3D.txt"):
         import_colmap(sparse, images_dir, tmp_path / "out")
     box = np.stack([points.min(axis=0), points.max(axis=0)])
@@ -589,7 +598,9 @@ def test_neus_bad_inputs(neus_case, tmp_path):
 def test_decompose_projection_recovers_K_R_t(scale):
     rng = np.random.default_rng(7)
     for rotation in Rotation.random(4, random_state=2).as_matrix():
-        K = np.array([[rng.uniform(50, 2000), rng.uniform(-1, 1), rng.uniform(0, 640)], [0, rng.uniform(50, 2000), rng.uniform(0, 480)], [0, 0, 1]])
+        K = np.array(
+            [[rng.uniform(50, 2000), rng.uniform(-1, 1), rng.uniform(0, 640)], [0, rng.uniform(50, 2000), rng.uniform(0, 480)], [0, 0, 1]]
+        )
         translation = rng.normal(size=3)
         K_back, world_to_cam = decompose_projection(scale * K @ np.hstack([rotation, translation[:, None]]))
         np.testing.assert_allclose(K_back, K, rtol=1e-9, atol=1e-9)

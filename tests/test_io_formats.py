@@ -59,14 +59,20 @@ def test_cam_write_read_identity(tmp_path, depth_fields):
     np.testing.assert_array_equal(back.world_to_cam, camera.world_to_cam)
     np.testing.assert_array_equal(back.K, camera.K)
     assert (back.depth_min, back.depth_interval, back.depth_num, back.depth_max_given) == (
-        camera.depth_min, camera.depth_interval, camera.depth_num, camera.depth_max_given)
+        camera.depth_min,
+        camera.depth_interval,
+        camera.depth_num,
+        camera.depth_max_given,
+    )
     assert back.depth_max == camera.depth_max
 
 
 def test_cam_reads_mvsnet_file_and_scales(tmp_path):
-    text = ("extrinsic\n0.970263 0.00747983 0.241939 -191.02\n-0.0147429 0.999493 0.0282234 3.28832\n"
-            "-0.241605 -0.030951 0.969881 22.5401\n0.0 0.0 0.0 1.0\n\nintrinsic\n361.54125 0.0 82.900625\n"
-            "0.0 360.3975 66.383875\n0.0 0.0 1.0\n\n425.0 2.5\n")
+    text = (
+        "extrinsic\n0.970263 0.00747983 0.241939 -191.02\n-0.0147429 0.999493 0.0282234 3.28832\n"
+        "-0.241605 -0.030951 0.969881 22.5401\n0.0 0.0 0.0 1.0\n\nintrinsic\n361.54125 0.0 82.900625\n"
+        "0.0 360.3975 66.383875\n0.0 0.0 1.0\n\n425.0 2.5\n"
+    )
     camera = read_cam(atomic_write_text(tmp_path / "00000000_cam.txt", text))
     assert camera.depth_max == 425.0 + 2.5 * 191  # 192 planes when the file gives no count
     assert camera.scaled(4.0).K[0, 0] == 4 * 361.54125 and camera.scaled(4.0).K[2, 2] == 1.0
@@ -113,8 +119,11 @@ def test_pairs_write_read_identity_any_score(tmp_path):
     """Scores as view_selection computes them (any float) must come back exactly.
     Fails while umvs/io/pairs.py writes them with ``{score:.6g}``."""
     scores = RNG.uniform(0, 5000, size=6)
-    pairs = {0: [(1, float(scores[0])), (2, float(scores[1]))], 1: [(0, float(scores[2])), (2, float(scores[3]))],
-             2: [(0, float(scores[4])), (1, float(scores[5]))]}
+    pairs = {
+        0: [(1, float(scores[0])), (2, float(scores[1]))],
+        1: [(0, float(scores[2])), (2, float(scores[3]))],
+        2: [(0, float(scores[4])), (1, float(scores[5]))],
+    }
     assert read_pairs(write_pairs(tmp_path / "pair.txt", pairs)) == pairs
 
 
@@ -235,10 +244,12 @@ def test_ply_binary_with_and_without_colours(tmp_path):
 
 
 def test_ply_ascii_with_faces(tmp_path):
-    text = ("ply\nformat ascii 1.0\ncomment made by hand\nelement vertex 3\nproperty float x\nproperty float y\n"
-            "property float z\nproperty float nx\nproperty uchar red\nproperty uchar green\nproperty uchar blue\n"
-            "element face 1\nproperty list uchar int vertex_indices\nend_header\n"
-            "0 1 2 0.5 255 0 0\n3.5 4 5 0.5 0 255 0\n-6 7 8.25 0.5 0 0 255\n3 0 1 2\n")
+    text = (
+        "ply\nformat ascii 1.0\ncomment made by hand\nelement vertex 3\nproperty float x\nproperty float y\n"
+        "property float z\nproperty float nx\nproperty uchar red\nproperty uchar green\nproperty uchar blue\n"
+        "element face 1\nproperty list uchar int vertex_indices\nend_header\n"
+        "0 1 2 0.5 255 0 0\n3.5 4 5 0.5 0 255 0\n-6 7 8.25 0.5 0 0 255\n3 0 1 2\n"
+    )
     (tmp_path / "a.ply").write_text(text)
     xyz, rgb = read_ply(tmp_path / "a.ply")
     np.testing.assert_array_equal(xyz, [[0, 1, 2], [3.5, 4, 5], [-6, 7, 8.25]])
@@ -251,8 +262,10 @@ def test_ply_big_endian_and_face_element_after_vertices(tmp_path):
     vertices["x"], vertices["y"], vertices["z"] = xyz.T
     vertices["quality"] = 1.0
     faces = np.array([3, 0, 0, 0, 0, 0, 0, 0, 1, 0, 0, 0, 2], dtype=np.uint8).tobytes()
-    header = ("ply\nformat binary_big_endian 1.0\nelement vertex 4\nproperty double x\nproperty double y\n"
-              "property double z\nproperty float quality\nelement face 1\nproperty list uchar int vertex_indices\nend_header\n")
+    header = (
+        "ply\nformat binary_big_endian 1.0\nelement vertex 4\nproperty double x\nproperty double y\n"
+        "property double z\nproperty float quality\nelement face 1\nproperty list uchar int vertex_indices\nend_header\n"
+    )
     (tmp_path / "be.ply").write_bytes(header.encode() + vertices.tobytes() + faces)
     back, rgb = read_ply(tmp_path / "be.ply")
     np.testing.assert_array_equal(back, xyz.astype(np.float32))
@@ -270,8 +283,10 @@ def test_ply_bad_header(tmp_path):
     path.write_bytes(b"ply\nformat binary_middle_endian 1.0\nend_header\n")
     with pytest.raises(DatasetFormatError, match=r"bad.ply, line 2"):
         read_ply(path)
-    path.write_bytes(b"ply\nformat binary_little_endian 1.0\nelement vertex 10\nproperty float x\nproperty float y\n"
-                     b"property float z\nend_header\n" + bytes(12))
+    path.write_bytes(
+        b"ply\nformat binary_little_endian 1.0\nelement vertex 10\nproperty float x\nproperty float y\n"
+        b"property float z\nend_header\n" + bytes(12)
+    )
     with pytest.raises(DatasetFormatError, match="120 bytes of vertex data"):
         read_ply(path)
     with pytest.raises(MissingFileError):

@@ -79,8 +79,18 @@ def uninterrupted(ray_session, data, tracking, tmp_path_factory):
     """One whole label job, the checkpoint given as its MLflow run, tracked."""
     uri, model_run = tracking
     out = tmp_path_factory.mktemp("labels") / "uninterrupted"
-    result = run_label_job(f"runs:/{model_run}", data, out, workers=2, batch_size=2, T=T, dataset_overrides=OVERRIDES,
-                           tracking_uri=uri, experiment="umvs-test", progress=False)
+    result = run_label_job(
+        f"runs:/{model_run}",
+        data,
+        out,
+        workers=2,
+        batch_size=2,
+        T=T,
+        dataset_overrides=OVERRIDES,
+        tracking_uri=uri,
+        experiment="umvs-test",
+        progress=False,
+    )
     return result
 
 
@@ -133,8 +143,15 @@ def test_labels_equal_the_mc_sampler_run_directly(uninterrupted, data, checkpoin
     try:
         for index, item in enumerate(views.items):
             sample = views[index]
-            result = mc_sample(model, sample["images"][None], sample["K"][None], sample["world_to_cam"][None], sample["depth_values"][None],
-                               T=T, seed=[view_seed(0, item.scene, item.ref_view)])
+            result = mc_sample(
+                model,
+                sample["images"][None],
+                sample["K"][None],
+                sample["world_to_cam"][None],
+                sample["depth_values"][None],
+                T=T,
+                seed=[view_seed(0, item.scene, item.ref_view)],
+            )
             label = reader.get(item.scene, item.ref_view)
             np.testing.assert_array_equal(label["depth"], result.mean[0].numpy())
             np.testing.assert_array_equal(label["uncertainty"], result.uncertainty[0].numpy())
@@ -266,7 +283,9 @@ def test_checkpoint_of_another_backbone_is_refused_before_anything_is_written(da
     with pytest.raises(ConfigError, match="the backbone of the checkpoint .* \\('mvsnet'\\), got 'casmvsnet'"):
         run_label_job(checkpoint, data, out, model="casmvsnet", T=T, progress=False)
     cascade = build_model("casmvsnet", CasMVSNetConfig(ndepths=(16, 8, 8)))
-    wrong = save_checkpoint(tmp_path / "wrong", model=cascade, epoch=0, step=0, config={"model": {"name": "mvsnet", "mvsnet": {"num_depths": 16}}})
+    wrong = save_checkpoint(
+        tmp_path / "wrong", model=cascade, epoch=0, step=0, config={"model": {"name": "mvsnet", "mvsnet": {"num_depths": 16}}}
+    )
     with pytest.raises(DatasetFormatError, match="expected the parameters of MVSNet, found missing: .*unexpected: "):
         run_label_job(wrong, data, out, T=T, progress=False)
     bare = tmp_path / "bare.pt"
@@ -294,8 +313,15 @@ def test_output_holding_a_label_set_of_another_checkpoint_is_not_overwritten(uni
     with pytest.raises(labelset.LabelSetMismatchError, match="checkpoint_hash: "):
         run_label_job(other, data, uninterrupted.root, T=T, dataset_overrides=OVERRIDES, progress=False)
     with pytest.raises(labelset.LabelSetMismatchError, match="label.T: 4 in the label set, 5 in this job"):
-        run_label_job(f"runs:/{uninterrupted.manifest['checkpoint']['run_id']}", data, uninterrupted.root, T=5,
-                      dataset_overrides=OVERRIDES, tracking_uri=uninterrupted.manifest["mlflow"]["tracking_uri"], progress=False)
+        run_label_job(
+            f"runs:/{uninterrupted.manifest['checkpoint']['run_id']}",
+            data,
+            uninterrupted.root,
+            T=5,
+            dataset_overrides=OVERRIDES,
+            tracking_uri=uninterrupted.manifest["mlflow"]["tracking_uri"],
+            progress=False,
+        )
     assert {p: p.read_bytes() for p in uninterrupted.root.rglob("*") if p.is_file()} == before
 
 
@@ -338,16 +364,27 @@ def test_cascade_labels_are_at_full_resolution_without_ray(data, tmp_path):
     """The actor class runs in one process too; CasMVSNet labels its finest stage."""
     torch.manual_seed(0)
     cascade = build_model("casmvsnet", CasMVSNetConfig(ndepths=(16, 8, 8)))
-    path = save_checkpoint(tmp_path, model=cascade, epoch=0, step=0, config={"model": {"name": "casmvsnet", "casmvsnet": to_dict(cascade.backbone.config)}})
+    path = save_checkpoint(
+        tmp_path, model=cascade, epoch=0, step=0, config={"model": {"name": "casmvsnet", "casmvsnet": to_dict(cascade.backbone.config)}}
+    )
     label_model = load_label_model(path)
     assert label_model.name == "casmvsnet" and label_model.aleatoric_trained
     config = DatasetConfig(root=str(data), layout="test", num_views=3, num_depths=48, num_stages=3, load_gt=False, scans=("scan1",))
     worker = MCLabeler(label_model.name, label_model.backbone_config, label_model.state_dict, to_dict(config), {"T": 2})
-    rows = worker({"index": np.array([0, 1]), "scene": np.array(["scan1", "scan1"], dtype=object), "ref_view": np.array([0, 1]), "view_seed": np.array([5, 6])})
+    rows = worker(
+        {
+            "index": np.array([0, 1]),
+            "scene": np.array(["scan1", "scan1"], dtype=object),
+            "ref_view": np.array([0, 1]),
+            "view_seed": np.array([5, 6]),
+        }
+    )
     assert rows["height"].tolist() == [64, 64] and rows["width"].tolist() == [96, 96]
     assert len(rows["depth"][0]) == 64 * 96 * 4
     cheap = MCLabeler(label_model.name, label_model.backbone_config, label_model.state_dict, to_dict(config), {"T": 2, "cascade": "stage1"})
-    cheap_rows = cheap({"index": np.array([0]), "scene": np.array(["scan1"], dtype=object), "ref_view": np.array([0]), "view_seed": np.array([5])})
+    cheap_rows = cheap(
+        {"index": np.array([0]), "scene": np.array(["scan1"], dtype=object), "ref_view": np.array([0]), "view_seed": np.array([5])}
+    )
     assert len(cheap_rows["depth"][0]) == 64 * 96 * 4  # the stage-1 mode labels the same resolution
     with pytest.raises(DatasetFormatError, match="the data changed while labelling"):
         worker({"index": np.array([0]), "scene": np.array(["scan1"], dtype=object), "ref_view": np.array([3]), "view_seed": np.array([1])})
@@ -358,11 +395,18 @@ def test_dataset_config_follows_the_layout_and_the_checkpoints_training_data(dat
 
     torch.manual_seed(0)
     model = build_model("mvsnet", MVSNetConfig(num_depths=NUM_DEPTHS))
-    trained = {"model": {"name": "mvsnet", "mvsnet": {"num_depths": NUM_DEPTHS}},
-               "data": {"train": {"num_views": 3, "interval_scale": 1.06, "light": "random", "load_gt": True}}}
+    trained = {
+        "model": {"name": "mvsnet", "mvsnet": {"num_depths": NUM_DEPTHS}},
+        "data": {"train": {"num_views": 3, "interval_scale": 1.06, "light": "random", "load_gt": True}},
+    }
     label_model = load_label_model(save_checkpoint(tmp_path, model=model, epoch=0, step=0, config=trained))
     train_layout = label_dataset_config(data.parent / "dtu_train", label_model)
-    assert (train_layout.layout, train_layout.num_views, train_layout.interval_scale, train_layout.num_depths) == ("dtu_train", 3, 1.06, NUM_DEPTHS)
+    assert (train_layout.layout, train_layout.num_views, train_layout.interval_scale, train_layout.num_depths) == (
+        "dtu_train",
+        3,
+        1.06,
+        NUM_DEPTHS,
+    )
     assert train_layout.light == 0 and not train_layout.load_gt  # the only light on disk; labels never read ground truth
     assert len(MVSDataset(train_layout).items) == len(SCENES) * VIEWS_PER_SCENE  # one item per (scene, ref_view)
     test_layout = label_dataset_config(data, label_model, {"num_views": 2})

@@ -135,11 +135,37 @@ def test_scene_names_are_uri_encoded_folders(tmp_path):
 def test_inconsistent_rows_raise():
     labels = make_labels()
     with pytest.raises(ShapeError, match="uncertainty"):
-        SceneLabels.from_maps("s", ref_view=[0], src_views=[[1]], depth=np.zeros((1, 2, 2)), uncertainty=np.zeros((1, 2, 3)),
-                              aleatoric_var=np.zeros((1, 2, 2)), xi=0.3, depth_min=[1], depth_max=[2], T=1, seed=0, view_seed=[0], checkpoint_hash="x")
+        SceneLabels.from_maps(
+            "s",
+            ref_view=[0],
+            src_views=[[1]],
+            depth=np.zeros((1, 2, 2)),
+            uncertainty=np.zeros((1, 2, 3)),
+            aleatoric_var=np.zeros((1, 2, 2)),
+            xi=0.3,
+            depth_min=[1],
+            depth_max=[2],
+            T=1,
+            seed=0,
+            view_seed=[0],
+            checkpoint_hash="x",
+        )
     with pytest.raises(DatasetFormatError, match="one row per reference view"):
-        SceneLabels.from_maps("s", ref_view=[0, 0], src_views=[[1], [1]], depth=labels.depth[:2], uncertainty=labels.uncertainty[:2],
-                              aleatoric_var=labels.aleatoric_var[:2], xi=0.3, depth_min=[1, 1], depth_max=[2, 2], T=1, seed=0, view_seed=[0, 1], checkpoint_hash="x")
+        SceneLabels.from_maps(
+            "s",
+            ref_view=[0, 0],
+            src_views=[[1], [1]],
+            depth=labels.depth[:2],
+            uncertainty=labels.uncertainty[:2],
+            aleatoric_var=labels.aleatoric_var[:2],
+            xi=0.3,
+            depth_min=[1, 1],
+            depth_max=[2, 2],
+            T=1,
+            seed=0,
+            view_seed=[0, 1],
+            checkpoint_hash="x",
+        )
 
 
 def test_foreign_parquet_file_is_a_format_error(tmp_path):
@@ -176,7 +202,7 @@ def test_reopening_with_the_same_identity_keeps_the_set(label_set):
 def test_other_identity_raises_and_touches_nothing(label_set):
     before = {p: p.read_bytes() for p in label_set.rglob("*") if p.is_file()}
     other = {**IDENTITY, "checkpoint_hash": "d00d"}
-    with pytest.raises(LabelSetMismatchError, match="checkpoint_hash: \"c0ffee\" in the label set, \"d00d\" in this job"):
+    with pytest.raises(LabelSetMismatchError, match='checkpoint_hash: "c0ffee" in the label set, "d00d" in this job'):
         labelset.open_label_set(label_set, other)
     with pytest.raises(LabelSetMismatchError, match="label.T: 4 in the label set, 20 in this job"):
         labelset.open_label_set(label_set, {**IDENTITY, "label": {"T": 20, "seed": 0, "xi": 0.3}})

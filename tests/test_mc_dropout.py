@@ -6,12 +6,11 @@ from __future__ import annotations
 import pytest
 import torch
 import torch.nn as nn
+from mvs_cases import random_inputs
 
 from umvs.errors import ConfigError, ShapeError
 from umvs.models import CasMVSNetConfig, MVSNetConfig, build_model, mc_sample, mc_sample_naive
 from umvs.models.dropout import MCDropout, dropout_layers, mask_seed, mc_mode, seeded_dropout, set_mc_mode
-
-from mvs_cases import random_inputs
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 

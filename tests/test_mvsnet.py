@@ -7,6 +7,7 @@ from __future__ import annotations
 import pytest
 import torch
 import torch.nn.functional as F
+from mvs_cases import expand_architecture, random_inputs, random_state_dict, slanted_plane_scene
 
 from umvs.errors import ConfigError, DatasetFormatError, MissingFileError, ShapeError, UMVSError
 from umvs.models import MVSNet, MVSNetConfig, build_model, load_backbone_checkpoint
@@ -17,8 +18,6 @@ from umvs.models.modules import (
     photometric_confidence,
     variance_volume,
 )
-
-from mvs_cases import expand_architecture, random_inputs, random_state_dict, slanted_plane_scene
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 

@@ -175,6 +175,7 @@ class TestAleatoric:
         images, K, w2c, depth = _scene(normal=(0.25, -0.15, 1.0))
         depth = depth + 10.0
         error = float(photometric_loss(depth, images, K, w2c, PhotometricConfig(top_k=3))["reconstr"])
+
         def at(s):
             return float(photometric_loss(depth, images, K, w2c, log_var=torch.full_like(depth, s))["reconstr"])
 

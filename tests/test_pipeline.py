@@ -39,7 +39,8 @@ def test_demo_micro_runs_the_whole_chain(ray_session, tmp_path, capsys):
 
     client = MlflowClient(outcome["tracking_uri"])
     children = client.search_runs(
-        [client.get_run(outcome["parent_run_id"]).info.experiment_id], filter_string=f"tags.`mlflow.parentRunId` = '{outcome['parent_run_id']}'"
+        [client.get_run(outcome["parent_run_id"]).info.experiment_id],
+        filter_string=f"tags.`mlflow.parentRunId` = '{outcome['parent_run_id']}'",
     )
     stages = {run.data.tags.get("umvs.stage") for run in children}
     assert {"flow", "pretrain", "posttrain", "supervised", "evaluate"} <= stages

@@ -83,7 +83,12 @@ def test_bad_inputs_raise_shape_errors(model):
 
 @pytest.mark.parametrize(
     "changes, field",
-    [({"output_level": 6}, "output_level"), ({"search_range": -1}, "search_range"), ({"dropout": 1.5}, "dropout"), ({"pyramid_channels": ()}, "pyramid_channels")],
+    [
+        ({"output_level": 6}, "output_level"),
+        ({"search_range": -1}, "search_range"),
+        ({"dropout": 1.5}, "dropout"),
+        ({"pyramid_channels": ()}, "pyramid_channels"),
+    ],
 )
 def test_bad_configs_raise_config_errors(changes, field):
     with pytest.raises(ConfigError, match=field):

@@ -48,8 +48,16 @@ def micro_recipe(path: Path, backbone: str, data: Path, out: Path) -> dict:
         override["model"] = {**copy.deepcopy(SMALL_MODEL), "name": backbone}
         override["data"] = {split: dict(SMALL_DATA) for split in ("train", "val", "test")}
     recipe.update(
-        data=str(data), out=str(out), name=f"{path.stem}-{backbone}", workers=0, gpus_per_worker=0.0, cpus_per_worker=1.0,
-        train_list=str(out / "train.txt"), val_list=str(out / "test.txt"), test_list=str(out / "test.txt"), stages=stages,
+        data=str(data),
+        out=str(out),
+        name=f"{path.stem}-{backbone}",
+        workers=0,
+        gpus_per_worker=0.0,
+        cpus_per_worker=1.0,
+        train_list=str(out / "train.txt"),
+        val_list=str(out / "test.txt"),
+        test_list=str(out / "test.txt"),
+        stages=stages,
         label={**(recipe.get("label") or {}), "T": 2, "workers": 1},
         evaluate={"num_views": 3, "mc_samples": 2, "fusion": {"min_consistent_views": 1, "confidence_threshold": 0.0}},
     )
@@ -98,7 +106,9 @@ def test_dtu_presets_never_train_on_an_evaluation_scan(tmp_path):
 def test_a_scan_list_naming_a_missing_scan_names_the_list(micro_data, tmp_path):
     scan_list = tmp_path / "train.txt"
     scan_list.write_text("scan1\nscan99\n")
-    config = stage_config(from_dict(PipelineConfig, {"preset": "mvsnet_dtu", "data": str(micro_data), "train_list": str(scan_list)}), "pretrain")
+    config = stage_config(
+        from_dict(PipelineConfig, {"preset": "mvsnet_dtu", "data": str(micro_data), "train_list": str(scan_list)}), "pretrain"
+    )
     with pytest.raises(DatasetFormatError, match=r"train\.txt.*scan99"):
         build_dataset(config.data.train)
 
@@ -113,7 +123,10 @@ def test_a_scan_list_naming_a_missing_scan_names_the_list(micro_data, tmp_path):
         ({"steps": ["label", "posttrain"]}, "steps"),  # no pretrain to label with
         ({"steps": ["pretrain", "evaluate"]}, "steps"),  # L_fc without the flow step
         ({"stages": {"posttrain": {"model": {"name": "casmvsnet"}}}}, "stages.posttrain.model.name"),
-        ({"stages": {"pretrain": {"loss": {"stage_weights": [1.0]}, "model": {"name": "casmvsnet"}}}}, "stages.pretrain.loss.stage_weights"),
+        (
+            {"stages": {"pretrain": {"loss": {"stage_weights": [1.0]}, "model": {"name": "casmvsnet"}}}},
+            "stages.pretrain.loss.stage_weights",
+        ),
     ],
 )
 def test_a_config_is_checked_whole_when_it_is_read(change, field, tmp_path):
@@ -152,7 +165,12 @@ def test_labels_at_another_resolution_than_the_model_predicts_are_refused(micro_
     from umvs.train.config import preset
     from umvs.train.stages import make_task
 
-    config = preset("tiny_cpu", "posttrain", model={"name": "casmvsnet"}, data={"train": {"root": str(micro_data / "dtu_train"), "layout": "dtu_train", "light": 0}})
+    config = preset(
+        "tiny_cpu",
+        "posttrain",
+        model={"name": "casmvsnet"},
+        data={"train": {"root": str(micro_data / "dtu_train"), "layout": "dtu_train", "light": 0}},
+    )
     dataset = make_task(config).dataset_config(config.data.train, load_gt=False)
     dataset = build_dataset(dataset)
     root = tmp_path / "labels"
@@ -162,9 +180,19 @@ def test_labels_at_another_resolution_than_the_model_predicts_are_refused(micro_
         views = sorted({item.ref_view for item in dataset.items if item.scene == scene})
         quarter = (len(views), height // 4, width // 4)  # an MVSNet label set
         labels = SceneLabels.from_maps(
-            scene, ref_view=views, src_views=[[v] for v in views], depth=np.full(quarter, 500.0), uncertainty=np.zeros(quarter),
-            aleatoric_var=np.ones(quarter), xi=0.3, depth_min=[400.0] * len(views), depth_max=[900.0] * len(views), T=2, seed=0,
-            view_seed=views, checkpoint_hash="c0ffee",
+            scene,
+            ref_view=views,
+            src_views=[[v] for v in views],
+            depth=np.full(quarter, 500.0),
+            uncertainty=np.zeros(quarter),
+            aleatoric_var=np.ones(quarter),
+            xi=0.3,
+            depth_min=[400.0] * len(views),
+            depth_max=[900.0] * len(views),
+            T=2,
+            seed=0,
+            view_seed=views,
+            checkpoint_hash="c0ffee",
         )
         manifest = labelset.commit_scene(root, manifest, labels, image_size=[height, width], depth_scale=0.25)
     with pytest.raises(DatasetFormatError, match=r"manifest\.json.*scale 1 .*labelled at scale 0\.25"):
@@ -176,7 +204,13 @@ def test_semi_supervised_cascade_hides_every_stage_of_the_unlabelled_scenes_gt(m
     from umvs.train.stages import make_task
 
     train = {"root": str(micro_data / "dtu_train"), "layout": "dtu_train", "light": 0, "num_views": 3}
-    config = preset("tiny_cpu", "semisupervised", model={"name": "casmvsnet"}, data={"train": train}, loss={"use_flow_depth": False, "semi": {"labeled_fraction": 0.5}})
+    config = preset(
+        "tiny_cpu",
+        "semisupervised",
+        model={"name": "casmvsnet"},
+        data={"train": train},
+        loss={"use_flow_depth": False, "semi": {"labeled_fraction": 0.5}},
+    )
     dataset = make_task(config).train_dataset()
     seen = {}
     for index in range(len(dataset)):

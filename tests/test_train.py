@@ -122,7 +122,9 @@ def test_unknown_key_and_wrong_type_rejected_before_workers(micro_data, tmp_path
 
 
 def test_missing_dataset_reported_by_driver(micro_data, tmp_path):
-    config = tiny_config(micro_data, tmp_path, "pretrain", "missing", data={"train": {"root": str(tmp_path / "nope"), "num_depths": PLANES}})
+    config = tiny_config(
+        micro_data, tmp_path, "pretrain", "missing", data={"train": {"root": str(tmp_path / "nope"), "num_depths": PLANES}}
+    )
     with pytest.raises(MissingFileError, match="nope"):
         train(config)
 

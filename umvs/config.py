@@ -26,7 +26,7 @@ import os
 import types
 import typing
 from pathlib import Path
-from typing import Any, Literal, Mapping, TypeVar, Union, get_args, get_origin, get_type_hints
+from typing import Any, Literal, Mapping, TypeVar, Union, cast, get_args, get_origin, get_type_hints
 
 import yaml
 
@@ -50,7 +50,7 @@ def from_dict(cls: type[T], data: Mapping[str, Any] | None, *, prefix: str = "",
     data = {} if data is None else data
     if not isinstance(data, Mapping):
         raise ConfigError(prefix.rstrip(".") or "<root>", f"a mapping of {cls.__name__} fields", type(data).__name__, source)
-    fields = {f.name: f for f in dataclasses.fields(cls) if f.init}
+    fields = {f.name: f for f in dataclasses.fields(cast(Any, cls)) if f.init}
     hints = get_type_hints(cls)
     for key in data:
         if key not in fields:
@@ -132,9 +132,10 @@ def _type_name(tp: Any) -> str:
 def _coerce(tp: Any, value: Any, key: str, source: str | None) -> Any:
     origin = get_origin(tp)
     if dataclasses.is_dataclass(tp):
-        if dataclasses.is_dataclass(value) and isinstance(value, tp):
+        config_type = cast(type, tp)
+        if dataclasses.is_dataclass(value) and isinstance(value, config_type):
             return value
-        return from_dict(tp, value, prefix=key + ".", source=source)
+        return from_dict(config_type, value, prefix=key + ".", source=source)
     if origin in (Union, types.UnionType):
         options = get_args(tp)
         if value is None and type(None) in options:

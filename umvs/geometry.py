@@ -132,9 +132,7 @@ def project_to_source(
     return pixels.reshape(batch, 2, height, width), z.reshape(batch, height, width)
 
 
-def depth_to_flow(
-    depth_ref: torch.Tensor, K_ref: torch.Tensor, K_src: torch.Tensor, ref_to_src: torch.Tensor
-) -> torch.Tensor:
+def depth_to_flow(depth_ref: torch.Tensor, K_ref: torch.Tensor, K_src: torch.Tensor, ref_to_src: torch.Tensor) -> torch.Tensor:
     """Eq. 4, Depth2Flow: the optical flow from the reference to a source view that the
     reference depth induces, ``p̂_j - p``.
 
@@ -180,14 +178,7 @@ def inverse_warp(
     pixels, z = project_to_source(depth_ref, K_ref, K_src, ref_to_src)
     height_src, width_src = src_image.shape[-2:]
     u, v = pixels[:, 0], pixels[:, 1]
-    valid = (
-        (depth_ref > 0)
-        & (z > MIN_DEPTH)
-        & (u >= 0)
-        & (u <= width_src - 1)
-        & (v >= 0)
-        & (v <= height_src - 1)
-    )
+    valid = (depth_ref > 0) & (z > MIN_DEPTH) & (u >= 0) & (u <= width_src - 1) & (v >= 0) & (v <= height_src - 1)
     warped = sample(src_image, pixels, in_front=z > MIN_DEPTH)
     return warped, valid.unsqueeze(1).to(src_image.dtype)
 

@@ -32,7 +32,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 import cv2
 import numpy as np
@@ -388,7 +388,7 @@ class MVSDataset(Dataset):
     # ----------------------------------------------------------------- loading
 
     def _read_images(self, item: DatasetItem, light: int) -> list[np.ndarray]:
-        images = []
+        images: list[np.ndarray] = []
         ref_path = self._source.image(item.scene, item.ref_view, light)
         for view in item.views:
             path = self._source.image(item.scene, view, light)
@@ -413,7 +413,7 @@ class MVSDataset(Dataset):
         scales = self.config.stage_scale_values()
         quarter = self._source.gt_map(item.scene, item.ref_view, "depth", native_shape)
         finest = self._source.gt_map(item.scene, item.ref_view, "stages", native_shape)
-        out = {"has_gt": torch.tensor(quarter is not None)}
+        out: dict[str, Any] = {"has_gt": torch.tensor(quarter is not None)}
         depth, mask = _gt_at_scale(quarter, native_shape, size, DEPTH_SCALE)
         out["depth_gt"], out["mask_gt"] = depth, mask
         stages = [_gt_at_scale(finest, native_shape, size, s) for s in scales]

@@ -120,7 +120,7 @@ class WithPseudoLabels(Dataset):
         return sample
 
 
-def expected_label_shape(image_shape: tuple[int, int], scale: float) -> tuple[int, int]:
+def expected_label_shape(image_shape: tuple[int, ...], scale: float) -> tuple[int, ...]:
     """``(h, w)`` of depth maps at ``scale`` of ``(H, W)`` images (rounded up, as the
     datasets size their depth maps)."""
     return tuple(int(math.ceil(side * scale - _EPS)) for side in image_shape)

@@ -440,7 +440,7 @@ class Primitive:
 
     def describe(self) -> dict:
         """A plain dict of the geometry (no texture), for ``synthetic.json``."""
-        info = {"kind": self.kind, "center": _rounded(self.center), "size": _rounded(self.size), "yaw_deg": round(self.yaw_deg, 4)}
+        info: dict[str, Any] = {"kind": self.kind, "center": _rounded(self.center), "size": _rounded(self.size), "yaw_deg": round(self.yaw_deg, 4)}
         if self.ripples:
             info["ripples"] = [_rounded(r) for r in self.ripples]
         return info
@@ -577,7 +577,8 @@ class Renderer:
             vertices, triangles = primitive_mesh(primitive)
             geometry_ids.append(
                 self._raycaster.add_triangles(
-                    o3d.core.Tensor(vertices.astype(np.float32)), o3d.core.Tensor(triangles.astype(np.uint32))
+                    o3d.core.Tensor(vertices.astype(np.float32)),  # type: ignore[call-overload]  # open3d's stubs lack Tensor(ndarray)
+                    o3d.core.Tensor(triangles.astype(np.uint32)),  # type: ignore[call-overload]
                 )
             )
         self._object_of_geometry = np.full(max(geometry_ids) + 1, -1, dtype=np.int32)
@@ -645,7 +646,7 @@ class Renderer:
         """First hits of rays ``(N, 3) + (N, 3)``: ``t (N,)`` in units of each direction's
         length (inf on a miss) and ``object_id (N,)`` (-1 on a miss)."""
         rays = np.concatenate([origins, directions], axis=1).astype(np.float32)
-        result = self._raycaster.cast_rays(self._o3d.core.Tensor(rays))
+        result = self._raycaster.cast_rays(self._o3d.core.Tensor(rays))  # type: ignore[call-overload]  # open3d's stubs lack Tensor(ndarray)
         t = result["t_hit"].numpy().astype(np.float64)
         geometry = result["geometry_ids"].numpy().astype(np.int64)
         hit = np.isfinite(t) & (geometry < len(self._object_of_geometry))
@@ -939,7 +940,7 @@ def _write_cameras(config, layouts: _Layouts, train_cams, test_cams, depth_range
 
 
 def _write_train_pairs(config, layouts: _Layouts, results: list[_ScanResult]) -> None:
-    scores = sum(r.scores for r in results if r.is_train)
+    scores = _sum_in_order([r.scores for r in results if r.is_train])
     write_pairs(layouts.train.pair_file(), select_views(scores, _num_sources(config)))
 
 
@@ -1049,10 +1050,10 @@ def _random_texture(rng: np.random.Generator, config: SyntheticConfig, ground: b
     low, high = config.texture_wavelength_mm
     wavelengths = np.exp(rng.uniform(math.log(low), math.log(high), size=TEXTURE_WAVES))
     phases = rng.uniform(0.0, 2 * math.pi, size=TEXTURE_WAVES)
-    waves = tuple(tuple(float(v) for v in (*d, w, p)) for d, w, p in zip(directions, wavelengths, phases))
+    waves = tuple(_floats5((*d, w, p)) for d, w, p in zip(directions, wavelengths, phases))
     checker = float(rng.uniform(8.0, 20.0)) if rng.random() < 0.5 else 0.0
-    offset = tuple(float(v) * checker for v in rng.uniform(0.25, 0.75, size=3))  # keeps the ground plane off cell borders
-    colors = tuple(tuple(float(c) for c in rgb) for rgb in (dark, light, accent))
+    offset = _floats3(float(v) * checker for v in rng.uniform(0.25, 0.75, size=3))  # keeps the ground plane off cell borders
+    colors = tuple(_floats3(rgb) for rgb in (dark, light, accent))
     return Texture(colors, waves, float(rng.uniform(1.0, 2.0)), checker, offset)
 
 
@@ -1176,10 +1177,28 @@ def _light_direction(light: Light, camera: Camera) -> np.ndarray:
     return direction
 
 
+def _floats3(values) -> tuple[float, float, float]:
+    x, y, z = (float(v) for v in values)
+    return x, y, z
+
+
+def _floats5(values) -> tuple[float, float, float, float, float]:
+    a, b, c, d, e = (float(v) for v in values)
+    return a, b, c, d, e
+
+
+def _sum_in_order(arrays: list[np.ndarray]) -> np.ndarray:
+    """``arrays[0] + arrays[1] + ...``, left to right (as ``sum``: the same rounding)."""
+    total = arrays[0]
+    for array in arrays[1:]:
+        total = total + array
+    return total
+
+
 def _block_mean(image: np.ndarray, factor: int) -> np.ndarray:
     if factor == 1:
         return image
-    total = sum(image[i::factor, j::factor] for i in range(factor) for j in range(factor))
+    total = _sum_in_order([image[i::factor, j::factor] for i in range(factor) for j in range(factor)])
     return (total / factor**2).astype(np.float32)
 
 

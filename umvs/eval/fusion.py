@@ -205,7 +205,12 @@ class FusionView:
             log.warning(
                 "depth map %dx%d and image %dx%d have different x/y scales (%.4f, %.4f): "
                 "fusion is right only if the depth map is a resize, not a crop, of the image",
-                width, height, image.shape[1], image.shape[0], scale_x, scale_y,
+                width,
+                height,
+                image.shape[1],
+                image.shape[0],
+                scale_x,
+                scale_y,
             )
         K = scale_intrinsics(torch.from_numpy(camera.K), scale_x, scale_y).numpy()
         colors = _colors_at_depth_pixels(image, height, width, scale_x, scale_y)
@@ -341,7 +346,9 @@ def fuse_scene(
     return result
 
 
-def fuse_views(views: dict[int, FusionView], pairs: ViewPairs, config: FusionConfig = FusionConfig(), *, name: str = "scene") -> dict[str, Any]:
+def fuse_views(
+    views: dict[int, FusionView], pairs: ViewPairs, config: FusionConfig = FusionConfig(), *, name: str = "scene"
+) -> dict[str, Any]:
     """Filter and fuse in-memory views.
 
     Args:
@@ -374,7 +381,13 @@ def fuse_views(views: dict[int, FusionView], pairs: ViewPairs, config: FusionCon
         stats[ref] = view_stats
         log.info(
             "fusion %s view %d: %d of %d pixels kept (photometric %d, geometric %d, %d sources)",
-            name, ref, view_stats["kept"], view_stats["valid"], view_stats["photometric"], view_stats["geometric"], len(sources),
+            name,
+            ref,
+            view_stats["kept"],
+            view_stats["valid"],
+            view_stats["photometric"],
+            view_stats["geometric"],
+            len(sources),
         )
     all_points = np.concatenate(points) if points else np.zeros((0, 3), np.float32)
     if len(all_points) == 0:
@@ -457,10 +470,10 @@ def write_point_cloud(path: str | os.PathLike, points: Any, colors: Any) -> Path
         raise ShapeError("colors", f"({len(xyz)}, 3), one per point", rgb.shape)
     if len(xyz) == 0:
         return write_ply(path, xyz, rgb)  # open3d refuses to write an empty cloud
-    cloud = o3d.t.geometry.PointCloud(o3d.core.Tensor(xyz))
-    cloud.point.colors = o3d.core.Tensor(rgb)
+    cloud = o3d.t.geometry.PointCloud(o3d.core.Tensor(xyz))  # type: ignore[call-overload]  # open3d's stubs lack Tensor(ndarray)
+    cloud.point.colors = o3d.core.Tensor(rgb)  # type: ignore[call-overload]
     with atomic_path(path) as tmp:  # the temp name ends in .ply, so open3d picks PLY
-        if not o3d.t.io.write_point_cloud(str(tmp), cloud, write_ascii=False):
+        if not o3d.t.io.write_point_cloud(str(tmp), cloud, write_ascii=False):  # type: ignore[arg-type]  # takes a str
             raise UMVSError(f"{path}: open3d could not write the point cloud")
     return Path(path)
 
@@ -538,7 +551,7 @@ def _read_prediction(
     depth = read_pfm(depth_path)
     if depth.ndim != 2:
         raise DatasetFormatError(depth_path, "a one-channel (Pf) depth map", found=f"shape {depth.shape}")
-    maps = {}
+    maps: dict[str, np.ndarray | None] = {}
     for kind, needed in (("confidence", need_confidence), ("uncertainty", need_uncertainty)):
         path = getattr(layout, kind)(scan, view)
         if not path.is_file():
@@ -548,7 +561,9 @@ def _read_prediction(
             continue
         array = read_pfm(path)
         if array.shape != depth.shape:
-            raise DatasetFormatError(path, f"a {kind} map of its depth map's size {depth.shape[1]}x{depth.shape[0]}", found=f"shape {array.shape}")
+            raise DatasetFormatError(
+                path, f"a {kind} map of its depth map's size {depth.shape[1]}x{depth.shape[0]}", found=f"shape {array.shape}"
+            )
         maps[kind] = array
     return DepthPrediction(depth, maps["confidence"], maps["uncertainty"])
 

@@ -184,7 +184,7 @@ def plot_sparsification(
     figure = Figure(figsize=PLOT_SIZE_IN, dpi=PLOT_DPI)
     FigureCanvasAgg(figure)
     axes = figure.add_subplot()
-    colors = matplotlib.colormaps["tab10"].colors
+    colors = matplotlib.colormaps["tab10"].colors  # type: ignore[attr-defined]  # a ListedColormap
     drawn_oracles: list[np.ndarray] = []
     for index, (label, result) in enumerate(named.items()):
         color = colors[index % len(colors)]

@@ -108,9 +108,7 @@ def sparsification(
     }
 
 
-def sparsification_from_maps(
-    depth_pred: Any, depth_gt: Any, uncertainty: Any, mask: Any = None, **kwargs: Any
-) -> dict[str, Any]:
+def sparsification_from_maps(depth_pred: Any, depth_gt: Any, uncertainty: Any, mask: Any = None, **kwargs: Any) -> dict[str, Any]:
     """:func:`sparsification` of ``|depth_pred - depth_gt|`` on the pixels with ground
     truth (``gt > 0``) inside ``mask``; all maps ``(H, W)`` or ``(B, H, W)``.
     ``kwargs`` go to :func:`sparsification`."""

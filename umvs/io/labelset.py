@@ -176,9 +176,24 @@ class SceneLabels:
     checkpoint_hash: str
 
     @classmethod
-    def from_maps(cls, scene: str, *, ref_view, src_views, depth, uncertainty, aleatoric_var, xi: float,
-                  depth_min, depth_max, T: int, seed: int, view_seed, checkpoint_hash: str,
-                  certain_mask=None) -> "SceneLabels":
+    def from_maps(
+        cls,
+        scene: str,
+        *,
+        ref_view,
+        src_views,
+        depth,
+        uncertainty,
+        aleatoric_var,
+        xi: float,
+        depth_min,
+        depth_max,
+        T: int,
+        seed: int,
+        view_seed,
+        checkpoint_hash: str,
+        certain_mask=None,
+    ) -> "SceneLabels":
         """Rows from arrays; ``certain_mask`` defaults to ``exp(-U) > ξ`` on finite
         ``U`` (Eq. 11, as :func:`umvs.losses.self_training.uncertainty_mask`)."""
         uncertainty = np.asarray(uncertainty, dtype=np.float32)
@@ -390,7 +405,7 @@ def _labels_from_table(path: Path, table: pa.Table) -> SceneLabels:
     src = table["src_views"].combine_chunks()
     width = src.type.list_size if len(src) else 0
     labels = SceneLabels(
-        scene=scenes.pop() if scenes else unquote(path.parent.name[len(SCENE_PREFIX):]),
+        scene=scenes.pop() if scenes else unquote(path.parent.name[len(SCENE_PREFIX) :]),
         ref_view=table["ref_view"].to_numpy().astype(np.int64),
         src_views=src.flatten().to_numpy().astype(np.int64).reshape(len(src), width),
         depth=maps["depth"],
@@ -409,7 +424,19 @@ def _labels_from_table(path: Path, table: pa.Table) -> SceneLabels:
 
 
 #: Columns :func:`read_scene` needs.
-_FILE_COLUMNS = ("scene", "ref_view", "src_views", *TENSOR_COLUMNS, "xi", "depth_min", "depth_max", "T", "seed", "view_seed", "checkpoint_hash")
+_FILE_COLUMNS = (
+    "scene",
+    "ref_view",
+    "src_views",
+    *TENSOR_COLUMNS,
+    "xi",
+    "depth_min",
+    "depth_max",
+    "T",
+    "seed",
+    "view_seed",
+    "checkpoint_hash",
+)
 
 
 # --------------------------------------------------------------------------- manifest
@@ -425,7 +452,9 @@ def read_manifest(root: str | os.PathLike) -> dict[str, Any]:
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise DatasetFormatError(path, "a JSON manifest", found=str(exc)) from None
     if not isinstance(manifest, dict) or manifest.get("format") != FORMAT_NAME:
-        raise DatasetFormatError(path, f"a manifest with format {FORMAT_NAME!r}", found=repr(manifest.get("format") if isinstance(manifest, dict) else manifest))
+        raise DatasetFormatError(
+            path, f"a manifest with format {FORMAT_NAME!r}", found=repr(manifest.get("format") if isinstance(manifest, dict) else manifest)
+        )
     if manifest.get("schema_version") != SCHEMA_VERSION:
         raise DatasetFormatError(path, f"schema_version {SCHEMA_VERSION}", found=repr(manifest.get("schema_version")))
     return manifest
@@ -440,7 +469,9 @@ def write_manifest(root: str | os.PathLike, manifest: Mapping[str, Any]) -> Path
     return atomic_write_text(Path(root) / MANIFEST_FILE, _dumps(content) + "\n")
 
 
-def open_label_set(root: str | os.PathLike, identity: Mapping[str, Any], config: Mapping[str, Any] | None = None, **info: Any) -> dict[str, Any]:
+def open_label_set(
+    root: str | os.PathLike, identity: Mapping[str, Any], config: Mapping[str, Any] | None = None, **info: Any
+) -> dict[str, Any]:
     """The manifest of the label set at ``root``, created when there is none.
 
     Args:
@@ -530,7 +561,7 @@ def remove_partial(root: str | os.PathLike, manifest: Mapping[str, Any]) -> list
             continue
         if not (entry.is_dir() and entry.name.startswith(SCENE_PREFIX)):
             continue
-        scene = unquote(entry.name[len(SCENE_PREFIX):])
+        scene = unquote(entry.name[len(SCENE_PREFIX) :])
         if scene not in committed:
             removed.append(entry)
             shutil.rmtree(entry)
@@ -586,7 +617,9 @@ class LabelSet:
         record = self._record(scene)
         labels = read_scene(self.root, scene)
         if labels.ref_view.tolist() != sorted(record["ref_views"]):
-            raise DatasetFormatError(scene_file(self.root, scene), f"the views {record['ref_views']} the manifest lists", found=labels.ref_view.tolist())
+            raise DatasetFormatError(
+                scene_file(self.root, scene), f"the views {record['ref_views']} the manifest lists", found=labels.ref_view.tolist()
+            )
         self._cache[scene] = labels
         while len(self._cache) > self.max_cached_scenes:
             self._cache.popitem(last=False)
@@ -600,7 +633,9 @@ class LabelSet:
 
     def verify(self) -> dict[str, str]:
         """Re-read every scene and check its checksum; returns scene → checksum."""
-        return {scene: content_checksum(read_scene(self.root, scene, verify_checksum=self._record(scene)["checksum"])) for scene in self.scenes}
+        return {
+            scene: content_checksum(read_scene(self.root, scene, verify_checksum=self._record(scene)["checksum"])) for scene in self.scenes
+        }
 
     def _record(self, scene: str) -> dict[str, Any]:
         if scene not in self.manifest["scenes"]:

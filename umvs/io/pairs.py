@@ -38,9 +38,7 @@ def read_pairs(path: str | os.PathLike) -> ViewPairs:
     count = _int(path, line_no, tokens, "the number of views")
     body = numbered[1:]
     if len(body) != 2 * count:
-        raise DatasetFormatError(
-            path, f"{2 * count} lines after the header for {count} views", line=line_no, found=f"{len(body)} lines"
-        )
+        raise DatasetFormatError(path, f"{2 * count} lines after the header for {count} views", line=line_no, found=f"{len(body)} lines")
     pairs: ViewPairs = {}
     for i in range(count):
         ref_line, ref_tokens = body[2 * i]

@@ -46,7 +46,11 @@ def read_pfm(path: str | os.PathLike) -> np.ndarray:
     payload = data[offset:]
     if len(payload) != expected:
         raise DatasetFormatError(path, f"{expected} bytes of float data for {width}x{height}x{channels}", found=f"{len(payload)} bytes")
-    array = np.frombuffer(payload, dtype=dtype).reshape(height, width, channels) if channels == 3 else np.frombuffer(payload, dtype=dtype).reshape(height, width)
+    array = (
+        np.frombuffer(payload, dtype=dtype).reshape(height, width, channels)
+        if channels == 3
+        else np.frombuffer(payload, dtype=dtype).reshape(height, width)
+    )
     return np.ascontiguousarray(np.flipud(array)).astype(np.float32)
 
 

@@ -64,9 +64,7 @@ def self_supervised_loss(
     if has_fw != has_bw:
         raise UMVSError("self_supervised_loss: batch has only one of 'flow_fw' and 'flow_bw'; L_fc needs both")
     if has_fw:
-        fc = flow_depth_loss(
-            depth, K, world_to_cam, batch["flow_fw"], batch["flow_bw"], flow_cfg, sample_mask=sample_mask
-        )
+        fc = flow_depth_loss(depth, K, world_to_cam, batch["flow_fw"], batch["flow_bw"], flow_cfg, sample_mask=sample_mask)
         losses.update({f"fc/{name}": value for name, value in fc.items()})
         total = total + flow_cfg.weight * fc["total"]  # Eq. 7 / 9: + λ L_fc
     losses["total"] = total
@@ -89,9 +87,9 @@ def cascade_loss(stage_terms: Sequence[Mapping[str, torch.Tensor]], weights: Seq
     if len(weights) != len(stage_terms):
         raise ConfigError("loss.stage_weights", f"{len(stage_terms)} weights, one per stage of the cascade", list(weights))
     out: dict[str, torch.Tensor] = {}
-    total = None
+    total = stage_terms[0]["total"].new_zeros(())
     for index, (terms, weight) in enumerate(zip(stage_terms, weights)):
         out.update({f"stage{index + 1}/{name}": value for name, value in terms.items()})
-        total = weight * terms["total"] if total is None else total + weight * terms["total"]
+        total = total + weight * terms["total"]
     out["total"] = total
     return out

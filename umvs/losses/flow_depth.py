@@ -83,7 +83,9 @@ def flow_depth_loss(
     ref_ok = depth_ok & cams_ok[:, None, None]
     grid = geometry.pixel_grid(height, width, device=depth.device, dtype=depth.dtype)[:2].reshape(1, 2, height, width)
 
-    errors, valids, nonoccluded_all = [], [], []
+    errors: list[torch.Tensor] = []
+    valids: list[torch.Tensor] = []
+    nonoccluded_all: list[torch.Tensor] = []
     for view in range(1, K.shape[1]):
         fw, bw = flow_fw[:, view - 1], flow_bw[:, view - 1]
         nonoccluded = occlusion_mask(fw, bw, config.alpha1, config.alpha2)[:, 0]  # Eq. 5
@@ -99,8 +101,8 @@ def flow_depth_loss(
         valids.append(valid)
         nonoccluded_all.append(nonoccluded)
 
-    errors, valid = torch.stack(errors, 1), torch.stack(valids, 1)
-    keyed = torch.where(valid, errors, torch.full_like(errors, math.inf))
+    error, valid = torch.stack(errors, 1), torch.stack(valids, 1)
+    keyed = torch.where(valid, error, torch.full_like(error, math.inf))
     best, _ = keyed.min(dim=1)  # Eq. 6: min over source views
     pixel_valid = valid.any(dim=1)
     best = torch.where(pixel_valid, best, torch.zeros_like(best))
@@ -112,9 +114,7 @@ def flow_depth_loss(
     }
 
 
-def occlusion_mask(
-    flow_fw: torch.Tensor, flow_bw: torch.Tensor, alpha1: float = 0.01, alpha2: float = 0.5
-) -> torch.Tensor:
+def occlusion_mask(flow_fw: torch.Tensor, flow_bw: torch.Tensor, alpha1: float = 0.01, alpha2: float = 0.5) -> torch.Tensor:
     """Eq. 5, forward-backward consistency (UnFlow): a pixel is occluded where
     ``|F_1j + F_j1(p + F_1j)|² > alpha1·(|F_1j|² + |F_j1(p + F_1j)|²) + alpha2``.
     Pixels with a non-finite flow (forward, or backward at the target) count as occluded.

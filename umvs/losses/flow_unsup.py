@@ -137,7 +137,7 @@ def unsupervised_flow_loss(
     scale = float(min(flows_fw[0].shape[-2:]))  # ARFlow: smoothness of flow / min(h, w) of the finest level
 
     directions = [(image1, image2, flows_fw, masks[0])]
-    if config.with_backward:
+    if config.with_backward and flows_bw is not None:
         directions.append((image2, image1, flows_bw, masks[1]))
     photometric = image1.new_zeros(())
     smoothness = image1.new_zeros(())
@@ -275,7 +275,9 @@ def ssim_distance(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
 # --------------------------------------------------------------------------- helpers
 
 
-def _photometric(target: torch.Tensor, reconstructed: torch.Tensor, mask: torch.Tensor, config: FlowLossConfig, census: bool) -> torch.Tensor:
+def _photometric(
+    target: torch.Tensor, reconstructed: torch.Tensor, mask: torch.Tensor, config: FlowLossConfig, census: bool
+) -> torch.Tensor:
     """ARFlow's masked photometric term: Σ weighted term means / mean(mask)."""
     target, reconstructed = target * mask, reconstructed * mask
     if census:
@@ -285,9 +287,7 @@ def _photometric(target: torch.Tensor, reconstructed: torch.Tensor, mask: torch.
     return loss / mask.mean().clamp(min=MIN_MASK_MEAN)
 
 
-def _visible_masks(
-    flow_fw: torch.Tensor, flow_bw: torch.Tensor | None, occlusion: bool, config: FlowLossConfig
-) -> list[torch.Tensor]:
+def _visible_masks(flow_fw: torch.Tensor, flow_bw: torch.Tensor | None, occlusion: bool, config: FlowLossConfig) -> list[torch.Tensor]:
     """``(B, 1, h, w)`` masks (1 = counts) of image 1 (and image 2 where ``flow_bw`` is
     given) at the finest level: non-occluded with ``occlusion``, else landing inside."""
     flows = [flow_fw.detach()] + ([flow_bw.detach()] if flow_bw is not None else [])

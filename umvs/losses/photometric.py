@@ -197,9 +197,7 @@ def photometric_loss(
     }
 
 
-def downsample_views(
-    images: torch.Tensor, K: torch.Tensor, scale: float, *, antialias: bool = True
-) -> tuple[torch.Tensor, torch.Tensor]:
+def downsample_views(images: torch.Tensor, K: torch.Tensor, scale: float, *, antialias: bool = True) -> tuple[torch.Tensor, torch.Tensor]:
     """Images and intrinsics at ``scale`` of their resolution, under the project's
     convention: output pixel ``i`` is input coordinate ``i / scale`` exactly (so that
     depth at ¼ resolution is full-resolution depth ``[::4, ::4]``), and ``K`` rows 0, 1
@@ -299,14 +297,12 @@ def _check_inputs(depth, images, K, world_to_cam) -> tuple[int, int, int, int]:
     if depth.dim() != 3:
         raise ShapeError("depth", "(B, h, w)", tuple(depth.shape))
     batch, height, width = depth.shape
-    if (
-        images.dim() != 5
-        or images.shape[0] != batch
-        or images.shape[2] != 3
-        or tuple(images.shape[-2:]) != (height, width)
-    ):
-        raise ShapeError("images", f"(B, V, 3, h, w) with B, h, w = {batch}, {height}, {width} "
-                         "(images at the depth's resolution: see downsample_views)", tuple(images.shape))
+    if images.dim() != 5 or images.shape[0] != batch or images.shape[2] != 3 or tuple(images.shape[-2:]) != (height, width):
+        raise ShapeError(
+            "images",
+            f"(B, V, 3, h, w) with B, h, w = {batch}, {height}, {width} (images at the depth's resolution: see downsample_views)",
+            tuple(images.shape),
+        )
     num_views = images.shape[1]
     if num_views < 2:
         raise ShapeError("images", "(B, V, 3, h, w) with V >= 2 (a reference and a source view)", tuple(images.shape))

@@ -76,12 +76,7 @@ def uncertainty_loss(
         (0.5, 0.5)
     """
     _check_same_shape(depth_pred, pseudo_depth, U)
-    mask = (
-        uncertainty_mask(U, config.xi)
-        & torch.isfinite(pseudo_depth)
-        & (pseudo_depth > 0)
-        & torch.isfinite(depth_pred)
-    )
+    mask = uncertainty_mask(U, config.xi) & torch.isfinite(pseudo_depth) & (pseudo_depth > 0) & torch.isfinite(depth_pred)
     pred = torch.nan_to_num(depth_pred, nan=0.0, posinf=0.0, neginf=0.0)
     label = torch.nan_to_num(pseudo_depth, nan=0.0, posinf=0.0, neginf=0.0)
     error = F.smooth_l1_loss(pred, label.detach(), reduction="none", beta=config.smooth_l1_beta)

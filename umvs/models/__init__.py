@@ -147,7 +147,7 @@ def _read_checkpoint(path: str | os.PathLike) -> Any:
 
 def _strip_prefix(state: dict, prefix: str) -> dict:
     if state and all(key.startswith(prefix) for key in state):
-        return {key[len(prefix):]: value for key, value in state.items()}
+        return {key[len(prefix) :]: value for key, value in state.items()}
     return state
 
 

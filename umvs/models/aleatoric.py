@@ -45,7 +45,7 @@ class AleatoricNet(nn.Module):
         self.conv4 = ConvBnReLU(widths[4], widths[5])
         self.conv5 = nn.Conv2d(widths[5], 1, 3, stride=1, padding=1)
         nn.init.zeros_(self.conv5.weight)
-        nn.init.zeros_(self.conv5.bias)
+        nn.init.zeros_(self.conv5.bias)  # type: ignore[arg-type]  # created with bias=True
 
     def forward(self, image: torch.Tensor) -> torch.Tensor:
         if image.dim() != 4 or image.shape[1] != 3:

@@ -59,6 +59,7 @@ features of all views are extracted in one batch; refinement is not offered.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import cast
 
 import torch
 import torch.nn as nn
@@ -135,12 +136,8 @@ class FeatureNet(nn.Module):
         super().__init__()
         b = base_channels
         self.conv0 = nn.Sequential(ConvBnReLU(3, b, 3, 1, 1), ConvBnReLU(b, b, 3, 1, 1))
-        self.conv1 = nn.Sequential(
-            ConvBnReLU(b, 2 * b, 5, 2, 2), ConvBnReLU(2 * b, 2 * b, 3, 1, 1), ConvBnReLU(2 * b, 2 * b, 3, 1, 1)
-        )
-        self.conv2 = nn.Sequential(
-            ConvBnReLU(2 * b, 4 * b, 5, 2, 2), ConvBnReLU(4 * b, 4 * b, 3, 1, 1), ConvBnReLU(4 * b, 4 * b, 3, 1, 1)
-        )
+        self.conv1 = nn.Sequential(ConvBnReLU(b, 2 * b, 5, 2, 2), ConvBnReLU(2 * b, 2 * b, 3, 1, 1), ConvBnReLU(2 * b, 2 * b, 3, 1, 1))
+        self.conv2 = nn.Sequential(ConvBnReLU(2 * b, 4 * b, 5, 2, 2), ConvBnReLU(4 * b, 4 * b, 3, 1, 1), ConvBnReLU(4 * b, 4 * b, 3, 1, 1))
         self.out1 = nn.Conv2d(4 * b, 4 * b, 1, bias=False)
         self.inner1 = nn.Conv2d(2 * b, 4 * b, 1, bias=True)
         self.inner2 = nn.Conv2d(b, 4 * b, 1, bias=True)
@@ -241,9 +238,7 @@ class CasMVSNet(nn.Module):
     def trunk(self, images, K, world_to_cam, depth_values) -> CasMVSNetTrunk:
         """Features of all stages and stage 1 down to its first dropout layer."""
         batch, views = check_mvs_inputs(images, K, world_to_cam, depth_values, stride=self.stride)[:2]
-        features = {
-            stage: feature.unflatten(0, (batch, views)) for stage, feature in self.feature(images.flatten(0, 1)).items()
-        }
+        features = {stage: feature.unflatten(0, (batch, views)) for stage, feature in self.feature(images.flatten(0, 1)).items()}
         ref_to_src = reference_to_source(world_to_cam)
         depth_min, depth_max = depth_values[:, 0], depth_values[:, -1]
         stage1_hypotheses = _uniform_hypotheses(depth_min, depth_max, self.config.ndepths[0])
@@ -252,7 +247,7 @@ class CasMVSNet(nn.Module):
             features=features,
             K=K,
             ref_to_src=ref_to_src,
-            stage1_unet=self.cost_regularization[0].trunk(volume),
+            stage1_unet=self._stage1_unet().trunk(volume),
             stage1_hypotheses=stage1_hypotheses,
             depth_interval=(depth_max - depth_min) / depth_values.shape[1],
         )
@@ -266,14 +261,14 @@ class CasMVSNet(nn.Module):
         """Stage 1's U-Net decoder (where the dropout is) and regression for
         ``num_samples`` stacked samples: ``depth``, ``confidence`` ``(num_samples·B, h/4, w/4)``
         and ``depth_values``."""
-        cost = self.cost_regularization[0].head(trunk.stage1_unet, num_samples).squeeze(1)
+        cost = self._stage1_unet().head(trunk.stage1_unet, num_samples).squeeze(1)
         return _regress(cost, repeat_samples(trunk.stage1_hypotheses, num_samples))
 
     def refine(self, trunk: CasMVSNetTrunk, stage1: dict[str, torch.Tensor], num_samples: int = 1) -> dict:
         """Stages 2-3 (no dropout) around the stage-1 depth of ``stage1`` (batch
         ``num_samples·B``); returns the outputs of :meth:`forward`."""
         stage = stage1
-        outputs = {"stage1": stage}
+        outputs: dict = {"stage1": stage}
         K = repeat_samples(trunk.K, num_samples)
         ref_to_src = repeat_samples(trunk.ref_to_src, num_samples)
         interval = repeat_samples(trunk.depth_interval, num_samples)
@@ -282,9 +277,7 @@ class CasMVSNet(nn.Module):
             features = repeat_samples(trunk.features[name], num_samples)
             previous = stage["depth"].detach()  # cascade-stereo's grad_method="detach"
             centre = upsample_depth(previous, tuple(features.shape[-2:]))
-            hypotheses = centred_hypotheses(
-                centre, self.config.ndepths[index], self.config.depth_interval_ratios[index] * interval
-            )
+            hypotheses = centred_hypotheses(centre, self.config.ndepths[index], self.config.depth_interval_ratios[index] * interval)
             volume = _variance_volume_for_stage(features, K, ref_to_src, hypotheses, STAGE_STRIDES[index])
             del features
             stage = _regress(self.cost_regularization[index](volume).squeeze(1), hypotheses)
@@ -292,6 +285,9 @@ class CasMVSNet(nn.Module):
         outputs["depth"] = stage["depth"]
         outputs["confidence"] = stage["confidence"]
         return outputs
+
+    def _stage1_unet(self) -> CostRegNet:
+        return cast(CostRegNet, self.cost_regularization[0])
 
     def stage1_bytes_per_sample(self, trunk: CasMVSNetTrunk) -> int:
         """Estimated peak memory of :meth:`stage1_head` per stacked sample."""
@@ -337,7 +333,7 @@ def centred_hypotheses(centre: torch.Tensor, num_depths: int, interval: torch.Te
     return centre.unsqueeze(1) - half_width + steps * (2 * half_width / (num_depths - 1))
 
 
-def upsample_depth(depth: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+def upsample_depth(depth: torch.Tensor, size: tuple[int, ...]) -> torch.Tensor:
     """Bilinear upsampling of ``depth (B, h, w)`` to ``size`` with the project's
     pixel-centre convention: output pixel ``j`` samples input coordinate
     ``j · h / H`` (so ``output[::s, ::s] == input`` for integer ``s``), edges clamped.

@@ -76,13 +76,12 @@ class MCDropout(nn.Module):
 
     def _seeded_mask(self, x: torch.Tensor) -> torch.Tensor:
         """``(N, ...)`` keep mask scaled by ``1/(1-rate)``, one generator per row."""
-        if x.shape[0] != len(self.row_seeds):
-            raise ShapeError(
-                "dropout input", f"({len(self.row_seeds)}, ...) = samples x batch rows set by seeded_dropout", tuple(x.shape)
-            )
+        seeds = self.row_seeds or []
+        if x.shape[0] != len(seeds):
+            raise ShapeError("dropout input", f"({len(seeds)}, ...) = samples x batch rows set by seeded_dropout", tuple(x.shape))
         row_shape = tuple(x.shape[1:])
         rows = []
-        for seed in self.row_seeds:
+        for seed in seeds:
             generator = torch.Generator(device=x.device)
             generator.manual_seed(seed)
             rows.append(torch.rand(row_shape, generator=generator, device=x.device, dtype=torch.float32))

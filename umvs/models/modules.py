@@ -157,10 +157,9 @@ class CostRegNet(nn.Module):
         self.conv11 = deconv(2 * b, b)
         self.prob = nn.Conv3d(b, 1, 3, stride=1, padding=1, bias=prob_bias)
 
-        has_dropout = dropout_rate is not None
-        self.drop4 = MCDropout(dropout_rate) if has_dropout and extra_dropout_quarter else None
-        self.drop6 = MCDropout(dropout_rate) if has_dropout else None
-        self.drop7 = MCDropout(dropout_rate) if has_dropout else None
+        self.drop4 = MCDropout(dropout_rate) if dropout_rate is not None and extra_dropout_quarter else None
+        self.drop6 = MCDropout(dropout_rate) if dropout_rate is not None else None
+        self.drop7 = MCDropout(dropout_rate) if dropout_rate is not None else None
 
     def forward(self, volume: torch.Tensor) -> torch.Tensor:
         return self.head(self.trunk(volume))
@@ -277,7 +276,9 @@ def check_mvs_inputs(
         raise ShapeError("depth_values", f"(B={batch}, D) with D >= 2", tuple(depth_values.shape))
     num_depths = depth_values.shape[1]
     if num_depths % depth_multiple:
-        raise ShapeError("depth_values", f"(B, D) with D divisible by {depth_multiple} (the 3D U-Net halves D three times)", tuple(depth_values.shape))
+        raise ShapeError(
+            "depth_values", f"(B, D) with D divisible by {depth_multiple} (the 3D U-Net halves D three times)", tuple(depth_values.shape)
+        )
     return batch, views, height, width, num_depths
 
 
@@ -300,8 +301,7 @@ class DepthHypothesesError(UMVSError, ValueError):
         self.first_bad_row = first_bad_row
         preview = ", ".join(f"{value:g}" for value in first_bad_row[:6]) + (", ..." if len(first_bad_row) > 6 else "")
         super().__init__(
-            f"depth_values: expected positive, strictly increasing hypotheses in every row, "
-            f"rows {rows} are not (row {rows[0]}: {preview})"
+            f"depth_values: expected positive, strictly increasing hypotheses in every row, rows {rows} are not (row {rows[0]}: {preview})"
         )
 
     def __reduce__(self):
@@ -416,7 +416,7 @@ def photometric_confidence(prob_volume: torch.Tensor) -> torch.Tensor:
         return mass.sum(dim=1)
 
 
-def resize_image(image: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+def resize_image(image: torch.Tensor, size: tuple[int, ...]) -> torch.Tensor:
     """``(B, C, H, W)`` resized to ``size = (h, w)``: area averaging when shrinking by
     an integer factor (no aliasing), bilinear otherwise; unchanged when equal."""
     if tuple(image.shape[-2:]) == tuple(size):
@@ -432,9 +432,7 @@ def resize_image(image: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
 
 def _upsampling_deconv(in_channels: int, out_channels: int) -> nn.ConvTranspose3d:
     # kernel 3, padding 1, output_padding 1: exactly doubles each dimension.
-    return nn.ConvTranspose3d(
-        in_channels, out_channels, kernel_size=3, stride=2, padding=1, output_padding=1, bias=False
-    )
+    return nn.ConvTranspose3d(in_channels, out_channels, kernel_size=3, stride=2, padding=1, output_padding=1, bias=False)
 
 
 def _dropout(layer: MCDropout | None, x: torch.Tensor) -> torch.Tensor:

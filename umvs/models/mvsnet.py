@@ -245,9 +245,7 @@ class MVSNet(nn.Module):
     def trunk(self, images, K, world_to_cam, depth_values) -> MVSNetTrunk:
         """Steps 1-3a, everything above the first dropout layer (computed once per
         input in MC sampling)."""
-        batch, views = check_mvs_inputs(
-            images, K, world_to_cam, depth_values, stride=self.stride, depth_multiple=UNET_STRIDE
-        )[:2]
+        batch, views = check_mvs_inputs(images, K, world_to_cam, depth_values, stride=self.stride, depth_multiple=UNET_STRIDE)[:2]
         # Step 1: features of all views in one batch, (B, V, C, H/4, W/4).
         features = self.feature(images.flatten(0, 1)).unflatten(0, (batch, views))
         # Step 2: variance cost volume; K scaled to the feature resolution.
@@ -291,4 +289,3 @@ class MVSNet(nn.Module):
     def depth_resolution(self, height: int, width: int) -> tuple[int, int]:
         """``(h, w)`` of the depth map for ``(H, W)`` images."""
         return height // FEATURE_STRIDE, width // FEATURE_STRIDE
-

@@ -152,7 +152,8 @@ class PWCLite(nn.Module):
         for module in self.modules():
             if isinstance(module, nn.Conv2d):
                 nn.init.kaiming_normal_(module.weight, a=LEAKY_SLOPE, nonlinearity="leaky_relu")
-                nn.init.zeros_(module.bias)
+                if module.bias is not None:
+                    nn.init.zeros_(module.bias)
 
     def forward(self, image1: torch.Tensor, image2: torch.Tensor, with_backward: bool = True) -> dict[str, list[torch.Tensor]]:
         """Flows from ``image1 (B, 3, H, W)`` to ``image2 (B, 3, H, W)`` (and back).
@@ -199,12 +200,12 @@ class PWCLite(nn.Module):
                 break
         return flows[::-1]
 
-    def _to_output_resolution(self, flows: list[torch.Tensor], image_size: tuple[int, int]) -> list[torch.Tensor]:
+    def _to_output_resolution(self, flows: list[torch.Tensor], image_size: tuple[int, ...]) -> list[torch.Tensor]:
         """With ``upsample``: the flow at stride ``output_stride · 2^k`` goes to stride ``2^k``."""
         if not self.config.upsample:
             return flows
         factor = self.config.output_stride
-        sizes = [image_size]  # sizes[k]: the size at stride 2^k
+        sizes: list[tuple[int, ...]] = [image_size]  # sizes[k]: the size at stride 2^k
         for _ in range(len(self.config.pyramid_channels)):
             sizes.append(tuple(math.ceil(s / 2) for s in sizes[-1]))
         return [upsample_flow(flow, factor, sizes[k]) for k, flow in enumerate(flows)]
@@ -231,7 +232,7 @@ def estimate_flow(model: PWCLite, image1: torch.Tensor, image2: torch.Tensor) ->
     return full_resolution(output["flow_fw"][0], model.config, size), full_resolution(output["flow_bw"][0], model.config, size)
 
 
-def full_resolution(flow: torch.Tensor, config: PWCLiteConfig, size: tuple[int, int]) -> torch.Tensor:
+def full_resolution(flow: torch.Tensor, config: PWCLiteConfig, size: tuple[int, ...]) -> torch.Tensor:
     """The finest output flow of a :class:`PWCLite` with ``config`` at the image
     ``size``: as it is with ``upsample``, else the decoded 1/``output_stride`` flow
     upsampled (:func:`upsample_flow`)."""
@@ -259,7 +260,7 @@ def normalize_features(feature1: torch.Tensor, feature2: torch.Tensor) -> tuple[
     return (feature1 - mean) / std, (feature2 - mean) / std
 
 
-def upsample_flow(flow: torch.Tensor, factor: int, size: tuple[int, int]) -> torch.Tensor:
+def upsample_flow(flow: torch.Tensor, factor: int, size: tuple[int, ...]) -> torch.Tensor:
     """Upsample ``flow (B, 2, h, w)`` by ``factor`` to ``size = (H, W)``: the output at
     fine pixel ``x`` is ``factor ×`` the coarse flow bilinearly read at ``x / factor``
     (coarse pixel ``i`` sits on fine pixel ``factor · i``; clamped at the border).

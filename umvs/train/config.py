@@ -248,7 +248,7 @@ def preset(name: str, stage: str = "pretrain", **changes) -> TrainConfig:
         raise ConfigError("preset", "one of " + ", ".join(sorted(_PRESETS)), repr(name))
     if stage not in STAGES:
         raise ConfigError("stage", "one of " + ", ".join(STAGES), repr(stage))
-    config = dataclasses.replace(_PRESETS[name](stage), stage=stage)
+    config = dataclasses.replace(_PRESETS[name](stage), stage=stage)  # type: ignore[arg-type]  # checked against STAGES above
     if stage == "flow":
         # ARFlow trains PWC-Lite at a constant learning rate; the paper's halving every
         # 2 epochs is the depth networks' schedule (and at the tiny preset's 36-item
@@ -264,7 +264,9 @@ def preset_names() -> list[str]:
 def _mvsnet_dtu(stage: str) -> TrainConfig:
     epochs = 10  # the paper: 10 epochs of pre-training, 10 of post-training
     return TrainConfig(
-        data=DataSection(train=DATASET_PRESETS["mvsnet_dtu_train"], val=DATASET_PRESETS["mvsnet_dtu_val"], test=DATASET_PRESETS["mvsnet_dtu_test"]),
+        data=DataSection(
+            train=DATASET_PRESETS["mvsnet_dtu_train"], val=DATASET_PRESETS["mvsnet_dtu_val"], test=DATASET_PRESETS["mvsnet_dtu_test"]
+        ),
         model=ModelSection(name="mvsnet"),
         schedule=ScheduleSection(epochs=epochs, batch_size=4 if stage != "flow" else 8, log_every=50),
         runtime=RuntimeSection(workers=4, gpus_per_worker=1.0, cpus_per_worker=4.0),
@@ -275,7 +277,9 @@ def _casmvsnet_dtu(stage: str) -> TrainConfig:
     epochs = 16  # the paper: 16 + 16 for CasMVSNet
     return TrainConfig(
         data=DataSection(
-            train=DATASET_PRESETS["casmvsnet_dtu_train"], val=DATASET_PRESETS["casmvsnet_dtu_val"], test=DATASET_PRESETS["casmvsnet_dtu_test"]
+            train=DATASET_PRESETS["casmvsnet_dtu_train"],
+            val=DATASET_PRESETS["casmvsnet_dtu_val"],
+            test=DATASET_PRESETS["casmvsnet_dtu_test"],
         ),
         model=ModelSection(name="casmvsnet"),
         schedule=ScheduleSection(epochs=epochs, batch_size=2 if stage != "flow" else 8, log_every=50),

@@ -37,7 +37,16 @@ from umvs.models import BACKBONES, build_model, load_backbone_checkpoint
 from umvs.models.pwcnet import PWCLite, PWCLiteConfig
 from umvs.train.checkpoint import CHECKPOINT_FILE, checkpoint_hash, load_checkpoint
 
-__all__ = ["CHECKPOINT_ARTIFACT", "FLOW_NETWORK", "LoadedModel", "ResolvedCheckpoint", "load_model", "network_spec", "parse_run_spec", "resolve_checkpoint"]
+__all__ = [
+    "CHECKPOINT_ARTIFACT",
+    "FLOW_NETWORK",
+    "LoadedModel",
+    "ResolvedCheckpoint",
+    "load_model",
+    "network_spec",
+    "parse_run_spec",
+    "resolve_checkpoint",
+]
 
 log = logging.getLogger(__name__)
 
@@ -157,14 +166,16 @@ def load_model(
     aleatoric_trained = _load_depth_weights(path, network, _strip_prefix(dict(content["model"]), DDP_PREFIX))
     if not aleatoric_trained:
         log.warning("%s holds a bare %s backbone: the aleatoric head is untrained (sigma^2 = 1 everywhere)", path, name)
-    return LoadedModel(network.eval(), name, network.backbone.config, path, resolved.run_id, checkpoint_hash(path), train_config, aleatoric_trained)
+    return LoadedModel(
+        network.eval(), name, network.backbone.config, path, resolved.run_id, checkpoint_hash(path), train_config, aleatoric_trained
+    )
 
 
 def parse_run_spec(spec: str) -> tuple[str, str] | None:
     """``(run_id, artifact_path)`` for ``runs:/<id>[/<path>]`` or a bare run id (that
     is not an existing path), else ``None``."""
     if spec.startswith("runs:/"):
-        parts = spec[len("runs:/"):].strip("/").split("/", 1)
+        parts = spec[len("runs:/") :].strip("/").split("/", 1)
         return parts[0], parts[1] if len(parts) > 1 and parts[1] else CHECKPOINT_ARTIFACT
     if _RUN_ID.match(spec) and not Path(spec).exists():
         return spec, CHECKPOINT_ARTIFACT
@@ -197,7 +208,11 @@ def resolve_checkpoint(spec: str, tracking_uri: str | None = None) -> ResolvedCh
         local = mlflow.artifacts.download_artifacts(run_id=run_id, artifact_path=artifact, tracking_uri=tracking_uri, dst_path=str(folder))
     except Exception as exc:  # MLflow raises its own exception types for missing runs/artifacts
         shutil.rmtree(folder, ignore_errors=True)
-        raise MissingFileError(f"runs:/{run_id}/{artifact}", f"a checkpoint artifact in {tracking_uri}", found=f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}") from None
+        raise MissingFileError(
+            f"runs:/{run_id}/{artifact}",
+            f"a checkpoint artifact in {tracking_uri}",
+            found=f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}",
+        ) from None
     path = Path(local)
     if path.is_dir():
         path = path / CHECKPOINT_FILE
@@ -220,13 +235,15 @@ def _described_network(path: Path, content: Mapping[str, Any], kind: str) -> tup
     if isinstance(network, Mapping):
         name, config = network.get("name"), network.get("config")
         if name not in (*BACKBONES, FLOW_NETWORK) or not isinstance(config, Mapping):
-            raise DatasetFormatError(path, "network = {name: " + " | ".join((*BACKBONES, FLOW_NETWORK)) + ", config: {...}}", found=repr(dict(network))[:120])
+            raise DatasetFormatError(
+                path, "network = {name: " + " | ".join((*BACKBONES, FLOW_NETWORK)) + ", config: {...}}", found=repr(dict(network))[:120]
+            )
         return name, dict(config)
     train = content.get("config")
     model = train.get("model") if isinstance(train, Mapping) else None
     if not isinstance(model, Mapping):
         return (FLOW_NETWORK, None) if kind == "flow" else (None, None)
-    if kind == "flow" or train.get("stage") == "flow":
+    if kind == "flow" or (isinstance(train, Mapping) and train.get("stage") == "flow"):
         return FLOW_NETWORK, dict(model.get("flow") or {})
     name = model.get("name")
     if name not in BACKBONES:
@@ -241,13 +258,13 @@ def _load_depth_weights(path: Path, network, state: dict) -> bool:
         others = sorted(k for k in state if not k.startswith((BACKBONE_PREFIX, ALEATORIC_PREFIX)))
         if others:
             raise DatasetFormatError(path, "only backbone.* and aleatoric.* parameters", found="unexpected: " + ", ".join(others[:5]))
-    backbone_state = {k[len(BACKBONE_PREFIX):]: v for k, v in state.items() if k.startswith(BACKBONE_PREFIX)} if whole else state
+    backbone_state = {k[len(BACKBONE_PREFIX) :]: v for k, v in state.items() if k.startswith(BACKBONE_PREFIX)} if whole else state
     try:
         load_backbone_checkpoint(backbone_state, network)
     except DatasetFormatError as exc:
         raise DatasetFormatError(path, exc.expected, found=exc.found) from None
     if whole:
-        aleatoric = {k[len(ALEATORIC_PREFIX):]: v for k, v in state.items() if k.startswith(ALEATORIC_PREFIX)}
+        aleatoric = {k[len(ALEATORIC_PREFIX) :]: v for k, v in state.items() if k.startswith(ALEATORIC_PREFIX)}
         _load_strict(path, network.aleatoric, aleatoric)
     return whole
 
@@ -257,14 +274,20 @@ def _load_strict(path: Path, module: torch.nn.Module, state: dict) -> None:
     expected = {key: tuple(value.shape) for key, value in module.state_dict().items()}
     missing = sorted(set(expected) - set(state))
     unexpected = sorted(set(state) - set(expected))
-    mis_shaped = sorted(k for k in set(expected) & set(state) if not isinstance(state[k], torch.Tensor) or tuple(state[k].shape) != expected[k])
+    mis_shaped = sorted(
+        k for k in set(expected) & set(state) if not isinstance(state[k], torch.Tensor) or tuple(state[k].shape) != expected[k]
+    )
     if missing or unexpected or mis_shaped:
-        found = "; ".join(f"{label}: {', '.join(keys[:5])}" for label, keys in (("missing", missing), ("unexpected", unexpected), ("wrong shape", mis_shaped)) if keys)
+        found = "; ".join(
+            f"{label}: {', '.join(keys[:5])}"
+            for label, keys in (("missing", missing), ("unexpected", unexpected), ("wrong shape", mis_shaped))
+            if keys
+        )
         raise DatasetFormatError(path, f"the parameters of {type(module).__name__}", found=found)
     module.load_state_dict(state, strict=True)
 
 
 def _strip_prefix(state: dict, prefix: str) -> dict:
     if state and all(key.startswith(prefix) for key in state):
-        return {key[len(prefix):]: value for key, value in state.items()}
+        return {key[len(prefix) :]: value for key, value in state.items()}
     return state

@@ -19,10 +19,10 @@ import numpy as np
 import torch
 
 from umvs.config import to_dict
+from umvs.models.outputs import subsample_step
 from umvs.train.checkpoint import CHECKPOINT_FILE, load_checkpoint, save_checkpoint, unwrap
 from umvs.train.config import TrainConfig
 from umvs.train.runtime import LocalRuntime, hash_seed
-from umvs.models.outputs import subsample_step
 from umvs.train.stages import GT_SCALE, Task, depth_error_maps, make_task, to_device
 from umvs.train.tracking import NullTracker
 
@@ -63,7 +63,9 @@ def run_training(config: TrainConfig, runtime: LocalRuntime, tracker: NullTracke
     model = runtime.prepare_model(model, find_unused_parameters=task.find_unused_parameters)
 
     train_set = task.train_dataset()
-    loader = runtime.loader(train_set, config.schedule.batch_size, shuffle=True, seed=config.runtime.seed, workers=config.data.loader_workers)
+    loader = runtime.loader(
+        train_set, config.schedule.batch_size, shuffle=True, seed=config.runtime.seed, workers=config.data.loader_workers
+    )
     val_set = task.val_dataset() if runtime.rank == 0 else None
     metrics: dict = {"epoch": start_epoch - 1, "step": global_step}
     for epoch in range(start_epoch, config.schedule.epochs):
@@ -71,7 +73,9 @@ def run_training(config: TrainConfig, runtime: LocalRuntime, tracker: NullTracke
         runtime.set_epoch(loader, epoch)
         if hasattr(train_set, "set_epoch"):
             train_set.set_epoch(epoch)
-        train_metrics, global_step = train_epoch(task, model, loader, optimizer, scaler, config, runtime, tracker, epoch, global_step, use_amp)
+        train_metrics, global_step = train_epoch(
+            task, model, loader, optimizer, scaler, config, runtime, tracker, epoch, global_step, use_amp
+        )
         scheduler.step()
         metrics = {f"train/{k}": v for k, v in runtime.all_reduce_mean(train_metrics).items()}
         if val_set is not None:
@@ -83,7 +87,9 @@ def run_training(config: TrainConfig, runtime: LocalRuntime, tracker: NullTracke
     return metrics
 
 
-def train_epoch(task: Task, model, loader, optimizer, scaler, config: TrainConfig, runtime, tracker, epoch: int, global_step: int, use_amp: bool):
+def train_epoch(
+    task: Task, model, loader, optimizer, scaler, config: TrainConfig, runtime, tracker, epoch: int, global_step: int, use_amp: bool
+):
     """One epoch of steps; returns the epoch's mean of every term and the new step."""
     model.train()
     sums: dict[str, float] = defaultdict(float)
@@ -114,7 +120,10 @@ def train_epoch(task: Task, model, loader, optimizer, scaler, config: TrainConfi
         if global_step % config.schedule.log_every == 0:
             now = time.perf_counter()
             rate = window_samples / max(now - window_start, 1e-9)
-            tracker.log_metrics({**{f"step/{k}": v for k, v in values.items()}, "step/lr": optimizer.param_groups[0]["lr"], "step/samples_per_s": rate}, step=global_step)
+            tracker.log_metrics(
+                {**{f"step/{k}": v for k, v in values.items()}, "step/lr": optimizer.param_groups[0]["lr"], "step/samples_per_s": rate},
+                step=global_step,
+            )
             if runtime.rank == 0:
                 log.info("epoch %d step %d loss %.4f (%.2f samples/s per worker)", epoch, global_step, values["total"], rate)
             window_start, window_samples = now, 0
@@ -158,14 +167,27 @@ def validate(task: Task, model, dataset, config: TrainConfig, device, tracker, e
     return {f"val/{k}": float(np.mean(v)) for k, v in errors.items()}
 
 
-def report_epoch(runtime, tracker, metrics, model, optimizer, scheduler, scaler, epoch, step, config: TrainConfig, network: dict | None = None) -> None:
+def report_epoch(
+    runtime, tracker, metrics, model, optimizer, scheduler, scaler, epoch, step, config: TrainConfig, network: dict | None = None
+) -> None:
     """Rank 0 writes the checkpoint and logs it; every rank calls ``report`` (a barrier)."""
     scalar_metrics = {k: v for k, v in metrics.items() if isinstance(v, (int, float))}
     if runtime.rank != 0:
         runtime.report(scalar_metrics, None, epoch)
         return
     with tempfile.TemporaryDirectory(prefix="umvs-ckpt-") as folder:
-        save_checkpoint(folder, model=model, optimizer=optimizer, scheduler=scheduler, scaler=scaler, epoch=epoch, step=step, config=to_dict(config), extra={"metrics": scalar_metrics}, network=network)
+        save_checkpoint(
+            folder,
+            model=model,
+            optimizer=optimizer,
+            scheduler=scheduler,
+            scaler=scaler,
+            epoch=epoch,
+            step=step,
+            config=to_dict(config),
+            extra={"metrics": scalar_metrics},
+            network=network,
+        )
         tracker.log_artifact(Path(folder) / CHECKPOINT_FILE, "checkpoint")
         runtime.report(scalar_metrics, Path(folder), epoch)
 

@@ -46,7 +46,7 @@ class LocalRuntime:
 
     def loader(self, dataset: Dataset, batch_size: int, shuffle: bool, seed: int, workers: int = 0) -> DataLoader:
         generator = torch.Generator().manual_seed(seed)
-        sampler = RandomSampler(dataset, generator=generator) if shuffle else None
+        sampler = RandomSampler(dataset, generator=generator) if shuffle else None  # type: ignore[arg-type]  # map-style datasets have __len__
         return DataLoader(dataset, batch_size=batch_size, sampler=sampler, num_workers=workers, drop_last=shuffle)
 
     def set_epoch(self, loader: DataLoader, epoch: int) -> None:
@@ -103,7 +103,9 @@ class RayRuntime(LocalRuntime):
         return ray.train.torch.prepare_model(model, parallel_strategy_kwargs={"find_unused_parameters": find_unused_parameters})
 
     def loader(self, dataset: Dataset, batch_size: int, shuffle: bool, seed: int, workers: int = 0) -> DataLoader:
-        sampler = DistributedSampler(dataset, num_replicas=self.world_size, rank=self.rank, shuffle=shuffle, seed=seed, drop_last=shuffle)
+        sampler: DistributedSampler = DistributedSampler(
+            dataset, num_replicas=self.world_size, rank=self.rank, shuffle=shuffle, seed=seed, drop_last=shuffle
+        )
         return DataLoader(dataset, batch_size=batch_size, sampler=sampler, num_workers=workers, drop_last=shuffle)
 
     def set_epoch(self, loader: DataLoader, epoch: int) -> None:

@@ -28,6 +28,7 @@ from torch.utils.data import Dataset
 
 from umvs.config import replace
 from umvs.data.augment import augment_views
+from umvs.data.datasets import DEPTH_SCALE as GT_SCALE
 from umvs.data.datasets import MVSDataset, build_dataset
 from umvs.data.flows import WithCachedFlows
 from umvs.errors import ConfigError, DatasetFormatError
@@ -39,10 +40,9 @@ from umvs.models import build_model
 from umvs.models.outputs import at_scale, stage_outputs, stage_scales
 from umvs.models.pwcnet import PWCLite, full_resolution
 from umvs.train.checkpoint import unwrap
-from umvs.train.loading import FLOW_NETWORK, load_model, network_spec
-from umvs.data.datasets import DEPTH_SCALE as GT_SCALE
 from umvs.train.config import TrainConfig
 from umvs.train.flows import flows_for_views
+from umvs.train.loading import FLOW_NETWORK, load_model, network_spec
 
 #: Keys of a batch that are tensors to move to the device.
 _NON_TENSOR_KEYS = ("scene",)
@@ -66,13 +66,19 @@ class Task:
         be ``model.name``), else a new one from ``model``."""
         model = self.config.model
         if self.config.init_checkpoint:
-            loaded = load_model(self.config.init_checkpoint, expect=model.name, tracking_uri=self.config.runtime.mlflow_uri, backbone_config=model.backbone_config())
+            loaded = load_model(
+                self.config.init_checkpoint,
+                expect=model.name,
+                tracking_uri=self.config.runtime.mlflow_uri,
+                backbone_config=model.backbone_config(),
+            )
             return loaded.model.train()
         return build_model(model.name, model.backbone_config())
 
     def network_spec(self, model: torch.nn.Module) -> dict:
         """What a checkpoint of this stage stores to describe its network."""
-        return network_spec(self.config.model.name, unwrap(model).backbone.config)
+        backbone: Any = unwrap(model).backbone
+        return network_spec(self.config.model.name, backbone.config)
 
     def train_dataset(self) -> Dataset:
         return build_dataset(self.dataset_config(self.config.data.train, load_gt=self.uses_gt))
@@ -156,11 +162,11 @@ class PretrainTask(Task):
         if not self.config.loss.use_flow_depth or self.config.data.flow_cache:
             return
         if not self.config.flow_checkpoint:
-            raise ConfigError(
-                "flow_checkpoint", "a stage-0 checkpoint (or data.flow_cache, or loss.use_flow_depth: false) for L_fc", None
-            )
+            raise ConfigError("flow_checkpoint", "a stage-0 checkpoint (or data.flow_cache, or loss.use_flow_depth: false) for L_fc", None)
         # RGB2Flow as its checkpoint describes it (not as this stage's config would)
-        self.flow_model = load_model(self.config.flow_checkpoint, kind="flow", tracking_uri=self.config.runtime.mlflow_uri).model.to(device).eval()
+        self.flow_model = (
+            load_model(self.config.flow_checkpoint, kind="flow", tracking_uri=self.config.runtime.mlflow_uri).model.to(device).eval()
+        )
         for parameter in self.flow_model.parameters():
             parameter.requires_grad_(False)
 
@@ -171,6 +177,8 @@ class PretrainTask(Task):
     def with_flows(self, batch: dict) -> dict:
         if not self.config.loss.use_flow_depth or "flow_fw" in batch:
             return batch
+        if self.flow_model is None:
+            raise ConfigError("flow_checkpoint", "a stage-0 checkpoint loaded by prepare() for on-the-fly flows", None)
         flow_fw, flow_bw = flows_for_views(self.flow_model, batch["images"], self.flow_scale)
         return {**batch, "flow_fw": flow_fw, "flow_bw": flow_bw}
 
@@ -183,7 +191,9 @@ class PretrainTask(Task):
             flow_cfg = dataclasses.replace(flow_cfg, weight=0.0)
             batch = without_flows(batch)
         terms = [
-            self_supervised_loss(stage, batch if scale == self.flow_scale else without_flows(batch), self.config.loss.photometric, flow_cfg, scale=scale)
+            self_supervised_loss(
+                stage, batch if scale == self.flow_scale else without_flows(batch), self.config.loss.photometric, flow_cfg, scale=scale
+            )
             for scale, stage in zip(self.stage_scales, stage_outputs(outputs, self.stage_scales))
         ]
         return cascade_loss(terms, self.config.loss.stage_weights)

@@ -57,7 +57,9 @@ def ensure_experiment(tracking_uri: str, name: str, artifact_root: str | None = 
     return client.create_experiment(name, artifact_location=artifact_root)
 
 
-def open_run(tracking_uri: str, experiment: str, run_name: str, stage: str, params: dict, tags: dict | None = None, parent_run_id: str | None = None) -> str:
+def open_run(
+    tracking_uri: str, experiment: str, run_name: str, stage: str, params: dict, tags: dict | None = None, parent_run_id: str | None = None
+) -> str:
     """The run id of the stage ``run_name``: an unfinished or finished run with that
     name is reused (resume), else a new one is created with ``params`` logged."""
     from mlflow.entities import Param, RunTag
@@ -78,7 +80,9 @@ def open_run(tracking_uri: str, experiment: str, run_name: str, stage: str, para
     run = client.create_run(experiment_id, tags=all_tags, run_name=run_name)
     flat = [Param(k[:250], _param_value(v)) for k, v in sorted(flatten(params).items())]
     for start in range(0, len(flat), 100):  # MLflow takes at most 100 params a batch
-        client.log_batch(run.info.run_id, params=flat[start : start + 100], tags=[RunTag(k, str(v)) for k, v in ({} if start else all_tags).items()])
+        client.log_batch(
+            run.info.run_id, params=flat[start : start + 100], tags=[RunTag(k, str(v)) for k, v in ({} if start else all_tags).items()]
+        )
     return run.info.run_id
 
 
@@ -117,6 +121,7 @@ class MLflowTracker(NullTracker):
 
         self.client = MlflowClient(tracking_uri)
         self.run_id = run_id
+        self._run: str = run_id  # the run every call logs to (never None here)
 
     def log_metrics(self, metrics: dict[str, float], step: int) -> None:
         from mlflow.entities import Metric
@@ -124,7 +129,7 @@ class MLflowTracker(NullTracker):
         now = int(time.time() * 1000)
         batch = [Metric(_metric_key(k), float(v), now, int(step)) for k, v in metrics.items() if np.isfinite(v)]
         for start in range(0, len(batch), 1000):
-            self.client.log_batch(self.run_id, metrics=batch[start : start + 1000])
+            self.client.log_batch(self._run, metrics=batch[start : start + 1000])
 
     def log_image(self, image: np.ndarray, artifact_file: str) -> None:
         from umvs.io.images import write_image
@@ -133,17 +138,17 @@ class MLflowTracker(NullTracker):
             path = Path(folder) / Path(artifact_file).name
             write_image(path, image)
             parent = str(Path(artifact_file).parent)
-            self.client.log_artifact(self.run_id, str(path), None if parent == "." else parent)
+            self.client.log_artifact(self._run, str(path), None if parent == "." else parent)
 
     def log_artifact(self, path: str | os.PathLike, artifact_path: str | None = None) -> None:
-        self.client.log_artifact(self.run_id, str(path), artifact_path)
+        self.client.log_artifact(self._run, str(path), artifact_path)
 
     def log_dict(self, content: dict, artifact_file: str) -> None:
-        self.client.log_text(self.run_id, json.dumps(content, indent=2, sort_keys=True, default=str), artifact_file)
+        self.client.log_text(self._run, json.dumps(content, indent=2, sort_keys=True, default=str), artifact_file)
 
     def set_tags(self, tags: dict[str, Any]) -> None:
         for key, value in tags.items():
-            self.client.set_tag(self.run_id, key, str(value))
+            self.client.set_tag(self._run, key, str(value))
 
 
 def _param_value(value: Any) -> str:

@@ -68,7 +68,7 @@ def train(config: TrainConfig | Mapping[str, Any], *, address: str | None = None
         status = "FINISHED"
         return result
     finally:
-        if run_id is not None:
+        if run_id is not None and config.runtime.mlflow_uri:
             close_run(config.runtime.mlflow_uri, run_id, status)
 
 
@@ -91,7 +91,7 @@ def absolute_paths(config: TrainConfig) -> TrainConfig:
     uri = config.runtime.mlflow_uri
     if uri and uri.startswith("sqlite:///") and not uri.startswith("sqlite:////"):
         uri = "sqlite:///" + str(Path(uri[len("sqlite:///") :]).resolve())
-    runtime = dataclasses.replace(config.runtime, storage=absolute(config.runtime.storage), mlflow_uri=uri)
+    runtime = dataclasses.replace(config.runtime, storage=absolute(config.runtime.storage) or config.runtime.storage, mlflow_uri=uri)
     return dataclasses.replace(
         config,
         data=data,
@@ -129,7 +129,8 @@ def check_inputs(config: TrainConfig) -> None:
 
 def _train_local(config: TrainConfig, run_id: str | None) -> TrainResult:
     runtime = LocalRuntime(config.runtime.storage, config.runtime.name, config.runtime.num_to_keep)
-    tracker = MLflowTracker(config.runtime.mlflow_uri, run_id) if run_id else NullTracker()
+    uri = config.runtime.mlflow_uri
+    tracker = MLflowTracker(uri, run_id) if run_id and uri else NullTracker()
     metrics = run_training(config, runtime, tracker)
     with runtime.latest_checkpoint() as folder:
         checkpoint = folder
@@ -171,5 +172,6 @@ def _worker_entry(loop_config: dict) -> None:
     config = from_dict(TrainConfig, loop_config["config"])
     runtime = RayRuntime()
     run_id = loop_config.get("run_id")
-    tracker = MLflowTracker(config.runtime.mlflow_uri, run_id) if (run_id and runtime.rank == 0) else NullTracker()
+    uri = config.runtime.mlflow_uri
+    tracker = MLflowTracker(uri, run_id) if (run_id and uri and runtime.rank == 0) else NullTracker()
     run_training(config, runtime, tracker)

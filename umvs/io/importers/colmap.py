@@ -51,7 +51,6 @@ from umvs.io.importers.common import (
 )
 from umvs.io.layouts import natural_key
 
-
 #: Parameter count and names of the COLMAP camera models read here.
 CAMERA_MODELS = {
     "SIMPLE_PINHOLE": ("f", "cx", "cy"),
@@ -159,7 +158,12 @@ def import_colmap(
     else:
         point_margin = POINT_MARGIN if margin is None else margin
         ranges = [_points_range(view, points, visible[i], points_file, percentiles, point_margin, notes) for i, view in enumerate(views)]
-        depth_info = {"method": "points", "percentiles": list(percentiles), "margin": point_margin, "min_points_per_view": MIN_POINTS_PER_VIEW}
+        depth_info = {
+            "method": "points",
+            "percentiles": list(percentiles),
+            "margin": point_margin,
+            "min_points_per_view": MIN_POINTS_PER_VIEW,
+        }
     shared = visible.sum(axis=0) >= 2
     if shared.any():
         pairs = pairs_from_points(views, points.xyz[shared], visible[:, shared], num_sources)
@@ -179,8 +183,17 @@ def import_colmap(
         "notes": notes,
     }
     return write_test_scene(
-        out_dir, scene or images_dir.resolve().parent.name, views, ranges, pairs, num_depths=num_depths, world_scale=world_scale,
-        image_format=image_format, metadata=metadata, overwrite=overwrite, progress=progress,
+        out_dir,
+        scene or images_dir.resolve().parent.name,
+        views,
+        ranges,
+        pairs,
+        num_depths=num_depths,
+        world_scale=world_scale,
+        image_format=image_format,
+        metadata=metadata,
+        overwrite=overwrite,
+        progress=progress,
     )
 
 
@@ -265,22 +278,28 @@ def quaternion_to_rotation(q: np.ndarray) -> np.ndarray:
         [[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]
     """
     w, x, y, z = q
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-    ])
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ]
+    )
 
 
 def _view(image: ColmapImage, cameras: dict[int, ColmapCamera], images_dir: Path, sparse_dir: Path, shift: bool, notes: list) -> SourceView:
     camera = cameras.get(image.camera_id)
     if camera is None:
-        raise DatasetFormatError(sparse_dir / "images.txt", f"CAMERA_ID {image.camera_id} to be in cameras.txt", line=image.line, found="no such camera")
+        raise DatasetFormatError(
+            sparse_dir / "images.txt", f"CAMERA_ID {image.camera_id} to be in cameras.txt", line=image.line, found="no such camera"
+        )
     K = camera.intrinsics()
     if shift:
         K[:2, 2] -= COLMAP_PIXEL_CENTER
     if np.any(camera.distortion != 0):
-        note = f"camera {camera.id} ({camera.model}) has distortion {camera.distortion.tolist()}: ignored, undistort the images for exactness"
+        note = (
+            f"camera {camera.id} ({camera.model}) has distortion {camera.distortion.tolist()}: ignored, undistort the images for exactness"
+        )
         if note not in notes:
             notes.append(note)
     path = images_dir / image.name
@@ -318,7 +337,9 @@ def _points_range(view, points, visible_row, points_file, percentiles, margin, n
     if depth_range is None:
         depth_range = depth_range_from_points(view.world_to_cam, points.xyz, percentiles, margin, where=f"{points_file} ({view.name})")
         if depth_range is None:
-            raise DatasetFormatError(points_file, f"sparse points in front of image {view.name} for its depth range (or pass bbox=...)", found="none")
+            raise DatasetFormatError(
+                points_file, f"sparse points in front of image {view.name} for its depth range (or pass bbox=...)", found="none"
+            )
         notes.append(f"{view.name} observes {len(observed)} points: depth range from all points in front of it")
     return depth_range
 

@@ -241,7 +241,8 @@ def demote_duplicate_sources(ranked: ViewPairs, centers: np.ndarray, num_sources
     tolerance = DUPLICATE_CENTER_RATIO * size
     pairs: ViewPairs = {}
     for ref, sources in ranked.items():
-        kept, demoted = [], []
+        kept: list[tuple[int, float]] = []
+        demoted: list[tuple[int, float]] = []
         for src, score in sources:
             if len(kept) == num_sources:
                 break
@@ -316,11 +317,26 @@ def write_test_scene(
             write_cam(tmp / "cams" / f"{vid:08d}_cam.txt", camera)
             relative_files += [f"images/{image_file.name}", f"cams/{vid:08d}_cam.txt"]
             sizes.append(size)
-            records.append({"id": vid, "name": view.name, "source": str(view.image_path.resolve()), "image": f"images/{image_file.name}",
-                            "depth_min": lo, "depth_max": hi})
+            records.append(
+                {
+                    "id": vid,
+                    "name": view.name,
+                    "source": str(view.image_path.resolve()),
+                    "image": f"images/{image_file.name}",
+                    "depth_min": lo,
+                    "depth_max": hi,
+                }
+            )
             logger.info("%s: view %d/%d %s -> %s, depth [%.6g, %.6g]", scene, vid + 1, len(views), view.name, image_file.name, lo, hi)
         write_pairs(tmp / "pair.txt", pairs)
-        import_record = {"format": IMPORT_FORMAT, "scene": scene, "world_scale": world_scale, "num_depths": num_depths, **metadata, "views": records}
+        import_record = {
+            "format": IMPORT_FORMAT,
+            "scene": scene,
+            "world_scale": world_scale,
+            "num_depths": num_depths,
+            **metadata,
+            "views": records,
+        }
         atomic_write_text(tmp / "import.json", json.dumps(_plain(import_record), indent=1) + "\n")
         relative_files += ["pair.txt", "import.json"]
     uniform = len(set(sizes)) == 1

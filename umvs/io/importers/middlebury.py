@@ -35,7 +35,6 @@ from umvs.io.importers.common import (
     write_test_scene,
 )
 
-
 #: Tokens on a camera line of ``*_par.txt``: the image name, 9 of K, 9 of R, 3 of t.
 PAR_TOKENS = 22
 #: How far ``RᵀR`` may be from the identity before a camera line is rejected (the
@@ -85,7 +84,8 @@ def import_middlebury(
         box, box_source = read_middlebury_bbox(readme), str(readme)
     else:
         raise DatasetFormatError(
-            par_file.parent, "a bounding box for the depth ranges: pass bbox=..., or keep the data set's README.txt beside the par file",
+            par_file.parent,
+            "a bounding box for the depth ranges: pass bbox=..., or keep the data set's README.txt beside the par file",
             found="no README.txt",
         )
     ranges = [depth_range_from_bbox(v.world_to_cam, box, margin, where=f"{par_file} ({v.name})") for v in views]
@@ -98,8 +98,17 @@ def import_middlebury(
         "notes": [],
     }
     return write_test_scene(
-        out_dir, scene or par_file.parent.name, views, ranges, pairs, num_depths=num_depths, world_scale=world_scale,
-        image_format=image_format, metadata=metadata, overwrite=overwrite, progress=progress,
+        out_dir,
+        scene or par_file.parent.name,
+        views,
+        ranges,
+        pairs,
+        num_depths=num_depths,
+        world_scale=world_scale,
+        image_format=image_format,
+        metadata=metadata,
+        overwrite=overwrite,
+        progress=progress,
     )
 
 
@@ -190,7 +199,9 @@ def _par_view(path: Path, line_no: int, tokens: list[str]) -> SourceView:
         raise DatasetFormatError(path, "finite numbers", line=line_no, found="nan or inf")
     K, rotation, translation = numbers[:9].reshape(3, 3), numbers[9:18].reshape(3, 3), numbers[18:]
     if not (K[2, 2] > 0 and K[2, 0] == 0 and K[2, 1] == 0 and K[0, 0] > 0 and K[1, 1] > 0):
-        raise DatasetFormatError(path, "K with positive focal lengths and a last row 0 0 k33 (k33 > 0)", line=line_no, found=str(K.tolist()))
+        raise DatasetFormatError(
+            path, "K with positive focal lengths and a last row 0 0 k33 (k33 > 0)", line=line_no, found=str(K.tolist())
+        )
     if np.abs(rotation.T @ rotation - np.eye(3)).max() > ROTATION_TOLERANCE or np.linalg.det(rotation) <= 0:
         raise DatasetFormatError(path, "R orthonormal with determinant +1", line=line_no, found=f"det {np.linalg.det(rotation):.6g}")
     world_to_cam = np.eye(4)

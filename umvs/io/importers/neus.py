@@ -42,7 +42,6 @@ from umvs.io.importers.common import (
     write_test_scene,
 )
 
-
 #: Camera files looked for in a case folder, in order (NeuS's, then IDR's name).
 CAMERA_FILES = ("cameras_sphere.npz", "cameras.npz")
 #: Image suffixes of ``image/``.
@@ -121,8 +120,17 @@ def import_neus(
         "notes": notes,
     }
     return write_test_scene(
-        out_dir, scene or case_dir.resolve().name, views, ranges, pairs, num_depths=num_depths, world_scale=world_scale,
-        image_format=image_format, metadata=metadata, overwrite=overwrite, progress=progress,
+        out_dir,
+        scene or case_dir.resolve().name,
+        views,
+        ranges,
+        pairs,
+        num_depths=num_depths,
+        world_scale=world_scale,
+        image_format=image_format,
+        metadata=metadata,
+        overwrite=overwrite,
+        progress=progress,
     )
 
 
