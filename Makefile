@@ -3,7 +3,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 export VENV
 
-.PHONY: setup demo test lint format bench clean
+.PHONY: setup demo test test-fast lint format bench clean
 
 #: Every Python tree the lint gate covers.
 LINTED := umvs jobs labeling cluster tests bench
@@ -18,6 +18,10 @@ demo: $(VENV)/.installed
 
 test: $(VENV)/.installed
 	$(PY) -m pytest -q umvs jobs cluster labeling tests
+
+# The inner loop: no Ray, no cluster, no long fits.
+test-fast: $(VENV)/.installed
+	$(PY) -m pytest -q -m "not ray and not cluster and not slow" umvs jobs cluster labeling tests
 
 # The gate every change passes: ruff (pyflakes, pycodestyle, isort, bugbear), ruff's
 # formatting, mypy on the library. `make format` applies ruff's fixes and formatting.

@@ -82,13 +82,10 @@ def data_paths(pipeline: PipelineConfig) -> DataPaths:
 
 def fixed_light(paths: DataPaths) -> dict:
     """Dataset overrides for one fixed lighting of the training set: DTU's standard
-    light where it exists, else the first one on disk; none for the test layout."""
+    light where it exists, else the lowest on disk; none for the test layout."""
     if paths.train_layout != "dtu_train":
         return {}
-    layout = DTUTrainLayout(paths.train_root)
-    scans = layout.scans()
-    lights = layout.lights(scans[0], 0) if scans else []
-    return {"light": DTU_STANDARD_LIGHT if DTU_STANDARD_LIGHT in lights or not lights else lights[0]}
+    return {"light": DTUTrainLayout(paths.train_root).standard_light()}
 
 
 def out_paths(pipeline: PipelineConfig) -> OutPaths:

@@ -49,7 +49,6 @@ from umvs.data.datasets import DTU_STANDARD_LIGHT, DatasetConfig, MVSDataset, da
 from umvs.errors import ConfigError, DatasetFormatError, UMVSError
 from umvs.io import labelset
 from umvs.io.layouts import DTUTrainLayout
-from umvs.io.pairs import read_pairs
 from umvs.models.outputs import stage_scales
 
 __all__ = ["CRASH_EXIT_CODE", "LabelJobResult", "label_dataset_config", "label_identity", "run_label_job"]
@@ -309,7 +308,7 @@ def label_dataset_config(
             # the resolution contract: the model's stages, whatever the training data said
             "num_stages": len(stage_scales(label_model.name)),
             "stage_scales": list(stage_scales(label_model.name)),
-            "light": _default_light(root) if layout == "dtu_train" else DTU_STANDARD_LIGHT,
+            "light": DTUTrainLayout(root).standard_light() if layout == "dtu_train" else DTU_STANDARD_LIGHT,
         }
     values.update(dict(overrides or {}))
     values["load_gt"] = False
@@ -619,14 +618,6 @@ def _detect_layout(root: Path) -> str:
     if (root / "dtu_train").is_dir() and (root / "test").is_dir():
         raise DatasetFormatError(root, "one dataset layout (this folder holds dtu_train/ and test/: pass one of them)")
     return "test"
-
-
-def _default_light(root: Path) -> int:
-    layout = DTUTrainLayout(root)
-    scans = layout.scans()
-    pairs = read_pairs(layout.pair_file())
-    lights = layout.lights(scans[0], min(pairs)) if scans and pairs else []
-    return DTU_STANDARD_LIGHT if DTU_STANDARD_LIGHT in lights or not lights else min(lights)
 
 
 def _check_execution(workers, gpus, cpus, threads, batch_size, crash_after) -> None:

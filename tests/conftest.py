@@ -16,6 +16,23 @@ RAY_OBJECT_STORE_BYTES = 200 * 1024**2
 collect_ignore = ["mvs_cases.py"]
 
 
+#: Modules whose tests start Ray or a local cluster even without the fixtures below.
+RAY_MODULES = {"test_labeling.py", "test_pipeline.py"}
+CLUSTER_MODULES = {"test_cluster.py", "test_multinode.py"}
+
+
+def pytest_collection_modifyitems(config, items):
+    """Markers from what a test needs: ``ray`` (a local Ray: the ``ray_session``
+    fixture, or a module that starts one), ``cluster`` (a head + worker cluster);
+    ``slow`` is set by hand. ``make test-fast`` runs the rest."""
+    for item in items:
+        module = item.path.name
+        if "ray_session" in getattr(item, "fixturenames", ()) or module in RAY_MODULES:
+            item.add_marker(pytest.mark.ray)
+        if module in CLUSTER_MODULES:
+            item.add_marker(pytest.mark.cluster)
+
+
 @pytest.fixture(scope="session")
 def ray_session():
     """A local Ray with 2 CPUs, started once for the whole test session."""

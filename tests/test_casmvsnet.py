@@ -186,6 +186,7 @@ def test_config_rejects_bad_values():
 # --------------------------------------------------------------------------- overfit
 
 
+@pytest.mark.slow
 def test_overfits_one_synthetic_sample():
     """Supervised steps on the analytic plane (all stages, cascade-stereo's stage
     weights 0.5/1/2) cut the final depth error > 5x."""

@@ -268,6 +268,7 @@ def test_refine_network_runs_and_trains():
 # --------------------------------------------------------------------------- overfit
 
 
+@pytest.mark.slow
 def test_overfits_one_synthetic_sample():
     """A few dozen supervised steps on the analytic plane cut the depth error > 5x."""
     torch.manual_seed(0)

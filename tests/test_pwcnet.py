@@ -245,6 +245,7 @@ def test_upsample_flow_scales_a_constant_flow():
 # --------------------------------------------------------------------------- a short fit
 
 
+@pytest.mark.slow
 def test_recovers_a_known_global_translation_after_a_short_fit():
     """A smooth texture and its copy shifted by (u, v) = (3, -2) px; a few dozen Adam
     steps of the unsupervised loss (L1 + SSIM, smoothness, forward direction) bring the

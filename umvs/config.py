@@ -140,14 +140,13 @@ def _coerce(tp: Any, value: Any, key: str, source: str | None) -> Any:
         options = get_args(tp)
         if value is None and type(None) in options:
             return None
-        errors = []
         for option in options:
             if option is type(None):
                 continue
             try:
                 return _coerce(option, value, key, source)
-            except ConfigError as exc:
-                errors.append(exc)
+            except ConfigError:
+                continue  # the next option may fit
         raise ConfigError(key, " or ".join(_type_name(o) for o in options), repr(value), source)
     if origin is Literal:
         if value not in get_args(tp):

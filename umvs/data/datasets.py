@@ -44,7 +44,7 @@ from umvs.geometry import scale_intrinsics
 from umvs.io.cams import Camera, read_cam
 from umvs.io.images import read_image, read_mask
 from umvs.io import layouts
-from umvs.io.layouts import DTU_NUM_LIGHTS
+from umvs.io.layouts import DTU_NUM_LIGHTS, DTU_STANDARD_LIGHT
 from umvs.io.pairs import ViewPairs, read_pairs
 from umvs.io.pfm import read_pfm
 
@@ -73,8 +73,6 @@ DEPTH_SCALE = 0.25
 DTU_TRAIN_CAM_SCALE = 4.0
 #: CasMVSNet's three stages, coarse to fine, as fractions of the image size.
 CASCADE_STAGE_SCALES = (0.25, 0.5, 1.0)
-#: DTU's standard light, the one MVSNet evaluates with.
-DTU_STANDARD_LIGHT = 3
 #: ``light`` of a sample from a layout without lighting conditions (the test layout).
 NO_LIGHT = -1
 #: ``Depths_raw`` maps of MVSNet's DTU set are 1600x1200; the 640x512 training images are

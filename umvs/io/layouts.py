@@ -39,6 +39,8 @@ from umvs.errors import DatasetFormatError, MissingFileError
 
 #: DTU's seven lighting conditions per robot position.
 DTU_NUM_LIGHTS = 7
+#: DTU's standard light, the one MVSNet evaluates with (and labels and flows use).
+DTU_STANDARD_LIGHT = 3
 
 #: Image extensions accepted in the test layout, in the order they are looked for.
 IMAGE_EXTENSIONS = (".jpg", ".png", ".jpeg", ".JPG", ".PNG")
@@ -85,6 +87,16 @@ class DTUTrainLayout:
     def lights(self, scan: str, view: int) -> list[int]:
         """Lighting indices present on disk for one view."""
         return [light for light in range(DTU_NUM_LIGHTS) if self.image(scan, view, light).is_file()]
+
+    def standard_light(self) -> int:
+        """The one light of a fixed-lighting pass (flows, labels, validation): DTU's
+        standard light where the first scan's lowest view has it, else its lowest light."""
+        from umvs.io.pairs import read_pairs
+
+        scans = self.scans()
+        pairs = read_pairs(self.pair_file()) if self.pair_file().is_file() else {}
+        lights = self.lights(scans[0], min(pairs) if pairs else 0) if scans else []
+        return DTU_STANDARD_LIGHT if DTU_STANDARD_LIGHT in lights or not lights else min(lights)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -257,10 +257,6 @@ def preset(name: str, stage: str = "pretrain", **changes) -> TrainConfig:
     return replace(config, **changes) if changes else config
 
 
-def preset_names() -> list[str]:
-    return sorted(_PRESETS)
-
-
 def _mvsnet_dtu(stage: str) -> TrainConfig:
     epochs = 10  # the paper: 10 epochs of pre-training, 10 of post-training
     return TrainConfig(
