@@ -90,14 +90,12 @@ def main() -> None:
         "b_pc_fc": stage(pipeline, "pretrain", "b", schedule, data={"flow_cache": cache}),
     }
     labels = run_label(pipeline, trained["b_pc_fc"])
-    trained["c_umvs"] = stage(
-        pipeline,
-        "posttrain",
-        "c",
-        schedule,
-        init_checkpoint=trained["b_pc_fc"],
-        data={"flow_cache": cache, "label_set": labels["label_set"]},
-    )
+
+    def post_train(tag: str, label_set: str) -> str:  # (c) and (c'): (b)'s model on a label set
+        data = {"flow_cache": cache, "label_set": label_set}
+        return stage(pipeline, "posttrain", tag, schedule, init_checkpoint=trained["b_pc_fc"], data=data)
+
+    trained["c_umvs"] = post_train("c", labels["label_set"])
     label_figures = {}
     if args.backbone == "casmvsnet":
         approximate = run_label(
@@ -112,14 +110,7 @@ def main() -> None:
         )
         label_figures = compare_label_sets(labels["label_set"], approximate["label_set"], pipeline.label.xi)
         label_figures.update(exact_s=labels["seconds"], stage1_s=approximate["seconds"])
-        trained["c_umvs_stage1"] = stage(
-            pipeline,
-            "posttrain",
-            "c1",
-            schedule,
-            init_checkpoint=trained["b_pc_fc"],
-            data={"flow_cache": cache, "label_set": approximate["label_set"]},
-        )
+        trained["c_umvs_stage1"] = post_train("c1", approximate["label_set"])
     trained["d_supervised"] = stage(pipeline, "supervised", "d", schedule)
     trained["e_semi"] = stage(
         pipeline, "semisupervised", "e", schedule, data={"flow_cache": cache}, loss={"semi": {"labeled_fraction": args.labeled_fraction}}

@@ -214,12 +214,17 @@ def job_parser(description: str) -> argparse.ArgumentParser:
     return parser
 
 
-def run_main(description: str, run, argv=None) -> int:
-    """The whole ``main()`` of a job taking only the common options: parse, then
-    ``run(pipeline, address=...)``."""
-    args = job_parser(description).parse_args(argv)
+def run_main(description: str, run, argv=None, *, checkpoint: tuple[str, str] | None = None) -> int:
+    """The whole ``main()`` of a job: parse the common options, then
+    ``run(pipeline, address=...)``; with ``checkpoint = (flag, help)`` the job also
+    takes a required checkpoint and runs ``run(pipeline, that, address=...)``."""
+    parser = job_parser(description)
+    if checkpoint is not None:
+        parser.add_argument(checkpoint[0], required=True, dest="checkpoint", help=checkpoint[1])
+    args = parser.parse_args(argv)
     setup_logging(args.verbose)
-    run(pipeline_from_args(args), address=args.address)
+    given = (args.checkpoint,) if checkpoint is not None else ()
+    run(pipeline_from_args(args), *given, address=args.address)
     return 0
 
 

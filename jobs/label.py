@@ -9,7 +9,7 @@ from __future__ import annotations
 import sys
 import time
 
-from jobs.common import data_paths, fixed_light, job_parser, out_paths, pipeline_from_args, setup_logging, stage_config, tracking_uri
+from jobs.common import data_paths, fixed_light, out_paths, run_main, stage_config, tracking_uri
 from jobs.config import PipelineConfig
 from jobs.stage import record
 from labeling.job import run_label_job
@@ -60,12 +60,7 @@ def run(
 
 
 def main(argv=None) -> int:
-    parser = job_parser(__doc__.splitlines()[0])
-    parser.add_argument("--checkpoint", required=True, help="the stage-1 checkpoint (path or MLflow run id)")
-    args = parser.parse_args(argv)
-    setup_logging(args.verbose)
-    run(pipeline_from_args(args), args.checkpoint, address=args.address)
-    return 0
+    return run_main(__doc__.splitlines()[0], run, argv, checkpoint=("--checkpoint", "the stage-1 checkpoint (path or MLflow run id)"))
 
 
 if __name__ == "__main__":

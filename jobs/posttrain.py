@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import sys
 
-from jobs.common import flow_cache_changes, job_parser, out_paths, pipeline_from_args, setup_logging
+from jobs.common import flow_cache_changes, out_paths, run_main
 from jobs.config import PipelineConfig
 from jobs.stage import run_stage
 
@@ -28,12 +28,7 @@ def run(
 
 
 def main(argv=None) -> int:
-    parser = job_parser(__doc__.splitlines()[0])
-    parser.add_argument("--init", required=True, help="the stage-1 checkpoint to start from")
-    args = parser.parse_args(argv)
-    setup_logging(args.verbose)
-    run(pipeline_from_args(args), args.init, address=args.address)
-    return 0
+    return run_main(__doc__.splitlines()[0], run, argv, checkpoint=("--init", "the stage-1 checkpoint to start from"))
 
 
 if __name__ == "__main__":
