@@ -22,7 +22,7 @@ import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from umvs.config import from_dict, load_yaml
+from umvs.config import deep_merge, from_dict, load_yaml
 from umvs.errors import ConfigError
 from umvs.eval.fusion import FusionConfig
 from umvs.eval.pointcloud import DTUMetricConfig
@@ -181,7 +181,7 @@ class PipelineConfig:
         """This file's changes to the preset's TrainConfig of ``stage`` (``lambda_fc`` included)."""
         changes = dict(getattr(self.stages, stage))
         if self.lambda_fc is not None:
-            changes = _merge(changes, {"loss": {"use_flow_depth": self.lambda_fc > 0, "flow_depth": {"weight": self.lambda_fc}}})
+            changes = deep_merge(changes, {"loss": {"use_flow_depth": self.lambda_fc > 0, "flow_depth": {"weight": self.lambda_fc}}})
         return changes
 
     def _check_backbones(self, configs: dict) -> None:
@@ -214,13 +214,6 @@ class PipelineConfig:
 def uses_flow_depth(config) -> bool:
     """Does this TrainConfig's loss include λ·L_fc (λ > 0)?"""
     return bool(config.loss.use_flow_depth and config.loss.flow_depth.weight > 0)
-
-
-def _merge(base: dict, changes: dict) -> dict:
-    out = dict(base)
-    for key, value in changes.items():
-        out[key] = _merge(out[key], value) if isinstance(value, dict) and isinstance(out.get(key), dict) else value
-    return out
 
 
 def load_pipeline_config(path: str | os.PathLike | None) -> PipelineConfig:

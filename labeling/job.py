@@ -68,8 +68,6 @@ INHERITED_DATA_FIELDS = (
     "resize_to",
     "max_size",
     "divisible_by",
-    "num_stages",
-    "stage_scales",
     "repeat_sources",
 )
 #: Dataset fields that do not change any label's content (left out of the identity, so

@@ -68,7 +68,7 @@ def from_dict(cls: type[T], data: Mapping[str, Any] | None, *, prefix: str = "",
 def replace(config: T, **changes: Any) -> T:
     """Like :func:`dataclasses.replace`, but nested dicts update nested configs and
     every value is checked as :func:`from_dict` would."""
-    merged = _deep_merge(to_dict(config), changes)
+    merged = deep_merge(to_dict(config), changes)
     return from_dict(type(config), merged)
 
 
@@ -113,13 +113,15 @@ def _plain(value: Any) -> Any:
     return value
 
 
-def _deep_merge(base: dict, changes: Mapping[str, Any]) -> dict:
+def deep_merge(base: dict, changes: Mapping[str, Any]) -> dict:
+    """``base`` with ``changes`` merged in: nested mappings merge key by key, anything
+    else (dataclass configs as their dicts) replaces the value."""
     out = dict(base)
     for key, value in changes.items():
         if dataclasses.is_dataclass(value) and not isinstance(value, type):
             value = to_dict(value)
         if isinstance(value, Mapping) and isinstance(out.get(key), dict):
-            out[key] = _deep_merge(out[key], value)
+            out[key] = deep_merge(out[key], value)
         else:
             out[key] = value
     return out

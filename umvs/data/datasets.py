@@ -671,8 +671,9 @@ def _select_scans(config: DatasetConfig, source) -> list[str]:
         scans = source.all_scans()
     if not scans:
         raise DatasetFormatError(config.scan_list or source.root, "at least one scan", found="none")
-    for scan in scans:
-        source.check_scan(scan)
+    if config.scan_list is None:  # a list's scans were checked above, every missing one named
+        for scan in scans:
+            source.check_scan(scan)
     return scans
 
 

@@ -83,17 +83,17 @@ def uncertainty_loss(
     error = torch.where(mask, error, torch.zeros_like(error))
     uc = error.sum() / mask.sum().clamp(min=1).to(error.dtype)  # Eq. 12, normalised by ‖Û_1‖₁
 
-    total = uc
-    stage1 = uc.new_zeros(())
-    if stage1_loss is not None:
-        stage1 = stage1_loss.detach()
-        total = total + config.stage1_weight * torch.nan_to_num(stage1_loss, nan=0.0, posinf=0.0, neginf=0.0)
-    return {
-        "total": total,
-        "uc": uc,
-        "stage1": stage1,
-        "mask_ratio": mask.to(error.dtype).mean().detach(),
-    }
+    terms = {"total": uc, "uc": uc, "stage1": uc.new_zeros(()), "mask_ratio": mask.to(error.dtype).mean().detach()}
+    return with_stage1(terms, stage1_loss, config)
+
+
+def with_stage1(terms: dict[str, torch.Tensor], stage1_loss: torch.Tensor | None, config: SelfTrainingConfig) -> dict[str, torch.Tensor]:
+    """``terms`` with ``stage1_weight · stage1_loss`` added to ``"total"`` (a
+    non-finite stage-1 loss counts 0 there) and the loss, detached, as ``"stage1"``."""
+    if stage1_loss is None:
+        return terms
+    total = terms["total"] + config.stage1_weight * torch.nan_to_num(stage1_loss, nan=0.0, posinf=0.0, neginf=0.0)
+    return {**terms, "total": total, "stage1": stage1_loss.detach()}
 
 
 def _check_same_shape(depth_pred, pseudo_depth, U) -> None:

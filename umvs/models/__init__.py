@@ -55,7 +55,7 @@ _EXPORTS = {
     "stage_scales": "outputs",
 }
 
-__all__ = sorted([*_EXPORTS, "build_model", "load_backbone_checkpoint"])
+__all__ = sorted([*_EXPORTS, "build_model", "check_state_dict", "load_backbone_checkpoint"])
 
 
 __getattr__, __dir__ = lazy_exports(__name__, _EXPORTS, globals())
@@ -127,7 +127,7 @@ def load_backbone_checkpoint(source: str | os.PathLike | Mapping[str, Any], mode
     extras = {key: value for key, value in checkpoint.items() if key != "model"} if wrapped else {}
     backbone = model.backbone if isinstance(model, UncertaintyMVS) else model
     state = _fill_num_batches_tracked(_strip_prefix(state, DDP_PREFIX), backbone)
-    _check_state_dict(where, state, backbone)
+    check_state_dict(where, state, backbone)
     backbone.load_state_dict(state, strict=True)
     return extras
 
@@ -159,7 +159,10 @@ def _fill_num_batches_tracked(state: dict, backbone: nn.Module) -> dict:
     return state
 
 
-def _check_state_dict(where: str, state: dict, backbone: nn.Module) -> None:
+def check_state_dict(where: str, state: dict, backbone: nn.Module) -> None:
+    """Raise :class:`DatasetFormatError` naming ``where`` unless ``state`` loads into
+    ``backbone`` (any module) strictly; the message lists missing, unexpected,
+    mis-shaped and non-tensor keys."""
     expected = {key: tuple(value.shape) for key, value in backbone.state_dict().items()}
     not_tensors = sorted(key for key, value in state.items() if not isinstance(value, torch.Tensor))
     missing = sorted(set(expected) - set(state))

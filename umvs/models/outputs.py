@@ -17,6 +17,7 @@ Example:
 
 from __future__ import annotations
 
+import functools
 import importlib
 
 import torch
@@ -30,8 +31,10 @@ __all__ = ["at_scale", "depth_scale", "flow_scale", "stage_outputs", "stage_scal
 MAP_KEYS = ("depth", "confidence", "log_var", "uncertainty")
 
 
+@functools.cache
 def stage_scales(name: str) -> tuple[float, ...]:
-    """The scales of backbone ``name``'s depth outputs, coarse to fine."""
+    """The scales of backbone ``name``'s depth outputs, coarse to fine (read once per
+    name: every training step asks)."""
     from umvs.models import BACKBONES
 
     if name not in BACKBONES:

@@ -33,7 +33,7 @@ import torch
 
 from umvs.config import from_dict, to_dict
 from umvs.errors import ConfigError, DatasetFormatError, MissingFileError
-from umvs.models import BACKBONES, build_model, load_backbone_checkpoint
+from umvs.models import BACKBONES, build_model, check_state_dict, load_backbone_checkpoint
 from umvs.models.pwcnet import PWCLite, PWCLiteConfig
 from umvs.train.checkpoint import CHECKPOINT_FILE, checkpoint_hash, load_checkpoint
 
@@ -271,19 +271,7 @@ def _load_depth_weights(path: Path, network, state: dict) -> bool:
 
 def _load_strict(path: Path, module: torch.nn.Module, state: dict) -> None:
     """``module.load_state_dict(state, strict=True)`` with an error naming the file and keys."""
-    expected = {key: tuple(value.shape) for key, value in module.state_dict().items()}
-    missing = sorted(set(expected) - set(state))
-    unexpected = sorted(set(state) - set(expected))
-    mis_shaped = sorted(
-        k for k in set(expected) & set(state) if not isinstance(state[k], torch.Tensor) or tuple(state[k].shape) != expected[k]
-    )
-    if missing or unexpected or mis_shaped:
-        found = "; ".join(
-            f"{label}: {', '.join(keys[:5])}"
-            for label, keys in (("missing", missing), ("unexpected", unexpected), ("wrong shape", mis_shaped))
-            if keys
-        )
-        raise DatasetFormatError(path, f"the parameters of {type(module).__name__}", found=found)
+    check_state_dict(str(path), state, module)
     module.load_state_dict(state, strict=True)
 
 

@@ -34,7 +34,7 @@ from umvs.data.flows import WithCachedFlows
 from umvs.errors import ConfigError, DatasetFormatError
 from umvs.losses.combined import cascade_loss, self_supervised_loss
 from umvs.losses.flow_unsup import unsupervised_flow_loss
-from umvs.losses.self_training import uncertainty_loss
+from umvs.losses.self_training import uncertainty_loss, with_stage1
 from umvs.losses.supervised import select_labeled_scenes, semi_supervised_loss, supervised_loss
 from umvs.models import build_model
 from umvs.models.outputs import at_scale, stage_outputs, stage_scales
@@ -191,12 +191,15 @@ class PretrainTask(Task):
             flow_cfg = dataclasses.replace(flow_cfg, weight=0.0)
             batch = without_flows(batch)
         terms = [
-            self_supervised_loss(
-                stage, batch if scale == self.flow_scale else without_flows(batch), self.config.loss.photometric, flow_cfg, scale=scale
-            )
+            self_supervised_loss(stage, self.flows_at(batch, scale), self.config.loss.photometric, flow_cfg, scale=scale)
             for scale, stage in zip(self.stage_scales, stage_outputs(outputs, self.stage_scales))
         ]
         return cascade_loss(terms, self.config.loss.stage_weights)
+
+    def flows_at(self, batch: dict, scale: float) -> dict:
+        """``batch`` for the stage at ``scale``: with its flows only at the flows' own
+        resolution (L_fc scores that stage alone)."""
+        return batch if scale == self.flow_scale else without_flows(batch)
 
 
 class PosttrainTask(PretrainTask):
@@ -227,16 +230,11 @@ class PosttrainTask(PretrainTask):
         config = self.config.loss.self_training
         scales = self.stage_scales
         labels = {"depth": batch["pseudo_depth"], "uncertainty": batch["uncertainty"]}
-        if len(scales) == 1:
-            return uncertainty_loss(outputs["depth"], labels["depth"], labels["uncertainty"], config, stage1_total)
         terms = []
         for scale, stage in zip(scales, stage_outputs(outputs, scales)):
             label = at_scale(labels, self.depth_scale, scale)
             terms.append(uncertainty_loss(stage["depth"], label["depth"], label["uncertainty"], config))
-        out = cascade_loss(terms, self.config.loss.stage_weights)
-        out["stage1"] = stage1_total.detach()
-        out["total"] = out["total"] + config.stage1_weight * torch.nan_to_num(stage1_total, nan=0.0, posinf=0.0, neginf=0.0)
-        return out
+        return with_stage1(cascade_loss(terms, self.config.loss.stage_weights), stage1_total, config)
 
 
 class SupervisedTask(Task):
@@ -253,14 +251,11 @@ class SupervisedTask(Task):
 
     def step(self, model, batch, global_step):
         """Smooth-L1 on every stage against the ground truth at its resolution."""
-        outputs = self.predict(model, batch)
         scales = self.stage_scales
-        if len(scales) == 1:
-            return supervised_loss(outputs["depth"], batch["depth_gt"], batch.get("mask_gt"), self.config.loss.supervised)
-        terms = [
-            supervised_loss(stage["depth"], batch["depth_gt_stages"][index], batch["mask_gt_stages"][index], self.config.loss.supervised)
-            for index, stage in enumerate(stage_outputs(outputs, scales))
-        ]
+        terms = []
+        for index, stage in enumerate(stage_outputs(self.predict(model, batch), scales)):
+            gt = stage_ground_truth(batch, index, len(scales))
+            terms.append(supervised_loss(stage["depth"], gt["depth_gt"], gt.get("mask_gt"), self.config.loss.supervised))
         return cascade_loss(terms, self.config.loss.stage_weights)
 
 
@@ -287,9 +282,7 @@ class SemiSupervisedTask(PretrainTask):
         scales = self.stage_scales
         terms = []
         for index, (scale, stage) in enumerate(zip(scales, stage_outputs(self.predict(model, batch), scales))):
-            stage_batch = batch if scale == self.flow_scale else without_flows(batch)
-            if len(scales) > 1 and "depth_gt_stages" in batch:
-                stage_batch = {**stage_batch, "depth_gt": batch["depth_gt_stages"][index], "mask_gt": batch["mask_gt_stages"][index]}
+            stage_batch = {**self.flows_at(batch, scale), **stage_ground_truth(batch, index, len(scales))}
             terms.append(semi_supervised_loss(stage, stage_batch, loss.semi, loss.photometric, flow_cfg, scale=scale))
         return cascade_loss(terms, loss.stage_weights)
 
@@ -348,6 +341,15 @@ def reference_source_pairs(images: torch.Tensor) -> tuple[torch.Tensor, torch.Te
     batch, views = images.shape[:2]
     reference = images[:, :1].expand(-1, views - 1, -1, -1, -1)
     return reference.reshape(-1, *images.shape[2:]), images[:, 1:].reshape(-1, *images.shape[2:])
+
+
+def stage_ground_truth(batch: dict, index: int, num_stages: int) -> dict:
+    """``depth_gt`` / ``mask_gt`` for stage ``index`` of ``num_stages``: a cascade's
+    from ``depth_gt_stages`` (each at its stage's resolution), one stage's as they are
+    (¼); empty when the batch has none."""
+    if num_stages > 1 and "depth_gt_stages" in batch:
+        return {"depth_gt": batch["depth_gt_stages"][index], "mask_gt": batch["mask_gt_stages"][index]}
+    return {key: batch[key] for key in ("depth_gt", "mask_gt") if key in batch}
 
 
 def without_flows(batch: dict) -> dict:
