@@ -350,7 +350,7 @@ def test_stl_points_are_seen_by_some_camera(small_out):
 
 
 def test_presets():
-    assert synthetic.tiny is synthetic.default
+    assert set(synthetic.PRESETS) == {"micro", "default", "dtu_like"}
     assert synthetic.default.lights[3] == "neutral" and synthetic.default.num_lights == 7
     dtu = synthetic.dtu_like
     assert (dtu.train_size, dtu.test_size, dtu.num_views, dtu.num_depths) == ((640, 512), (1600, 1200), 49, 192)
