@@ -243,7 +243,8 @@ def _label(args: argparse.Namespace) -> int:
 
 
 def _fuse(args: argparse.Namespace) -> int:
-    from umvs.eval.fusion import FusionConfig, fuse_scene
+    from umvs.eval.config import FusionConfig
+    from umvs.eval.fusion import fuse_scene
 
     config = FusionConfig(min_consistent_views=args.min_views, confidence_threshold=args.confidence, progress=True)
     result = fuse_scene(args.data, args.scan, args.predictions, config, args.ply)

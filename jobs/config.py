@@ -24,7 +24,7 @@ from pathlib import Path
 
 from umvs.config import deep_merge, from_dict, load_yaml
 from umvs.errors import ConfigError
-from umvs.eval.fusion import FusionConfig
+from umvs.eval.config import FusionConfig
 from umvs.eval.pointcloud import DTUMetricConfig
 
 #: The steps of the whole chain, in order.

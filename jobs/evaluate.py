@@ -25,11 +25,12 @@ from umvs.config import from_dict, replace, to_dict
 from umvs.data.datasets import build_dataset
 from umvs.errors import UMVSError
 from umvs.eval.depth_metrics import depth_errors
-from umvs.eval.fusion import fuse_scene, write_depth_predictions
+from umvs.eval.fusion import fuse_scene
 from umvs.eval.plots import depth_panel, plot_sparsification
 from umvs.eval.pointcloud import dtu_metrics
 from umvs.eval.uncertainty import sparsification
 from umvs.io.layouts import scan_number
+from umvs.io.predictions import write_depth_predictions
 from umvs.models.mc_dropout import mc_sample
 from umvs.models.outputs import at_scale
 from umvs.train.config import TrainConfig

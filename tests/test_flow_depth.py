@@ -9,7 +9,8 @@ import torch
 from umvs import config as cfg
 from umvs import geometry
 from umvs.errors import ConfigError, ShapeError
-from umvs.losses.flow_depth import FlowDepthConfig, flow_depth_loss, occlusion_mask
+from umvs.losses.flow_depth import FlowDepthConfig, flow_depth_loss
+from umvs.losses.occlusion import forward_backward_occlusion
 
 H, W, FOCAL = 40, 48, 60.0
 BACKGROUND_Z, BOX_Z, BOX_HALF = 600.0, 400.0, 40.0  # the box's front face: |x|, |y| <= 40 at z = 400
@@ -81,11 +82,16 @@ class TinyDepthNet(torch.nn.Module):
         return 500.0 + 30.0 * torch.tanh(self.conv(image)[:, 0])
 
 
+def _nonoccluded(flow_fw, flow_bw, **alphas):
+    """Eq. 5's mask as L_fc computes it (non-finite flows occluded, no separate inside test), True = kept."""
+    return ~forward_backward_occlusion(flow_fw, flow_bw, **alphas, outside_is_occluded=False, require_finite=True)
+
+
 class TestOcclusionMask:
     def test_marks_the_geometrically_occluded_pixels(self):
         ref, src = (0.0, 0.0, 0.0), (100.0, 0.0, 0.0)
         _, _, _, fw, bw = _scene([ref, src], _box_depth)
-        nonoccluded = occlusion_mask(fw[:, 0], bw[:, 0])[0, 0]
+        nonoccluded = _nonoccluded(fw[:, 0], bw[:, 0])[0, 0]
         hidden, inside = _geometric_occlusion(ref, src, _intrinsics())
         assert hidden.sum() >= 40  # a real occlusion band: 5 px wide, 12 rows
         predicted = ~nonoccluded & inside
@@ -94,36 +100,41 @@ class TestOcclusionMask:
         assert iou > 0.5, float(iou)
         assert iou > 0.9, float(iou)  # in fact almost exact on this scene
 
+    def test_matches_outside_the_source_are_occluded(self):
+        fw = torch.ones(1, 2, 4, 4)  # one pixel right and down
+        assert _nonoccluded(fw, -fw)[0, 0].int().tolist() == [[1, 1, 1, 0], [1, 1, 1, 0], [1, 1, 1, 0], [0, 0, 0, 0]]
+        assert not _nonoccluded(fw, fw)[0, 0, 1, 1]
+
     def test_consistent_flows_are_not_occluded(self):
         fw = torch.zeros(2, 2, 8, 9)
         fw[:, 0] = 1.5
-        assert occlusion_mask(fw, -fw)[..., :, :7].all()
+        assert _nonoccluded(fw, -fw)[..., :, :7].all()
 
     def test_threshold_is_eq5(self):
         """|F + B|² > alpha1 (|F|² + |B|²) + alpha2, with B sampled at p + F (here F = 0)."""
         fw = torch.zeros(1, 2, 4, 4)
         bw = torch.zeros(1, 2, 4, 4)
         bw[:, 0] = 0.7  # |F + B|² = 0.49 <= 0.01 * 0.49 + 0.5
-        assert occlusion_mask(fw, bw).all()
+        assert _nonoccluded(fw, bw).all()
         bw[:, 0] = 0.72  # 0.5184 > 0.505
-        assert not occlusion_mask(fw, bw).any()
-        assert occlusion_mask(fw, bw, alpha1=0.01, alpha2=0.6).all()
+        assert not _nonoccluded(fw, bw).any()
+        assert _nonoccluded(fw, bw, alpha1=0.01, alpha2=0.6).all()
 
     def test_batched_views_shape_and_non_finite_flows(self):
         fw = torch.zeros(2, 3, 2, 6, 7)
         bw = torch.zeros(2, 3, 2, 6, 7)
         fw[0, 1, 0, 2, 2] = math.nan
         bw[1, 2, 1, 4, 4] = math.inf
-        mask = occlusion_mask(fw, bw)
+        mask = _nonoccluded(fw, bw)
         assert mask.shape == (2, 3, 1, 6, 7) and mask.dtype == torch.bool
         assert not mask[0, 1, 0, 2, 2] and not mask[1, 2, 0, 4, 4]
         assert mask.sum() == mask.numel() - 2
 
     def test_shape_errors(self):
         with pytest.raises(ShapeError, match="flow_fw"):
-            occlusion_mask(torch.zeros(1, 3, 4, 4), torch.zeros(1, 3, 4, 4))
+            forward_backward_occlusion(torch.zeros(1, 3, 4, 4), torch.zeros(1, 3, 4, 4))
         with pytest.raises(ShapeError, match="flow_bw"):
-            occlusion_mask(torch.zeros(1, 2, 4, 4), torch.zeros(1, 2, 4, 5))
+            forward_backward_occlusion(torch.zeros(1, 2, 4, 4), torch.zeros(1, 2, 4, 5))
 
 
 class TestFlowDepthLoss:

@@ -11,10 +11,10 @@ from umvs.losses.flow_unsup import (
     census_loss,
     census_transform,
     edge_aware_smoothness,
-    forward_backward_occlusion,
-    ssim_distance,
     unsupervised_flow_loss,
 )
+from umvs.losses.occlusion import forward_backward_occlusion
+from umvs.losses.ssim import ssim_dissimilarity
 from umvs.models.pwcnet import PWCLite, PWCLiteConfig
 
 ONE_LEVEL = {"level_weights": (1.0,), "smooth_level_weights": (1.0,)}
@@ -52,9 +52,14 @@ def _constant_flow(u, v, height, width, batch=1):
 # --------------------------------------------------------------------------- occlusion
 
 
+def _occluded(flow_fw, flow_bw, outside_is_occluded=True):
+    """The occlusion mask as the flow loss computes it (flows used as they are), as floats."""
+    return forward_backward_occlusion(flow_fw, flow_bw, outside_is_occluded=outside_is_occluded, require_finite=False).float()
+
+
 def test_occlusion_marks_pixels_that_move_out_of_the_image():
     flow_fw = _constant_flow(2.0, 0.0, 6, 8)
-    occluded = forward_backward_occlusion(flow_fw, -flow_fw)
+    occluded = _occluded(flow_fw, -flow_fw)
     expected = torch.zeros(1, 1, 6, 8)
     expected[..., 6:] = 1.0  # u + 2 > 7
     torch.testing.assert_close(occluded, expected)
@@ -62,8 +67,8 @@ def test_occlusion_marks_pixels_that_move_out_of_the_image():
 
 def test_occlusion_of_sub_pixel_exits_needs_the_outside_test():
     flow_fw = _constant_flow(0.5, 0.0, 4, 6)
-    assert forward_backward_occlusion(flow_fw, -flow_fw, outside_is_occluded=False).sum() == 0
-    assert forward_backward_occlusion(flow_fw, -flow_fw)[..., -1].eq(1).all()
+    assert _occluded(flow_fw, -flow_fw, outside_is_occluded=False).sum() == 0
+    assert _occluded(flow_fw, -flow_fw)[..., -1].eq(1).all()
 
 
 def test_occlusion_marks_background_covered_by_a_moving_square():
@@ -80,15 +85,15 @@ def test_occlusion_marks_background_covered_by_a_moving_square():
     covered[..., top : top + size, left + size : left + size + move] = 1.0
     uncovered = torch.zeros(1, 1, height, width)
     uncovered[..., top : top + size, left : left + move] = 1.0
-    torch.testing.assert_close(forward_backward_occlusion(flow_fw, flow_bw), covered)
-    torch.testing.assert_close(forward_backward_occlusion(flow_bw, flow_fw), uncovered)
+    torch.testing.assert_close(_occluded(flow_fw, flow_bw), covered)
+    torch.testing.assert_close(_occluded(flow_bw, flow_fw), uncovered)
 
 
 def test_occlusion_threshold_grows_with_the_flow_magnitude():
     # 1 px of inconsistency is occluded for small flows, tolerated for 10 px flows
     small, large = _constant_flow(1.0, 0.0, 4, 40), _constant_flow(10.0, 0.0, 4, 40)
-    assert forward_backward_occlusion(small, -small + _constant_flow(1.0, 0, 4, 40))[..., :8].eq(1).all()
-    assert forward_backward_occlusion(large, -large + _constant_flow(1.0, 0, 4, 40))[..., :8].eq(0).all()
+    assert _occluded(small, -small + _constant_flow(1.0, 0, 4, 40))[..., :8].eq(1).all()
+    assert _occluded(large, -large + _constant_flow(1.0, 0, 4, 40))[..., :8].eq(0).all()
 
 
 def test_occlusion_checks_its_inputs():
@@ -111,10 +116,19 @@ def test_census_of_an_image_with_itself_is_zero_and_ignores_brightness_offsets()
     assert census_transform(image).shape == (1, 9, 16, 20)
 
 
-def test_ssim_distance_is_zero_for_identical_images_only():
+def test_ssim_dissimilarity_is_zero_for_identical_images_only():
     image = _texture(10, 12)
-    assert ssim_distance(image, image).abs().max() < 1e-6
-    assert ssim_distance(image, _texture(10, 12, seed=1)).mean() > 0.05
+    assert ssim_dissimilarity(image, image).abs().max() < 1e-6
+    assert ssim_dissimilarity(image, _texture(10, 12, seed=1)).mean() > 0.05
+
+
+def test_ssim_dissimilarity_reflect_padding_only_adds_the_border():
+    image1, image2 = _texture(10, 12), _texture(10, 12, seed=1)
+    padded = ssim_dissimilarity(image1, image2, padding="reflect")
+    assert padded.shape == image1.shape
+    torch.testing.assert_close(padded[..., 1:-1, 1:-1], ssim_dissimilarity(image1, image2))
+    with pytest.raises(ConfigError, match="window"):
+        ssim_dissimilarity(image1, image2, window=4)
 
 
 # --------------------------------------------------------------------------- smoothness

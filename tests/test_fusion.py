@@ -19,17 +19,12 @@ import torch
 
 from umvs.config import from_dict, to_dict
 from umvs.errors import ConfigError, DatasetFormatError, MissingFileError, UMVSError
+from umvs.eval.config import FusionConfig
 from umvs.eval.fusion import (
-    DepthPrediction,
-    FusionConfig,
     FusionView,
-    PredictionLayout,
     fuse_scene,
     fuse_views,
     geometric_consistency,
-    read_depth_predictions,
-    write_depth_predictions,
-    write_point_cloud,
 )
 from umvs.eval.pointcloud import (
     DTUMetricConfig,
@@ -50,7 +45,8 @@ from umvs.io.images import read_image, write_image
 from umvs.io.layouts import TestLayout
 from umvs.io.pairs import write_pairs
 from umvs.io.pfm import read_pfm, write_pfm
-from umvs.io.ply import read_ply
+from umvs.io.ply import read_ply, write_ply
+from umvs.io.predictions import DepthPrediction, PredictionLayout, read_depth_predictions, write_depth_predictions
 
 WIDTH, HEIGHT = 128, 96
 NUM_VIEWS = 5
@@ -222,7 +218,9 @@ def test_quarter_resolution_depth_scales_K_and_samples_colours(scene, tmp_path):
     np.testing.assert_array_equal(rgb, (np.clip(result["colors"], 0, 1) * 255 + 0.5).astype(np.uint8))
     header = result["ply_path"].read_bytes()[:400]
     assert b"binary_little_endian" in header and b"property float x" in header and b"property uchar red" in header
-    assert len(o3d.io.read_point_cloud(str(result["ply_path"])).points) == result["num_points"]
+    cloud = o3d.io.read_point_cloud(str(result["ply_path"]))  # what open3d-based DTU tools read
+    np.testing.assert_array_equal(np.asarray(cloud.points), xyz.astype(np.float64))
+    np.testing.assert_allclose(np.asarray(cloud.colors), rgb / 255.0, atol=1e-12)
     assert not [p for p in result["ply_path"].parent.iterdir() if ".tmp" in p.name]
 
 
@@ -413,9 +411,19 @@ def test_fusion_config_is_strict():
         FusionConfig(confidence_threshold=1.5)
 
 
-def test_write_point_cloud_checks_colours(tmp_path):
+def test_fused_cloud_writer_output_reads_in_open3d(tmp_path):
+    rng = np.random.default_rng(3)
+    xyz = (rng.normal(size=(200, 3)) * 100).astype(np.float32)
+    colors = rng.random((200, 3))  # floats in [0, 1], as fusion gives them
+    path = write_ply(tmp_path / "mvsnet001_l3.ply", xyz, colors)
+    cloud = o3d.io.read_point_cloud(str(path))
+    np.testing.assert_array_equal(np.asarray(cloud.points), xyz.astype(np.float64))
+    expected = (np.clip(colors, 0, 1) * 255 + 0.5).astype(np.uint8)
+    np.testing.assert_allclose(np.asarray(cloud.colors), expected / 255.0, atol=1e-12)
+    empty = write_ply(tmp_path / "empty.ply", np.zeros((0, 3)), np.zeros((0, 3)))
+    assert read_ply(empty)[0].shape == (0, 3)
     with pytest.raises(UMVSError):
-        write_point_cloud(tmp_path / "x.ply", np.zeros((3, 3)), np.zeros((2, 3)))
+        write_ply(tmp_path / "x.ply", np.zeros((3, 3)), np.zeros((2, 3)))
 
 
 # --------------------------------------------------------------------------- the synthetic generator

@@ -19,13 +19,10 @@ _EXPORTS = {
     "cloud_to_cloud": "pointcloud",
     "dtu_metrics": "pointcloud",
     "evaluate_ply": "pointcloud",
-    "FusionConfig": "fusion",
+    "FusionConfig": "config",
     "FusionView": "fusion",
-    "PredictionLayout": "fusion",
     "fuse_scene": "fusion",
     "fuse_views": "fusion",
-    "read_depth_predictions": "fusion",
-    "write_depth_predictions": "fusion",
     "colorize": "plots",
     "depth_panel": "plots",
     "plot_sparsification": "plots",
@@ -37,7 +34,6 @@ __all__ = [
     "DTUMetricConfig",
     "FusionConfig",
     "FusionView",
-    "PredictionLayout",
     "cloud_to_cloud",
     "colorize",
     "depth_errors",
@@ -47,10 +43,8 @@ __all__ = [
     "fuse_scene",
     "fuse_views",
     "plot_sparsification",
-    "read_depth_predictions",
     "sparsification",
     "sparsification_from_maps",
-    "write_depth_predictions",
 ]
 
 

@@ -18,7 +18,7 @@ the test off) and, optionally, its certainty ``exp(-U)`` exceeds ``min_certainty
 depth is the mean of the reference depth and the consistent sources' ``d'``; it is
 lifted to world coordinates and coloured by the reference image. The clouds of all
 views are concatenated and written as binary PLY (``xyz float32, rgb uint8``, what
-DTU's evaluation reads) with open3d, atomically.
+DTU's evaluation reads) with :func:`umvs.io.ply.write_ply`, atomically.
 
 Depth maps may be smaller than the images (MVSNet's are 1/4): the cam files hold ``K``
 at the image resolution, and ``K`` is scaled to the depth map's by rows
@@ -26,18 +26,8 @@ at the image resolution, and ``K`` is scaled to the depth map's by rows
 position ``(u / s_x, v / s_y)``, where its colour is sampled (bilinearly; exactly
 ``image[::4, ::4]`` at 1/4).
 
-Predictions on disk (:class:`PredictionLayout`)::
-
-    {out}/{scan}/depth_est/{vid:08d}.pfm      # predicted depth, 0 = none
-    {out}/{scan}/confidence/{vid:08d}.pfm     # photometric confidence in [0, 1]
-    {out}/{scan}/uncertainty/{vid:08d}.pfm    # optional: the uncertainty U (Eq. 10)
-    {out}/mvsnet{N:03d}_l3.ply                # the fused cloud of scan N (DTU's name)
-
-Example:
-    >>> PredictionLayout("/out").depth("scan1", 3).as_posix()
-    '/out/scan1/depth_est/00000003.pfm'
-    >>> PredictionLayout("/out").point_cloud("scan24").as_posix()
-    '/out/mvsnet024_l3.ply'
+The predictions are read from :class:`umvs.io.predictions.PredictionLayout`; the
+settings are :class:`umvs.eval.config.FusionConfig`.
 """
 
 from __future__ import annotations
@@ -49,17 +39,11 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import open3d as o3d
 import torch
 from tqdm import tqdm
 
-from umvs.errors import (
-    ConfigError,
-    DatasetFormatError,
-    MissingFileError,
-    ShapeError,
-    UMVSError,
-)
+from umvs.errors import ShapeError, UMVSError
+from umvs.eval.config import FusionConfig
 from umvs.geometry import (
     MIN_DEPTH,
     pixel_grid,
@@ -70,26 +54,18 @@ from umvs.geometry import (
     scale_intrinsics,
     transform_points,
 )
-from umvs.io.atomic import atomic_path
 from umvs.io.cams import Camera, read_cam
-from umvs.io.dtu_eval import result_ply_name
 from umvs.io.images import read_image
-from umvs.io.layouts import TestLayout, scan_number
+from umvs.io.layouts import TestLayout
 from umvs.io.pairs import ViewPairs, read_pairs
-from umvs.io.pfm import read_pfm, write_pfm
 from umvs.io.ply import write_ply
+from umvs.io.predictions import DepthPrediction, PredictionLayout, as_map, read_depth_prediction
 
 __all__ = [
-    "DepthPrediction",
-    "FusionConfig",
     "FusionView",
-    "PredictionLayout",
     "fuse_scene",
     "fuse_views",
     "geometric_consistency",
-    "read_depth_predictions",
-    "write_depth_predictions",
-    "write_point_cloud",
 ]
 
 log = logging.getLogger(__name__)
@@ -103,56 +79,7 @@ _EDGE_TOLERANCE_PX = 1e-4
 _ANISOTROPY_WARNING = 0.01
 
 
-# --------------------------------------------------------------------------- config and data
-
-
-@dataclasses.dataclass(frozen=True)
-class FusionConfig:
-    """Filtering and fusion settings (MVSNet's defaults).
-
-    Attributes:
-        num_sources: source views of ``pair.txt`` checked per reference view.
-        min_consistent_views: sources a pixel must be consistent with to be kept.
-        max_reproj_error_px: ref -> src -> ref reprojection error limit (pixels of the depth map).
-        max_rel_depth_diff: relative depth difference limit of the round trip.
-        confidence_threshold: keep pixels with confidence above this; 0 disables the
-            test (and no confidence maps are needed).
-        min_certainty: keep pixels with ``exp(-U)`` above this; 0 disables (no
-            uncertainty maps needed).
-        progress: show a tqdm bar over the views (a log line per view is always written at INFO).
-    """
-
-    num_sources: int = 10
-    min_consistent_views: int = 3
-    max_reproj_error_px: float = 1.0
-    max_rel_depth_diff: float = 0.01
-    confidence_threshold: float = 0.8
-    min_certainty: float = 0.0
-    progress: bool = False
-
-    def __post_init__(self):
-        if self.num_sources < 1:
-            raise ConfigError("num_sources", "an integer >= 1", self.num_sources)
-        if self.min_consistent_views < 0:
-            raise ConfigError("min_consistent_views", "an integer >= 0", self.min_consistent_views)
-        if not self.max_reproj_error_px > 0:
-            raise ConfigError("max_reproj_error_px", "a positive number", self.max_reproj_error_px)
-        if not self.max_rel_depth_diff > 0:
-            raise ConfigError("max_rel_depth_diff", "a positive number", self.max_rel_depth_diff)
-        if not 0.0 <= self.confidence_threshold < 1.0:
-            raise ConfigError("confidence_threshold", "a number in [0, 1)", self.confidence_threshold)
-        if not 0.0 <= self.min_certainty < 1.0:
-            raise ConfigError("min_certainty", "a number in [0, 1)", self.min_certainty)
-
-
-@dataclasses.dataclass
-class DepthPrediction:
-    """One view's network output: ``depth (h, w)`` and optional ``confidence`` and
-    ``uncertainty`` of the same shape, float32."""
-
-    depth: np.ndarray
-    confidence: np.ndarray | None = None
-    uncertainty: np.ndarray | None = None
+# --------------------------------------------------------------------------- data
 
 
 @dataclasses.dataclass
@@ -184,7 +111,7 @@ class FusionView:
         for kind in ("confidence", "uncertainty"):
             value = getattr(self, kind)
             if value is not None:
-                value = _as_map(value, kind)
+                value = as_map(value, kind)
                 if value.shape != self.depth.shape:
                     raise ShapeError(kind, f"the depth map's shape {self.depth.shape}", value.shape)
                 setattr(self, kind, value)
@@ -215,85 +142,6 @@ class FusionView:
         K = scale_intrinsics(torch.from_numpy(camera.K), scale_x, scale_y).numpy()
         colors = _colors_at_depth_pixels(image, height, width, scale_x, scale_y)
         return cls(camera.world_to_cam, K, depth, colors, prediction.confidence, prediction.uncertainty)
-
-
-@dataclasses.dataclass(frozen=True)
-class PredictionLayout:
-    """Where predicted depth, confidence, uncertainty and fused clouds live under ``root``."""
-
-    root: Path
-
-    def __init__(self, root: str | os.PathLike):
-        object.__setattr__(self, "root", Path(root))
-
-    def depth(self, scan: str, view: int) -> Path:
-        return self.root / scan / "depth_est" / f"{view:08d}.pfm"
-
-    def confidence(self, scan: str, view: int) -> Path:
-        return self.root / scan / "confidence" / f"{view:08d}.pfm"
-
-    def uncertainty(self, scan: str, view: int) -> Path:
-        return self.root / scan / "uncertainty" / f"{view:08d}.pfm"
-
-    def point_cloud(self, scan: str) -> Path:
-        """``mvsnet{N:03d}_l3.ply`` for a scan name with a number (DTU's name), else ``{scan}.ply``."""
-        try:
-            return self.root / result_ply_name(scan_number(scan))
-        except DatasetFormatError:
-            return self.root / f"{scan}.ply"
-
-    def views(self, scan: str) -> list[int]:
-        """View ids with a depth map on disk, sorted."""
-        folder = self.root / scan / "depth_est"
-        if not folder.is_dir():
-            raise MissingFileError(folder, "a folder of predicted depth maps {vid:08d}.pfm")
-        return sorted(int(p.stem) for p in folder.glob("*.pfm") if p.stem.isdigit())
-
-
-# --------------------------------------------------------------------------- predictions on disk
-
-
-def write_depth_predictions(
-    root: str | os.PathLike,
-    scan: str,
-    view: int,
-    depth: Any,
-    confidence: Any = None,
-    uncertainty: Any = None,
-) -> dict[str, Path]:
-    """Write one view's ``depth (h, w)`` and optional ``confidence`` / ``uncertainty``
-    (same shape; numpy or torch) as PFMs in :class:`PredictionLayout`; returns the paths by kind."""
-    layout = PredictionLayout(root)
-    depth_np = _as_map(depth, "depth")
-    paths = {"depth": write_pfm(layout.depth(scan, view), depth_np)}
-    for kind, value in (("confidence", confidence), ("uncertainty", uncertainty)):
-        if value is not None:
-            array = _as_map(value, kind)
-            if array.shape != depth_np.shape:
-                raise ShapeError(kind, f"the depth map's shape {depth_np.shape}", array.shape)
-            paths[kind] = write_pfm(getattr(layout, kind)(scan, view), array)
-    return paths
-
-
-def read_depth_predictions(
-    root: str | os.PathLike,
-    scan: str,
-    views: list[int] | None = None,
-    *,
-    require_confidence: bool = False,
-    require_uncertainty: bool = False,
-) -> dict[int, DepthPrediction]:
-    """Read the predictions of ``views`` (default: every depth map on disk) of one scan.
-
-    Confidence and uncertainty maps are read where they exist; ``require_*`` makes a
-    missing one an error. Raises :class:`MissingFileError` naming the file and view,
-    :class:`DatasetFormatError` for a map whose size differs from its depth map's.
-    """
-    layout = PredictionLayout(root)
-    views = layout.views(scan) if views is None else list(views)
-    if not views:
-        raise DatasetFormatError(layout.root / scan / "depth_est", "predicted depth maps {vid:08d}.pfm", found="none")
-    return {view: _read_prediction(layout, scan, view, require_confidence, require_uncertainty) for view in views}
 
 
 # --------------------------------------------------------------------------- fusion
@@ -332,8 +180,13 @@ def fuse_scene(
     prediction_layout = PredictionLayout(predictions_root)
     views = {}
     for view in needed:
-        prediction = _read_prediction(
-            prediction_layout, scan, view, config.confidence_threshold > 0, config.min_certainty > 0, referenced_by=pair_path
+        prediction = read_depth_prediction(
+            predictions_root,
+            scan,
+            view,
+            require_confidence=config.confidence_threshold > 0,
+            require_uncertainty=config.min_certainty > 0,
+            referenced_by=pair_path,
         )
         camera = read_cam(layout.cam(scan, view))
         views[view] = FusionView.from_image(camera, read_image(layout.image(scan, view)), prediction)
@@ -341,7 +194,7 @@ def fuse_scene(
     result["ply_path"] = None
     if write:
         target = Path(ply_path) if ply_path is not None else prediction_layout.point_cloud(scan)
-        result["ply_path"] = write_point_cloud(target, result["points"], result["colors"])
+        result["ply_path"] = write_ply(target, result["points"], result["colors"])
         log.info("fusion %s: %d points written to %s", scan, len(result["points"]), target)
     return result
 
@@ -458,26 +311,6 @@ def geometric_consistency(
     }
 
 
-def write_point_cloud(path: str | os.PathLike, points: Any, colors: Any) -> Path:
-    """Write ``points (N, 3)`` and ``colors (N, 3)`` (float in [0, 1] or uint8) as binary
-    PLY with ``xyz float32, rgb uint8``, through a temp ``.ply`` name then a rename."""
-    xyz = np.ascontiguousarray(np.asarray(points, dtype=np.float32).reshape(-1, 3))
-    rgb = np.asarray(colors)
-    if rgb.dtype != np.uint8:
-        rgb = (np.clip(rgb, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
-    rgb = np.ascontiguousarray(rgb.reshape(-1, 3))
-    if len(rgb) != len(xyz):
-        raise ShapeError("colors", f"({len(xyz)}, 3), one per point", rgb.shape)
-    if len(xyz) == 0:
-        return write_ply(path, xyz, rgb)  # open3d refuses to write an empty cloud
-    cloud = o3d.t.geometry.PointCloud(o3d.core.Tensor(xyz))  # type: ignore[call-overload]  # open3d's stubs lack Tensor(ndarray)
-    cloud.point.colors = o3d.core.Tensor(rgb)  # type: ignore[call-overload]
-    with atomic_path(path) as tmp:  # the temp name ends in .ply, so open3d picks PLY
-        if not o3d.t.io.write_point_cloud(str(tmp), cloud, write_ascii=False):  # type: ignore[arg-type]  # takes a str
-            raise UMVSError(f"{path}: open3d could not write the point cloud")
-    return Path(path)
-
-
 # --------------------------------------------------------------------------- helpers
 
 
@@ -541,43 +374,7 @@ def _colors_at_depth_pixels(image: np.ndarray, height: int, width: int, scale_x:
     return sample(tensor, positions)[0].permute(1, 2, 0).numpy().astype(np.float32)
 
 
-def _read_prediction(
-    layout: PredictionLayout, scan: str, view: int, need_confidence: bool, need_uncertainty: bool, referenced_by: Path | None = None
-) -> DepthPrediction:
-    why = f" ({referenced_by} lists view {view})" if referenced_by is not None else ""
-    depth_path = layout.depth(scan, view)
-    if not depth_path.is_file():
-        raise MissingFileError(depth_path, f"the predicted depth map of view {view} of {scan}{why}")
-    depth = read_pfm(depth_path)
-    if depth.ndim != 2:
-        raise DatasetFormatError(depth_path, "a one-channel (Pf) depth map", found=f"shape {depth.shape}")
-    maps: dict[str, np.ndarray | None] = {}
-    for kind, needed in (("confidence", need_confidence), ("uncertainty", need_uncertainty)):
-        path = getattr(layout, kind)(scan, view)
-        if not path.is_file():
-            if needed:
-                raise MissingFileError(path, f"the {kind} map of view {view} of {scan}{why}")
-            maps[kind] = None
-            continue
-        array = read_pfm(path)
-        if array.shape != depth.shape:
-            raise DatasetFormatError(
-                path, f"a {kind} map of its depth map's size {depth.shape[1]}x{depth.shape[0]}", found=f"shape {array.shape}"
-            )
-        maps[kind] = array
-    return DepthPrediction(depth, maps["confidence"], maps["uncertainty"])
-
-
 def _clean_depth(depth: Any) -> np.ndarray:
-    array = _as_map(depth, "depth").astype(np.float32)
+    array = as_map(depth, "depth").astype(np.float32)
     with np.errstate(invalid="ignore"):
         return np.where(np.isfinite(array) & (array > 0), array, 0.0).astype(np.float32)
-
-
-def _as_map(value: Any, name: str) -> np.ndarray:
-    if hasattr(value, "detach"):
-        value = value.detach().cpu().numpy()
-    array = np.asarray(value, dtype=np.float32)
-    if array.ndim != 2:
-        raise ShapeError(name, "(H, W)", array.shape)
-    return array

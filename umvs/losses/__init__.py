@@ -10,7 +10,8 @@ The unsupervised optical-flow losses of RGB2Flow live in ``umvs.losses.flow_unsu
 """
 
 from umvs.losses.combined import self_supervised_loss
-from umvs.losses.flow_depth import FlowDepthConfig, flow_depth_loss, occlusion_mask
+from umvs.losses.flow_depth import FlowDepthConfig, flow_depth_loss
+from umvs.losses.occlusion import forward_backward_occlusion
 from umvs.losses.photometric import PhotometricConfig, downsample_views, edge_aware_smoothness, photometric_loss
 from umvs.losses.self_training import SelfTrainingConfig, uncertainty_loss, uncertainty_mask
 from umvs.losses.supervised import (
@@ -30,7 +31,7 @@ __all__ = [
     "downsample_views",
     "edge_aware_smoothness",
     "flow_depth_loss",
-    "occlusion_mask",
+    "forward_backward_occlusion",
     "photometric_loss",
     "select_labeled_scenes",
     "self_supervised_loss",

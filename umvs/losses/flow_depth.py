@@ -21,7 +21,8 @@ import torch
 
 from umvs import geometry
 from umvs.errors import ConfigError, ShapeError
-from umvs.losses.photometric import FINITE_SAMPLE_THRESHOLD, as_sample_mask, finite_cameras, finite_depth
+from umvs.losses.occlusion import forward_backward_occlusion, lands_inside
+from umvs.losses.photometric import as_sample_mask, finite_cameras, finite_depth
 
 
 @dataclass(frozen=True)
@@ -88,7 +89,9 @@ def flow_depth_loss(
     nonoccluded_all: list[torch.Tensor] = []
     for view in range(1, K.shape[1]):
         fw, bw = flow_fw[:, view - 1], flow_bw[:, view - 1]
-        nonoccluded = occlusion_mask(fw, bw, config.alpha1, config.alpha2)[:, 0]  # Eq. 5
+        # Eq. 5; the inside test below is separate, so that nonoccluded_ratio counts only Eq. 5
+        occluded = forward_backward_occlusion(fw, bw, config.alpha1, config.alpha2, outside_is_occluded=False, require_finite=True)
+        nonoccluded = ~occluded[:, 0]
         fw = torch.nan_to_num(fw, nan=0.0, posinf=0.0, neginf=0.0)
         ref_to_src = geometry.relative_transform(world_to_cam[:, 0], world_to_cam[:, view])
         # Eq. 4 (as geometry.depth_to_flow, keeping z for the in-front test).
@@ -96,7 +99,7 @@ def flow_depth_loss(
         virtual_flow = pixels - grid
         valid = nonoccluded & ref_ok & (z > geometry.MIN_DEPTH)
         if config.require_inside:
-            valid = valid & _inside(grid + fw, height, width)
+            valid = valid & lands_inside(fw)[:, 0]
         errors.append(torch.linalg.vector_norm(fw - virtual_flow, dim=1))
         valids.append(valid)
         nonoccluded_all.append(nonoccluded)
@@ -112,43 +115,6 @@ def flow_depth_loss(
         "valid_ratio": pixel_valid.to(depth.dtype).mean().detach(),
         "nonoccluded_ratio": torch.stack(nonoccluded_all).to(depth.dtype).mean().detach(),
     }
-
-
-def occlusion_mask(flow_fw: torch.Tensor, flow_bw: torch.Tensor, alpha1: float = 0.01, alpha2: float = 0.5) -> torch.Tensor:
-    """Eq. 5, forward-backward consistency (UnFlow): a pixel is occluded where
-    ``|F_1j + F_j1(p + F_1j)|² > alpha1·(|F_1j|² + |F_j1(p + F_1j)|²) + alpha2``.
-    Pixels with a non-finite flow (forward, or backward at the target) count as occluded.
-
-    Args:
-        flow_fw, flow_bw: ``(..., 2, h, w)``, e.g. ``(B, 2, h, w)`` or ``(B, V-1, 2, h, w)``.
-
-    Returns:
-        bool ``(..., 1, h, w)``: True where **not** occluded.
-
-    Example:
-        >>> fw = torch.ones(1, 2, 4, 4)  # one pixel right and down
-        >>> occlusion_mask(fw, -fw)[0, 0].int().tolist()  # last row/column: target outside
-        [[1, 1, 1, 0], [1, 1, 1, 0], [1, 1, 1, 0], [0, 0, 0, 0]]
-        >>> occlusion_mask(fw, fw)[0, 0, 1, 1].item()
-        False
-    """
-    if flow_fw.dim() < 4 or flow_fw.shape[-3] != 2:
-        raise ShapeError("flow_fw", "(..., 2, h, w)", tuple(flow_fw.shape))
-    if flow_bw.shape != flow_fw.shape:
-        raise ShapeError("flow_bw", f"the shape of flow_fw {tuple(flow_fw.shape)}", tuple(flow_bw.shape))
-    lead, (height, width) = flow_fw.shape[:-3], flow_fw.shape[-2:]
-    fw = flow_fw.reshape(-1, 2, height, width)
-    bw = flow_bw.reshape(-1, 2, height, width)
-    fw_ok = torch.isfinite(fw).all(1, keepdim=True)
-    bw_ok = torch.isfinite(bw).all(1, keepdim=True).to(bw.dtype)
-    fw = torch.nan_to_num(fw, nan=0.0, posinf=0.0, neginf=0.0)
-    bw = torch.nan_to_num(bw, nan=0.0, posinf=0.0, neginf=0.0)
-    warped = geometry.flow_warp(torch.cat([bw, bw_ok], 1), fw)
-    bw_at_target, bw_at_target_ok = warped[:, :2], warped[:, 2:] > FINITE_SAMPLE_THRESHOLD
-    mismatch = (fw + bw_at_target).pow(2).sum(1, keepdim=True)
-    tolerance = alpha1 * (fw.pow(2).sum(1, keepdim=True) + bw_at_target.pow(2).sum(1, keepdim=True)) + alpha2
-    nonoccluded = (mismatch <= tolerance) & fw_ok & bw_at_target_ok
-    return nonoccluded.reshape(*lead, 1, height, width)
 
 
 # --------------------------------------------------------------------------- helpers
@@ -169,9 +135,3 @@ def _check_inputs(depth, K, world_to_cam, flow_fw, flow_bw) -> tuple[int, int, i
             expected_text = f"(B, V-1, 2, h, w) = {expected} (flows at the depth's resolution)"
             raise ShapeError(name, expected_text, tuple(flow.shape))
     return batch, height, width
-
-
-def _inside(pixels: torch.Tensor, height: int, width: int) -> torch.Tensor:
-    """``(B, 2, h, w)`` pixel positions → bool ``(B, h, w)`` inside the image."""
-    u, v = pixels[:, 0], pixels[:, 1]
-    return (u >= 0) & (u <= width - 1) & (v >= 0) & (v <= height - 1)

@@ -9,8 +9,9 @@ the images area-resized to the flow's size:
   each term's mean is divided by the mean of the mask, as ARFlow does;
 * smoothness: edge-aware, first or second order, of the flow divided by
   ``min(h, w)`` of the finest level (ARFlow's scale-free normalisation);
-* occlusion: forward-backward consistency (UnFlow; the test of Eq. 5), computed on the
-  finest level and resized (nearest) to the others; on from ``occlusion_from_step``.
+* occlusion: forward-backward consistency (UnFlow; the test of Eq. 5,
+  :func:`umvs.losses.occlusion.forward_backward_occlusion`), computed on the finest
+  level and resized (nearest) to the others; on from ``occlusion_from_step``.
   Pixels whose match leaves the image are never counted (:func:`umvs.geometry.flow_warp`
   reads zeros there, where ARFlow pads with the border).
 
@@ -34,15 +35,13 @@ import torch
 import torch.nn.functional as F
 
 from umvs.errors import ConfigError, ShapeError
-from umvs.geometry import flow_warp, pixel_grid
+from umvs.geometry import flow_warp
+from umvs.losses.occlusion import forward_backward_occlusion, lands_inside
+from umvs.losses.ssim import ssim_dissimilarity
 
 #: ARFlow's KITTI schedule switches to census and forward-backward occlusion at
 #: epoch 50 of 1000 iterations ("stage1"); the default step of both switches.
 ARFLOW_STAGE1_STEP = 50_000
-
-#: SSIM constants for images in [0, 1] (Wang et al.; ARFlow, MonoDepth).
-SSIM_C1 = 0.01**2
-SSIM_C2 = 0.03**2
 
 #: Census (ternary) transform constants of UnFlow / ARFlow: 3×3 patches of grey levels
 #: in [0, 255], soft sign ``d / sqrt(0.81 + d²)``, soft Hamming ``e / (0.1 + e)``.
@@ -167,48 +166,6 @@ def unsupervised_flow_loss(
     }
 
 
-def forward_backward_occlusion(
-    flow_fw: torch.Tensor,
-    flow_bw: torch.Tensor,
-    alpha1: float = 0.01,
-    alpha2: float = 0.5,
-    outside_is_occluded: bool = True,
-) -> torch.Tensor:
-    """Forward-backward consistency check (UnFlow; the occlusion test of Eq. 5).
-
-    Pixel ``p`` is occluded where
-    ``|F_fw(p) + F_bw(p + F_fw(p))|² > alpha1 · (|F_fw(p)|² + |F_bw(p + F_fw(p))|²) + alpha2``:
-    going forward then back does not return to ``p``.
-
-    Args:
-        flow_fw: ``(B, 2, H, W)`` from image 1 to image 2, in pixels.
-        flow_bw: ``(B, 2, H, W)`` from image 2 to image 1.
-        alpha1, alpha2: relative and absolute thresholds (UnFlow's 0.01 and 0.5).
-        outside_is_occluded: also mark pixels whose match ``p + F_fw(p)`` lies outside
-            image 2 (nothing there to check against).
-
-    Returns:
-        ``(B, 1, H, W)`` float mask, 1 = occluded, in ``flow_fw``'s dtype. Not
-        differentiable (a comparison).
-
-    Example:
-        >>> fw = torch.zeros(1, 2, 4, 4); fw[:, 0] = 1.0  # everything moves one pixel right
-        >>> forward_backward_occlusion(fw, -fw)[0, 0].tolist()[0]  # the last column leaves the image
-        [0.0, 0.0, 0.0, 1.0]
-    """
-    if flow_fw.dim() != 4 or flow_fw.shape[1] != 2:
-        raise ShapeError("flow_fw", "(B, 2, H, W)", tuple(flow_fw.shape))
-    if tuple(flow_bw.shape) != tuple(flow_fw.shape):
-        raise ShapeError("flow_bw", f"the shape of flow_fw {tuple(flow_fw.shape)}", tuple(flow_bw.shape))
-    flow_bw_at_match = flow_warp(flow_bw, flow_fw)  # F_bw(p + F_fw(p)), zero outside
-    mismatch = (flow_fw + flow_bw_at_match).square().sum(dim=1, keepdim=True)
-    magnitude = flow_fw.square().sum(dim=1, keepdim=True) + flow_bw_at_match.square().sum(dim=1, keepdim=True)
-    occluded = mismatch > alpha1 * magnitude + alpha2
-    if outside_is_occluded:
-        occluded = occluded | ~_lands_inside(flow_fw)
-    return occluded.to(flow_fw.dtype)
-
-
 def edge_aware_smoothness(flow: torch.Tensor, image: torch.Tensor, edge_constant: float, order: int = 2) -> torch.Tensor:
     """Edge-aware smoothness of ``flow (B, 2, H, W)`` guided by ``image (B, 3, H, W)``.
 
@@ -260,18 +217,6 @@ def census_loss(image: torch.Tensor, reconstructed: torch.Tensor) -> torch.Tenso
     return hamming * inner
 
 
-def ssim_distance(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
-    """``(1 - SSIM) / 2`` over 3×3 windows (no padding), ``(B, C, H-2, W-2)`` in [0, 1]."""
-    mu_x = F.avg_pool2d(x, 3, 1)
-    mu_y = F.avg_pool2d(y, 3, 1)
-    sigma_x = F.avg_pool2d(x * x, 3, 1) - mu_x.square()
-    sigma_y = F.avg_pool2d(y * y, 3, 1) - mu_y.square()
-    sigma_xy = F.avg_pool2d(x * y, 3, 1) - mu_x * mu_y
-    numerator = (2 * mu_x * mu_y + SSIM_C1) * (2 * sigma_xy + SSIM_C2)
-    denominator = (mu_x.square() + mu_y.square() + SSIM_C1) * (sigma_x + sigma_y + SSIM_C2)
-    return ((1 - numerator / denominator) / 2).clamp(0, 1)
-
-
 # --------------------------------------------------------------------------- helpers
 
 
@@ -283,7 +228,8 @@ def _photometric(
     if census:
         loss = config.w_census * census_loss(reconstructed, target).mean()
     else:
-        loss = config.w_l1 * (target - reconstructed).abs().mean() + config.w_ssim * ssim_distance(reconstructed, target).mean()
+        loss = config.w_l1 * (target - reconstructed).abs().mean()
+        loss = loss + config.w_ssim * ssim_dissimilarity(reconstructed, target, window=3, padding="valid").mean()  # ARFlow's 3×3
     return loss / mask.mean().clamp(min=MIN_MASK_MEAN)
 
 
@@ -292,18 +238,12 @@ def _visible_masks(flow_fw: torch.Tensor, flow_bw: torch.Tensor | None, occlusio
     given) at the finest level: non-occluded with ``occlusion``, else landing inside."""
     flows = [flow_fw.detach()] + ([flow_bw.detach()] if flow_bw is not None else [])
     if not occlusion:
-        return [_lands_inside(flow).to(flow.dtype) for flow in flows]
+        return [lands_inside(flow).to(flow.dtype) for flow in flows]
     alphas = (config.occlusion_alpha1, config.occlusion_alpha2)
-    return [1.0 - forward_backward_occlusion(flow, other, *alphas) for flow, other in zip(flows, flows[::-1])]
-
-
-def _lands_inside(flow: torch.Tensor) -> torch.Tensor:
-    """``(B, 1, H, W)`` bool: ``p + flow(p)`` lies inside the image (pixel centres 0..W-1, 0..H-1)."""
-    _, _, height, width = flow.shape
-    grid = pixel_grid(height, width, device=flow.device, dtype=flow.dtype)[:2].reshape(1, 2, height, width)
-    target = grid + flow
-    u, v = target[:, 0:1], target[:, 1:2]
-    return (u >= 0) & (u <= width - 1) & (v >= 0) & (v <= height - 1)
+    return [
+        (~forward_backward_occlusion(flow, other, *alphas, outside_is_occluded=True, require_finite=False)).to(flow.dtype)
+        for flow, other in zip(flows, flows[::-1])
+    ]
 
 
 def _gradients(data: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

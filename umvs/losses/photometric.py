@@ -44,6 +44,7 @@ import torch.nn.functional as F
 
 from umvs import geometry
 from umvs.errors import ConfigError, ShapeError
+from umvs.losses.ssim import SSIM_C1, SSIM_C2, ssim_dissimilarity
 
 #: A warped "finite" indicator below this means a non-finite source pixel took part
 #: in the bilinear sample (exactly 1 up to float rounding otherwise).
@@ -75,8 +76,8 @@ class PhotometricConfig:
     topk_reduction: Literal["sum", "mean"] = "sum"
     ssim_views: int = 2  # SSIM on the first n source views (authors: view < 3)
     ssim_window: int = 3
-    ssim_c1: float = 0.01**2
-    ssim_c2: float = 0.03**2
+    ssim_c1: float = SSIM_C1
+    ssim_c2: float = SSIM_C2
     smooth_edge_constant: float = 1.0  # weight = exp(-c · mean_c |∇I|)
     # Divide depth by its mean before the smoothness term (Monodepth2). The authors'
     # code uses raw depth; at 0.18 on millimetre depths that term outweighs the image
@@ -359,18 +360,11 @@ def _best_k(errors, valid, config) -> tuple[torch.Tensor, torch.Tensor]:
 
 
 def _masked_ssim(x, y, mask, config) -> torch.Tensor:
-    """SSIM dissimilarity ``clamp((1 − SSIM)/2, 0, 1)`` of two masked images, weighted
-    by the window's share of valid pixels and normalised by the mask."""
+    """SSIM dissimilarity (reflect-padded, so one value per pixel) of two masked
+    images, mean over channels, weighted by the window's share of valid pixels and
+    normalised by the mask."""
     window, pad = config.ssim_window, config.ssim_window // 2
-    x = F.pad(x, [pad] * 4, mode="reflect") if pad else x
-    y = F.pad(y, [pad] * 4, mode="reflect") if pad else y
-    mu_x, mu_y = F.avg_pool2d(x, window, 1), F.avg_pool2d(y, window, 1)
-    sigma_x = F.avg_pool2d(x * x, window, 1) - mu_x**2
-    sigma_y = F.avg_pool2d(y * y, window, 1) - mu_y**2
-    sigma_xy = F.avg_pool2d(x * y, window, 1) - mu_x * mu_y
-    numerator = (2 * mu_x * mu_y + config.ssim_c1) * (2 * sigma_xy + config.ssim_c2)
-    denominator = (mu_x**2 + mu_y**2 + config.ssim_c1) * (sigma_x + sigma_y + config.ssim_c2)
-    dissimilarity = ((1 - numerator / denominator) / 2).clamp(0, 1).mean(1)
+    dissimilarity = ssim_dissimilarity(x, y, window=window, padding="reflect", c1=config.ssim_c1, c2=config.ssim_c2).mean(1)
     window_share = F.avg_pool2d(mask, window, 1, padding=pad, count_include_pad=True)[:, 0]
     return (dissimilarity * window_share).sum() / mask.sum().clamp(min=1)
 
