@@ -40,9 +40,8 @@ from umvs.config import replace
 from umvs.data import synthetic
 from umvs.io.labelset import LabelSet
 from umvs.losses.self_training import uncertainty_mask
+from umvs.train.config import DEPTH_STAGES
 
-#: The depth stages, whose backbone ``--backbone`` sets.
-DEPTH_STAGES = ("pretrain", "posttrain", "supervised", "semisupervised")
 #: CasMVSNet's hypotheses span the range of this many planes (DTU's 192); its stages
 #: sweep 48, 32 and 8 of them at ratios 4, 2, 1 of that interval.
 CASCADE_RANGE_PLANES = 192
@@ -134,7 +133,8 @@ def main() -> None:
 
 
 def backbone_overrides(backbone: str) -> dict:
-    """``stages`` overrides that train every depth stage with ``backbone``."""
+    """``stages`` overrides that train every depth stage (:data:`~umvs.train.config.DEPTH_STAGES`)
+    with ``backbone``."""
     if backbone == "mvsnet":
         return {}
     hypotheses = {split: {"num_depths": CASCADE_RANGE_PLANES} for split in ("train", "val", "test")}

@@ -205,21 +205,14 @@ def plain_loop(data: Path, checkpoint: Path, num_depths: int, T: int, threads: i
 
 
 def ray_job(data: Path, checkpoint: Path, num_depths: int, T: int, actors: int, threads: int, out: Path, batch_size: int | None) -> dict:
-    from labeling.job import DEFAULT_BATCH_SIZE, run_label_job
+    from labeling.config import LabelJobConfig
+    from labeling.job import run_label_job
 
-    started = time.perf_counter()
-    result = run_label_job(
-        checkpoint,
-        data,
-        out,
-        workers=actors,
-        threads_per_worker=threads,
-        cpus_per_worker=float(threads),
-        T=T,
-        batch_size=batch_size or DEFAULT_BATCH_SIZE,
-        dataset_overrides={"num_views": NUM_VIEWS},
-        progress=False,
+    config = LabelJobConfig(
+        T=T, workers=actors, threads_per_worker=threads, cpus_per_worker=float(threads), batch_size=batch_size or LabelJobConfig.batch_size
     )
+    started = time.perf_counter()
+    result = run_label_job(checkpoint, data, out, config, dataset_overrides={"num_views": NUM_VIEWS}, progress=False)
     call = time.perf_counter() - started
     return {
         "call_s": round(call, 3),

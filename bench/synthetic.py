@@ -19,7 +19,8 @@ import torch
 
 from umvs.config import replace
 from umvs.data import synthetic
-from umvs.data.datasets import PRESETS, build_dataset
+from umvs.data.datasets import build_dataset
+from umvs.train.config import preset as training_preset
 
 
 def main() -> None:
@@ -34,10 +35,10 @@ def main() -> None:
         summary = synthetic.generate(config, root)
         generate_s = time.perf_counter() - started
 
+        # the training set of the mvsnet_dtu recipe, on the generated scenes
+        train = training_preset("mvsnet_dtu").data.train
         dataset = build_dataset(
-            replace(
-                PRESETS["mvsnet_dtu_train"], root=str(root / "dtu_train"), num_views=min(7, config.num_views), num_depths=config.num_depths
-            )
+            replace(train, root=str(root / "dtu_train"), num_views=min(7, config.num_views), num_depths=config.num_depths)
         )
         loader = torch.utils.data.DataLoader(dataset, batch_size=args.batch, shuffle=True, generator=torch.Generator().manual_seed(0))
         started = time.perf_counter()

@@ -6,8 +6,8 @@ multi-node cluster for development, and job submission.
   ``scripts/bootstrap.sh``.
 - ``kuberay/raycluster.yaml``, ``kuberay/rayjob.yaml``: the same on Kubernetes
   (KubeRay), with a shared volume for checkpoints and label sets.
-- :mod:`cluster.local`: a head and a worker node on this machine
-  (``python -m cluster.local up|status|down``).
+- :mod:`cluster.local`: a head and a worker node on this machine; its command line
+  :mod:`cluster.local_cli` (``python -m cluster.local up|status|down``, ``umvs cluster``).
 - :mod:`cluster.submit`: send a job to a cluster's Jobs API and follow its log
   (``python -m cluster.submit --address … -- COMMAND``).
 - :mod:`cluster.address`: resolve and check a cluster address quickly; find the auth

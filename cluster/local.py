@@ -1,20 +1,19 @@
 """A local multi-node Ray cluster for development: a head and a worker node on one
-machine, started and stopped by one command.
+machine, as separate ``ray start`` processes (:class:`LocalCluster`). Its command line,
+``python -m cluster.local up|status|down`` (``umvs cluster``), is :mod:`cluster.local_cli`.
 
-    python -m cluster.local up     [--root outputs/cluster] [--dashboard-port 8265]
-    python -m cluster.local status [--root outputs/cluster] [--json]
-    python -m cluster.local down   [--root outputs/cluster]
-
-``up`` runs ``ray start --head`` and ``ray start --address …`` (the virtualenv's own
-``ray``) in new sessions, waits until both nodes are alive, and records the cluster's
-ports, address, session ids and temp folder in ``<root>/cluster.json``; ``down`` reads
-that record and ends exactly those processes. ``ray stop`` is never used: it ends every
-Ray process on the machine, including other users' clusters and a test's in-process Ray.
+:meth:`LocalCluster.start` runs ``ray start --head`` and ``ray start --address …`` (the
+virtualenv's own ``ray``) in new sessions, waits until both nodes are alive, and records
+the cluster's ports, address, session ids and temp folder in ``<root>/cluster.json``;
+:meth:`LocalCluster.load` reads that record back (from another process) and
+:meth:`LocalCluster.stop` ends exactly those processes. ``ray stop`` is never used: it
+ends every Ray process on the machine, including other users' clusters and a test's
+in-process Ray.
 
 The worker node carries the custom resource ``node_b`` (``{"node_b": 1}``), so a task
 that asks for it runs on the second node; the head has no GPUs, as on the real
 cluster (``cluster/launcher/umvs-gpu.yaml``). Token authentication stays on: the cluster
-gets its own token in ``<root>/auth_token`` (or the file ``--token-file`` names), and
+gets its own token in ``<root>/auth_token`` (or the file ``token_file`` names), and
 its nodes, drivers and job clients use that file (``RAY_AUTH_TOKEN_PATH``).
 
 Addresses: the dashboard (Jobs API) binds 127.0.0.1 only. Ray's gRPC servers (GCS,
@@ -29,7 +28,6 @@ without them the cluster still runs drivers that connect with
 
 from __future__ import annotations
 
-import argparse
 import importlib
 import json
 import logging
@@ -49,9 +47,7 @@ from umvs.errors import ConfigError, MissingFileError, UMVSError
 
 logger = logging.getLogger(__name__)
 
-#: Default folder of ``python -m cluster.local`` (under the git-ignored outputs/).
-DEFAULT_ROOT = "outputs/cluster"
-#: The record ``up`` writes and ``down`` reads.
+#: The record :meth:`LocalCluster.start` writes and :meth:`LocalCluster.load` reads.
 RECORD_NAME = "cluster.json"
 #: The cluster's own auth token, unless a token file is given.
 TOKEN_NAME = "auth_token"
@@ -66,7 +62,7 @@ STOP_GRACE_S = 6.0
 #: The worker node's default custom resources.
 DEFAULT_WORKER_RESOURCES = {"node_b": 1.0}
 #: Resources that ``ray start`` sets from its own flags, never from ``--resources``.
-_BUILTIN_RESOURCES = ("CPU", "GPU", "memory", "object_store_memory")
+BUILTIN_RESOURCES = ("CPU", "GPU", "memory", "object_store_memory")
 #: Environment variables that would point Ray clients at another cluster.
 _FOREIGN_ENV = ("RAY_ADDRESS", "RAY_API_SERVER_ADDRESS", TOKEN_ENV)
 #: Per-node ports, each picked free on 127.0.0.1 (Ray's fixed defaults collide when two
@@ -191,7 +187,7 @@ class LocalCluster:
         _check_positive("num_cpus_head", num_cpus_head)
         _check_positive("num_cpus_worker", num_cpus_worker)
         for name, amount in self.worker_resources.items():
-            if name in _BUILTIN_RESOURCES:
+            if name in BUILTIN_RESOURCES:
                 raise ConfigError(f"worker_resources.{name}", "a custom resource (CPUs are num_cpus_worker; GPUs are detected)", name)
             if not isinstance(amount, (int, float)) or amount <= 0:
                 raise ConfigError(f"worker_resources.{name}", "a positive number of units", amount)
@@ -291,7 +287,7 @@ class LocalCluster:
         "processes", "token_file", "shared_storage", "root_dir"}``; ``nodes`` (the alive
         nodes, from a short driver) only with ``probe``."""
         pids = self.processes()
-        info = {
+        info: dict = {
             "running": bool(pids),
             "address": self.address if self.ports else None,
             "dashboard_url": self.dashboard_url if self.ports else None,
@@ -616,116 +612,7 @@ def _tail(text: str, lines: int = 25) -> str:
     return "\n".join(text.strip().splitlines()[-lines:])
 
 
-# -- command line ------------------------------------------------------------------------
+if __name__ == "__main__":  # `python -m cluster.local`: the command line lives in cluster.local_cli
+    from cluster.local_cli import main
 
-
-def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
-    """Add the ``up`` / ``down`` / ``status`` sub-commands to ``parser`` (for
-    ``umvs cluster``); run the parsed arguments with :func:`run_from_args`."""
-    actions = parser.add_subparsers(dest="action", metavar="ACTION", required=True)
-    up = actions.add_parser("up", help="start a head and a worker node on this machine")
-    up.add_argument("--dashboard-port", type=int, default=8265, help="Jobs API port; 0: any free port (default: %(default)s)")
-    up.add_argument("--head-port", type=int, default=0, help="GCS port; 0: any free port (default)")
-    up.add_argument("--num-cpus-head", type=float, default=1.0)
-    up.add_argument("--num-cpus-worker", type=float, default=1.0)
-    up.add_argument(
-        "--worker-resources",
-        default=json.dumps(DEFAULT_WORKER_RESOURCES),
-        help="custom resources of the worker node, as JSON (default: %(default)s)",
-    )
-    up.add_argument("--token-file", default=None, help="the cluster's auth token file (default: <root>/auth_token, created)")
-    up.add_argument("--no-dashboard", action="store_true", help="start without the dashboard (no Jobs API)")
-    status = actions.add_parser("status", help="show the recorded cluster and its alive nodes")
-    down = actions.add_parser("down", help="stop the recorded cluster (only its processes)")
-    for sub in (up, status, down):
-        sub.add_argument("--root", default=DEFAULT_ROOT, help="folder of the cluster's record, logs and token (default: %(default)s)")
-        sub.add_argument("--json", action="store_true", help="print JSON")
-    return parser
-
-
-def run_from_args(args: argparse.Namespace) -> int:
-    """Run ``up``, ``status`` or ``down`` from parsed arguments; return the exit status
-    (``status``: 0 running, 1 not running). Errors are :class:`UMVSError`."""
-    if args.action == "up":
-        try:
-            resources = json.loads(args.worker_resources)
-        except ValueError:
-            raise ConfigError("--worker-resources", 'a JSON object such as {"node_b": 1}', args.worker_resources) from None
-        if not isinstance(resources, dict):
-            raise ConfigError("--worker-resources", 'a JSON object such as {"node_b": 1}', args.worker_resources)
-        cluster = LocalCluster(
-            args.root,
-            head_port=args.head_port or None,
-            dashboard_port=args.dashboard_port or None,
-            num_cpus_head=args.num_cpus_head,
-            num_cpus_worker=args.num_cpus_worker,
-            worker_resources=resources,
-            token_file=args.token_file,
-            include_dashboard=False if args.no_dashboard else None,
-        ).start()
-        _print_status(cluster.status(probe=False), args.json)
-        return 0
-    if args.action == "status":
-        try:
-            cluster = LocalCluster.load(args.root)
-        except MissingFileError:
-            _print_status({"running": False, "root_dir": str(Path(args.root).resolve())}, args.json)
-            return 1
-        info = cluster.status(probe=True)
-        _print_status(info, args.json)
-        return 0 if info["running"] else 1
-    try:
-        cluster = LocalCluster.load(args.root)
-    except MissingFileError:
-        ended = 0
-    else:
-        ended = cluster.stop()
-    print(json.dumps({"stopped": ended}) if args.json else f"stopped {ended} processes of the cluster under {Path(args.root).resolve()}")
-    return 0
-
-
-def _print_status(info: dict, as_json: bool) -> None:
-    if as_json:
-        print(json.dumps(info, indent=2, sort_keys=True))
-        return
-    if not info["running"]:
-        print(f"no cluster runs from {info['root_dir']}")
-        return
-    print(f"cluster address : {info['address']}   (ray.init(address=...), ray start --address ...)")
-    if info["dashboard_url"]:
-        print(f"jobs API        : {info['dashboard_url']}   (umvs submit --address ...)")
-    else:
-        print("jobs API        : none (install ray[default] for the dashboard and `umvs submit`)")
-    print(f"auth token file : {info['token_file']}   (export RAY_AUTH_TOKEN_PATH=... for the ray CLI)")
-    print(f"shared storage  : {info['shared_storage']}")
-    print(f"processes       : {info['processes']}")
-    for node in info.get("nodes", []):
-        role = "head  " if node["is_head"] else "worker"
-        custom = {
-            k: v
-            for k, v in node["resources"].items()
-            if k not in ("CPU", "GPU", "memory", "object_store_memory") and not k.startswith("node:")
-        }
-        print(
-            f"  {role} {node['node_id'][:12]}  CPU={node['resources'].get('CPU', 0):g}  "
-            f"GPU={node['resources'].get('GPU', 0):g}  {custom or ''}"
-        )
-
-
-def main(argv: list[str] | None = None) -> int:
-    parser = add_arguments(
-        argparse.ArgumentParser(
-            prog="python -m cluster.local", description="A local multi-node Ray cluster: a head and a worker node on this machine."
-        )
-    )
-    args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
-    try:
-        return run_from_args(args)
-    except UMVSError as exc:
-        print(f"cluster {args.action}: error: {exc}", file=sys.stderr)
-        return 2
-
-
-if __name__ == "__main__":
     sys.exit(main())

@@ -14,6 +14,7 @@ import sys
 from pathlib import Path
 
 from umvs.errors import ConfigError, UMVSError
+from umvs.train.config import FLOW_DEPTH_STAGES, STAGES
 
 #: Where the embedded demo writes everything, relative to the current folder.
 DEFAULT_DEMO_DIR = "outputs/demo"
@@ -79,7 +80,7 @@ def build_parser() -> argparse.ArgumentParser:
     demo.set_defaults(handler=_demo)
 
     trainer = commands.add_parser("train", help="train one stage on Ray Train (DDP), tracked in MLflow")
-    trainer.add_argument("--stage", required=True, choices=["flow", "pretrain", "posttrain", "supervised", "semisupervised"])
+    trainer.add_argument("--stage", required=True, choices=STAGES)
     trainer.add_argument("--config", default="tiny_cpu", help="pipeline YAML or a name in jobs/configs/ (default: %(default)s)")
     trainer.add_argument("--data", default=None, help="override the data folder")
     trainer.add_argument("--out", default=None, help="override the output folder (runs/, MLflow store)")
@@ -99,18 +100,20 @@ def build_parser() -> argparse.ArgumentParser:
     trainer.add_argument("--address", default=None, help="Ray cluster address (default: start a local Ray)")
     trainer.set_defaults(handler=_train)
 
+    from labeling.config import CASCADE_MODES, LabelJobConfig
+
     labeler = commands.add_parser("label", help="MC-Dropout pseudo-labels on Ray Data into a Parquet label set")
     labeler.add_argument("--checkpoint", required=True, help="stage-1 checkpoint: a path, runs:/RUN_ID or a run id")
     labeler.add_argument("--data", required=True, help="dataset folder (DTU training or test layout)")
     labeler.add_argument("--out", required=True, help="label set folder (new, or this label set to resume)")
-    labeler.add_argument("--workers", type=int, default=1, help="actors, each loading the model once")
-    labeler.add_argument("--gpus-per-worker", type=float, default=0.0)
-    labeler.add_argument("--T", type=int, default=20, help="MC-Dropout samples per view (default: %(default)s)")
-    labeler.add_argument("--seed", type=int, default=0)
+    labeler.add_argument("--workers", type=int, default=LabelJobConfig.workers, help="actors, each loading the model once")
+    labeler.add_argument("--gpus-per-worker", type=float, default=LabelJobConfig.gpus_per_worker)
+    labeler.add_argument("--T", type=int, default=LabelJobConfig.T, help="MC-Dropout samples per view (default: %(default)s)")
+    labeler.add_argument("--seed", type=int, default=LabelJobConfig.seed)
     labeler.add_argument(
         "--cascade",
-        choices=("full", "stage1"),
-        default="full",
+        choices=CASCADE_MODES,
+        default=LabelJobConfig.cascade,
         help="CasMVSNet: exact sampling of every stage (full) or stage-1 samples refined once (stage1, approximate, faster)",
     )
     labeler.add_argument("--mlflow-uri", default=None, help="tracking URI (default: none)")
@@ -136,7 +139,7 @@ def build_parser() -> argparse.ArgumentParser:
     evaluator.add_argument("--eval-root", default=None, help="with --ply: DTU's evaluation folder (ObsMask/, Points/)")
     evaluator.set_defaults(handler=_eval)
 
-    from cluster import local as cluster_local
+    from cluster import local_cli as cluster_local
     from cluster import submit as cluster_submit
 
     submit = commands.add_parser("submit", help="submit a job to a Ray cluster (Jobs API) and follow its logs")
@@ -209,7 +212,7 @@ def _train(args: argparse.Namespace) -> int:
         changes["flow_checkpoint"] = args.flow_checkpoint
     if args.epochs:
         changes["schedule"] = {"epochs": args.epochs}
-    if args.stage in ("pretrain", "posttrain", "semisupervised") and not (args.flow_cache or args.flow_checkpoint):
+    if args.stage in FLOW_DEPTH_STAGES and not (args.flow_cache or args.flow_checkpoint):
         if uses_flow_depth(pipeline.stage_configs()[args.stage]):
             raise ConfigError(
                 "--flow-cache",
@@ -224,20 +227,11 @@ def _train(args: argparse.Namespace) -> int:
 
 
 def _label(args: argparse.Namespace) -> int:
+    from labeling.config import LabelJobConfig, LabelTracking
     from labeling.job import run_label_job
 
-    result = run_label_job(
-        args.checkpoint,
-        args.data,
-        args.out,
-        workers=args.workers,
-        gpus_per_worker=args.gpus_per_worker,
-        T=args.T,
-        seed=args.seed,
-        cascade=args.cascade,
-        address=args.address,
-        tracking_uri=args.mlflow_uri,
-    )
+    config = LabelJobConfig(T=args.T, seed=args.seed, cascade=args.cascade, workers=args.workers, gpus_per_worker=args.gpus_per_worker)
+    result = run_label_job(args.checkpoint, args.data, args.out, config, tracking=LabelTracking(uri=args.mlflow_uri), address=args.address)
     print(json.dumps(result.summary(), default=str, indent=2))
     return 0
 

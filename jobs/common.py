@@ -14,9 +14,8 @@ from typing import Any
 
 from jobs.config import ALL_SCANS, PipelineConfig, load_pipeline_config
 from umvs.config import replace, to_dict
-from umvs.data.datasets import DTU_STANDARD_LIGHT
 from umvs.errors import DatasetFormatError, MissingFileError
-from umvs.io.layouts import DTUTrainLayout
+from umvs.io.layouts import DTU_STANDARD_LIGHT, DTUTrainLayout, detect_layout
 from umvs.train.checkpoint import CHECKPOINT_FILE, load_checkpoint
 from umvs.train.config import TrainConfig, preset
 from umvs.train.tracking import local_tracking_uri
@@ -67,9 +66,12 @@ def data_paths(pipeline: PipelineConfig) -> DataPaths:
     data = Path(pipeline.data).resolve()
     if not data.is_dir():
         raise MissingFileError(data, "the data folder given as data")
-    if (data / "dtu_train" / "Cameras").is_dir():
-        train_root, layout = data / "dtu_train", "dtu_train"
-    elif (data / "Cameras").is_dir():
+    nested = data / "dtu_train"
+    if nested.is_dir():
+        if detect_layout(nested) != "dtu_train":
+            raise DatasetFormatError(nested, "the DTU training layout (a Cameras/ folder)", found="no Cameras/ folder")
+        train_root, layout = nested, "dtu_train"
+    elif detect_layout(data) == "dtu_train":
         train_root, layout = data, "dtu_train"
     else:
         train_root, layout = (data / "test" if (data / "test").is_dir() else data), "test"

@@ -22,10 +22,12 @@ import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from labeling.config import LabelJobConfig
 from umvs.config import deep_merge, from_dict, load_yaml
 from umvs.errors import ConfigError
-from umvs.eval.config import FusionConfig
-from umvs.eval.pointcloud import DTUMetricConfig
+from umvs.eval.config import DTUMetricConfig, FusionConfig
+from umvs.models.config import stage_scales
+from umvs.train.config import FLOW_DEPTH_STAGES, STAGES, preset
 
 #: The steps of the whole chain, in order.
 STEPS = ("flow", "pretrain", "label", "posttrain", "supervised", "evaluate")
@@ -48,45 +50,11 @@ class StageOverrides:
 #: ``train_list: all``: every scan on disk, whatever the preset's list.
 ALL_SCANS = "all"
 
-#: MC-Dropout samplers of a cascade (:func:`umvs.models.mc_dropout.mc_sample`).
-CASCADE_MODES = ("full", "stage1")
-
 #: What each step needs from an earlier step of the same run.
 STEP_NEEDS = {"label": ("pretrain",), "posttrain": ("pretrain", "label")}
 
 #: Steps whose model ``evaluate`` scores (one of them must run with it).
 EVALUATED_STEPS = ("pretrain", "posttrain", "supervised")
-
-
-@dataclass(frozen=True)
-class LabelSection:
-    """The MC-Dropout pseudo-labelling job (stage 2).
-
-    Attributes:
-        T: MC-Dropout samples per view (Eq. 10).
-        xi: ξ of the certainty mask exp(-U) > ξ (Eq. 11).
-        cascade: a cascade's sampler: ``full`` (exact) or ``stage1`` (stage 1 sampled,
-            stages 2-3 once around the mean; approximate, several times cheaper).
-    """
-
-    T: int = 20
-    seed: int = 0
-    xi: float = 0.3
-    cascade: str = "full"
-    workers: int = 1
-    threads_per_worker: int = 1
-    batch_size: int = 1
-
-    def __post_init__(self):
-        if self.cascade not in CASCADE_MODES:
-            raise ConfigError("label.cascade", "one of " + ", ".join(CASCADE_MODES), repr(self.cascade))
-        if self.T < 1:
-            raise ConfigError("label.T", "a positive number of MC-Dropout samples", self.T)
-        if not 0 <= self.xi < 1:
-            raise ConfigError("label.xi", "a number in [0, 1)", self.xi)
-        for name in ("workers", "threads_per_worker", "batch_size"):
-            if getattr(self, name) < 1:
-                raise ConfigError(f"label.{name}", "a positive integer", getattr(self, name))
 
 
 @dataclass(frozen=True)
@@ -147,7 +115,7 @@ class PipelineConfig:
     lambda_fc: float | None = None
     steps: tuple[str, ...] = STEPS
     stages: StageOverrides = field(default_factory=StageOverrides)
-    label: LabelSection = field(default_factory=LabelSection)
+    label: LabelJobConfig = field(default_factory=LabelJobConfig)
     evaluate: EvaluateSection = field(default_factory=EvaluateSection)
 
     def __post_init__(self):
@@ -165,8 +133,6 @@ class PipelineConfig:
     def stage_configs(self) -> dict:
         """The preset's TrainConfig of every stage with this file's overrides: checked
         here, when the file is read, so that a bad key fails before any worker starts."""
-        from umvs.train.config import STAGES, preset
-
         configs = {}
         for stage in STAGES:
             try:
@@ -193,8 +159,6 @@ class PipelineConfig:
                     f"the pre-trained backbone {backbone!r} (it starts from that model)",
                     repr(configs[stage].model.name),
                 )
-        from umvs.models.outputs import stage_scales
-
         if self.label.cascade != "full" and len(stage_scales(backbone)) == 1:
             raise ConfigError("label.cascade", f"'full' for {backbone} (the 'stage1' sampler needs a cascade)", repr(self.label.cascade))
 
@@ -206,7 +170,7 @@ class PipelineConfig:
         if "evaluate" in self.steps and not any(step in self.steps for step in EVALUATED_STEPS):
             raise ConfigError("steps", "a step whose model 'evaluate' scores (" + ", ".join(EVALUATED_STEPS) + ")", list(self.steps))
         if "flow" not in self.steps:
-            for stage in ("pretrain", "posttrain"):
+            for stage in FLOW_DEPTH_STAGES:
                 if stage in self.steps and uses_flow_depth(configs[stage]):
                     raise ConfigError("steps", f"'flow' for the L_fc of {stage} (or lambda_fc: 0 to train without it)", list(self.steps))
 
@@ -226,4 +190,4 @@ def load_pipeline_config(path: str | os.PathLike | None) -> PipelineConfig:
     return load_yaml(PipelineConfig, candidate)
 
 
-__all__ = ["PipelineConfig", "StageOverrides", "LabelSection", "EvaluateSection", "STEPS", "load_pipeline_config", "from_dict"]
+__all__ = ["PipelineConfig", "StageOverrides", "LabelJobConfig", "EvaluateSection", "STEPS", "load_pipeline_config", "from_dict"]

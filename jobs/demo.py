@@ -21,6 +21,7 @@ from jobs import pipeline as pipeline_job
 from jobs.config import load_pipeline_config
 from umvs.config import replace, to_dict
 from umvs.data import synthetic
+from umvs.train.config import STAGES
 
 #: The file ``synthetic.generate`` writes beside the layouts, with its config inside.
 SUMMARY_FILE = "synthetic.json"
@@ -28,7 +29,10 @@ SUMMARY_FILE = "synthetic.json"
 #: Largest (width, height) of a user's images in ``umvs demo --data`` (DTU's training size).
 USER_DATA_MAX_SIZE = (640, 512)
 
-#: demo preset -> (synthetic preset, pipeline config in jobs/configs/).
+#: Demo presets, the ``--preset`` of ``umvs demo``: each names a synthetic-data preset
+#: (:data:`umvs.data.synthetic.PRESETS`, the scenes generated) and a pipeline config in
+#: ``jobs/configs/`` (which names its training preset, :func:`umvs.train.config.preset`).
+#: demo preset -> (synthetic preset, pipeline config).
 DEMO_PRESETS = {"default": ("default", "tiny_cpu"), "micro": ("micro", "micro")}
 
 
@@ -49,9 +53,7 @@ def run(out_dir: Path, preset: str = "default", data: str | None = None, workers
         # Your images keep their size up to USER_DATA_MAX_SIZE (the synthetic preset's
         # 160x128 would squash a 4:3 photo into a few dozen depth pixels).
         size = {"max_size": list(USER_DATA_MAX_SIZE)}
-        changes["stages"] = {
-            stage: {"data": {"train": size, "val": size}} for stage in ("flow", "pretrain", "posttrain", "supervised", "semisupervised")
-        }
+        changes["stages"] = {stage: {"data": {"train": size, "val": size}} for stage in STAGES}
     if workers is not None:
         changes["workers"] = workers
     outcome = pipeline_job.run(replace(pipeline, **changes), address=address)

@@ -12,6 +12,7 @@ import time
 from jobs.common import data_paths, fixed_light, out_paths, run_main, stage_config, tracking_uri
 from jobs.config import PipelineConfig
 from jobs.stage import record
+from labeling.config import LabelTracking
 from labeling.job import run_label_job
 
 
@@ -29,24 +30,15 @@ def run(
     print(f"[label] T={label.T} MC-Dropout passes per view with {label.workers} actor(s) into {out_paths(pipeline).labels}", flush=True)
     train = stage_config(pipeline, "pretrain").data.train
     overrides = {**fixed_light(paths), "scans": train.scans, "scan_list": train.scan_list}  # the scans post-training reads
-    result = run_label_job(
-        checkpoint,
-        paths.train_root,
-        out_paths(pipeline).labels,
-        workers=label.workers,
-        threads_per_worker=label.threads_per_worker,
-        batch_size=label.batch_size,
-        T=label.T,
-        seed=label.seed,
-        xi=label.xi,
-        cascade=label.cascade,
-        dataset_overrides=overrides,
-        address=address,
-        tracking_uri=tracking_uri(pipeline),
+    tracking = LabelTracking(
+        uri=tracking_uri(pipeline),
         experiment=pipeline.experiment,
         run_name=f"{pipeline.name}-label",
         model_run_id=model_run_id,
         parent_run_id=parent_run_id,
+    )
+    result = run_label_job(
+        checkpoint, paths.train_root, out_paths(pipeline).labels, label, tracking=tracking, dataset_overrides=overrides, address=address
     )
     outcome = {
         "label_set": str(out_paths(pipeline).labels),

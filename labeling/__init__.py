@@ -4,23 +4,54 @@ by scene into a versioned, resumable Parquet label set (format:
 :mod:`umvs.io.labelset`).
 
 * :func:`run_label_job` -- the job (``umvs label``), :class:`LabelJobResult`;
+* :class:`LabelJobConfig`, :class:`LabelTracking` -- its options (torch-free:
+  :mod:`labeling.config`);
 * :func:`resolve_checkpoint`, :func:`load_label_model` -- the stage-1 model from a
   path or an MLflow run, loaded strictly;
 * :class:`LabelConfig`, :class:`MCLabeler`, :func:`label_sample`, :func:`view_seed`
   -- the per-view work, also usable without Ray.
 
-Nothing here runs at import time; Ray and MLflow are imported where they are used.
+Nothing here runs at import time, and the names below are imported from their modules
+when first used, so ``import labeling.config`` loads neither torch nor Ray.
 """
 
-from labeling.compute import LabelConfig, MCLabeler, label_sample, view_seed
-from labeling.job import CRASH_EXIT_CODE, LabelJobResult, label_dataset_config, label_identity, run_label_job
-from labeling.model import LabelModel, ResolvedCheckpoint, load_label_model, resolve_checkpoint
+from __future__ import annotations
+
+import importlib
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from labeling.compute import LabelConfig, MCLabeler, label_sample, view_seed
+    from labeling.config import LabelJobConfig, LabelTracking
+    from labeling.job import CRASH_EXIT_CODE, LabelJobResult, label_dataset_config, label_identity, run_label_job
+    from labeling.model import LabelModel, ResolvedCheckpoint, load_label_model, resolve_checkpoint
+
+#: Exported name -> the module that defines it.
+_EXPORTS = {
+    "CRASH_EXIT_CODE": "labeling.job",
+    "LabelConfig": "labeling.compute",
+    "LabelJobConfig": "labeling.config",
+    "LabelJobResult": "labeling.job",
+    "LabelModel": "labeling.model",
+    "LabelTracking": "labeling.config",
+    "MCLabeler": "labeling.compute",
+    "ResolvedCheckpoint": "labeling.model",
+    "label_dataset_config": "labeling.job",
+    "label_identity": "labeling.job",
+    "label_sample": "labeling.compute",
+    "load_label_model": "labeling.model",
+    "resolve_checkpoint": "labeling.model",
+    "run_label_job": "labeling.job",
+    "view_seed": "labeling.compute",
+}
 
 __all__ = [
     "CRASH_EXIT_CODE",
     "LabelConfig",
+    "LabelJobConfig",
     "LabelJobResult",
     "LabelModel",
+    "LabelTracking",
     "MCLabeler",
     "ResolvedCheckpoint",
     "label_dataset_config",
@@ -31,3 +62,15 @@ __all__ = [
     "run_label_job",
     "view_seed",
 ]
+
+
+def __getattr__(name: str) -> Any:
+    if name not in _EXPORTS:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(importlib.import_module(_EXPORTS[name]), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted({*globals(), *__all__})

@@ -19,7 +19,7 @@ The flow of :func:`run_label_job`:
    a scene as soon as all its views are in: its Parquet file through a temp name and a
    rename, then the manifest, atomically. A job killed at any point leaves only
    committed scenes and debris that step 2 removes;
-5. MLflow (with ``tracking_uri``): one run per label set (found again by name on
+5. MLflow (with a tracking URI): one run per label set (found again by name on
    resume), linked to the model's run; params, per-scene timing, throughput,
    uncertainty histograms, sample PNGs, and the manifest as an artifact.
 
@@ -42,13 +42,14 @@ from typing import Any, Mapping
 import numpy as np
 
 from labeling.compute import LabelConfig, MCLabeler, rows_to_scene_labels, split_rows, view_seed
+from labeling.config import LabelJobConfig, LabelTracking
 from labeling.model import LabelModel, load_label_model, resolve_checkpoint
 from labeling.report import HISTOGRAM_EDGES, histogram_figure, map_images, total_histogram, uncertainty_histogram
 from umvs.config import from_dict, to_dict
 from umvs.data.datasets import DTU_STANDARD_LIGHT, DatasetConfig, MVSDataset, dataset_summary
 from umvs.errors import ConfigError, DatasetFormatError, UMVSError
 from umvs.io import labelset
-from umvs.io.layouts import DTUTrainLayout
+from umvs.io.layouts import DTUTrainLayout, detect_layout
 from umvs.models.outputs import stage_scales
 
 __all__ = ["CRASH_EXIT_CODE", "LabelJobResult", "label_dataset_config", "label_identity", "run_label_job"]
@@ -57,7 +58,6 @@ log = logging.getLogger(__name__)
 
 #: MLflow stage name of labelling runs (``umvs.stage`` tag).
 STAGE = "label"
-DEFAULT_EXPERIMENT = "umvs"
 #: Reference + source views when neither the caller nor the checkpoint says (MVSNet's test setting).
 DEFAULT_NUM_VIEWS = 5
 #: Dataset fields a label job takes from the checkpoint's training data config.
@@ -75,9 +75,6 @@ INHERITED_DATA_FIELDS = (
 NON_CONTENT_DATA_FIELDS = ("root", "scans", "scan_list", "seed", "load_gt")
 #: Exit status of the injected crash (``crash_after_scenes``).
 CRASH_EXIT_CODE = 17
-#: Items per actor call (amortises Ray's per-call cost; each item is still sampled on
-#: its own, B = 1, so labels do not depend on it).
-DEFAULT_BATCH_SIZE = 4
 
 
 @dataclasses.dataclass
@@ -139,59 +136,36 @@ def run_label_job(
     checkpoint: str | os.PathLike,
     data: str | os.PathLike | DatasetConfig,
     out: str | os.PathLike,
+    config: LabelJobConfig = LabelJobConfig(),
     *,
-    workers: int = 1,
-    gpus_per_worker: float = 0.0,
-    cpus_per_worker: float | None = None,
-    threads_per_worker: int = 1,
-    batch_size: int = DEFAULT_BATCH_SIZE,
-    T: int = LabelConfig.T,
-    seed: int = 0,
-    xi: float = LabelConfig.xi,
-    cascade: str = LabelConfig.cascade,
+    tracking: LabelTracking = LabelTracking(),
     model: str | None = None,
     dataset_overrides: Mapping[str, Any] | None = None,
     address: str | None = None,
-    tracking_uri: str | None = None,
-    experiment: str = DEFAULT_EXPERIMENT,
-    run_name: str | None = None,
-    model_run_id: str | None = None,
-    parent_run_id: str | None = None,
     progress: bool = True,
-    sample_images: int = 3,
     crash_after_scenes: int | None = None,
 ) -> LabelJobResult:
-    """Label every ``(scene, reference view)`` of ``data`` with ``T`` MC-Dropout
-    passes of ``checkpoint``'s model into the label set ``out`` (resuming it).
+    """Label every ``(scene, reference view)`` of ``data`` with ``config.T``
+    MC-Dropout passes of ``checkpoint``'s model into the label set ``out`` (resuming it).
 
     Args:
         checkpoint: a ``checkpoint.pt``, a folder with one, ``runs:/<run_id>`` or a
-            bare MLflow run id (needs ``tracking_uri``).
-        data: a dataset folder (DTU training layout or test layout, detected) or a
-            :class:`DatasetConfig`. For a folder, views / depth planes / sizes follow
-            the checkpoint's training data config, then ``dataset_overrides``.
+            bare MLflow run id (needs ``tracking.uri``).
+        data: a dataset folder (DTU training layout or test layout, detected by
+            :func:`umvs.io.layouts.detect_layout`) or a :class:`DatasetConfig`. For a
+            folder, views / depth planes / sizes follow the checkpoint's training data
+            config, then ``dataset_overrides``.
         out: the label set's folder (new, empty, or this label set to resume).
-        workers: actors in the pool (each loads the model once).
-        gpus_per_worker: GPUs per actor (0: CPU).
-        cpus_per_worker: Ray CPUs per actor; default ``threads_per_worker`` capped at
-            the cluster's CPUs / ``workers`` (fractional, so the pool always fits).
-        threads_per_worker: torch CPU threads per actor (part of reproducibility:
-            keep it when resuming on CPU).
-        batch_size: items per actor call.
-        T, seed, xi, cascade: the label config (:class:`~labeling.compute.LabelConfig`;
-            ``cascade="stage1"`` only for a CasMVSNet checkpoint).
+        config: the label config (T, seed, ξ, cascade: the label set's identity;
+            ``cascade="stage1"`` only for a CasMVSNet checkpoint) and the execution
+            (actors, their GPUs / CPUs / threads, items per call, logged samples).
+        tracking: the MLflow store, experiment and run, and the runs it links to;
+            ``tracking.uri = None`` disables tracking.
         model: the backbone the caller expects (``"mvsnet"`` / ``"casmvsnet"``);
             ``None`` takes the checkpoint's. A mismatch raises.
         dataset_overrides: :class:`DatasetConfig` fields to change (e.g. ``num_views``).
         address: Ray cluster address (``None``: the running one, else a local one).
-        tracking_uri: MLflow store; ``None`` disables tracking.
-        experiment, run_name: the MLflow experiment and run name (default
-            ``label-<label_set_id>``, so a resumed job continues its run).
-        model_run_id: the model's MLflow run, when the checkpoint is a plain path.
-        parent_run_id: the MLflow run to nest under (a pipeline's parent run);
-            default: the model's run.
         progress: show a progress bar over scenes.
-        sample_images: scenes (of this run) whose first view is logged as PNGs.
         crash_after_scenes: fault injection for tests: after this many commits the
             process exits at once (``os._exit``), like a killed job.
 
@@ -203,9 +177,10 @@ def run_label_job(
             options (before anything is written).
         LabelSetMismatchError: ``out`` holds a label set made differently.
     """
-    label_config = LabelConfig(T=T, seed=seed, xi=float(xi), cascade=cascade)
-    _check_execution(workers, gpus_per_worker, cpus_per_worker, threads_per_worker, batch_size, crash_after_scenes)
-    resolved = resolve_checkpoint(str(checkpoint), tracking_uri)
+    label_config = config.label_config()
+    if crash_after_scenes is not None and not (isinstance(crash_after_scenes, int) and crash_after_scenes >= 1):
+        raise ConfigError("crash_after_scenes", "None or an integer >= 1", crash_after_scenes)
+    resolved = resolve_checkpoint(str(checkpoint), tracking.uri)
     try:
         label_model = load_label_model(resolved.path, model)
     finally:
@@ -214,10 +189,10 @@ def run_label_job(
         raise ConfigError(
             "cascade", f"'full' for a {label_model.name} checkpoint (only CasMVSNet has later stages)", repr(label_config.cascade)
         )
-    model_run_id = model_run_id or resolved.run_id
+    model_run_id = tracking.model_run_id or resolved.run_id
     dataset_config = label_dataset_config(data, label_model, dataset_overrides)
     dataset = MVSDataset(dataset_config)  # raises naming a missing image / cam file
-    identity = label_identity(label_model, dataset_config, label_config, device="cuda" if gpus_per_worker > 0 else "cpu")
+    identity = label_identity(label_model, dataset_config, label_config, device="cuda" if config.gpus_per_worker > 0 else "cpu")
     root = Path(out).resolve()
     manifest = labelset.open_label_set(
         root,
@@ -244,26 +219,17 @@ def run_label_job(
         label_model,
         label_config,
         progress=progress,
-        sample_images=sample_images,
+        sample_images=config.sample_images,
         crash_after_scenes=crash_after_scenes,
     )
     job.open_tracking(
-        tracking_uri,
-        experiment,
-        run_name,
+        tracking,
         model_run_id,
-        parent_run_id,
         params={
             "label": to_dict(label_config),
             "dataset": dataset_summary_params(dataset),
             "model": identity["model"],
-            "execution": {
-                "workers": workers,
-                "gpus_per_worker": gpus_per_worker,
-                "cpus_per_worker": cpus_per_worker,
-                "threads_per_worker": threads_per_worker,
-                "batch_size": batch_size,
-            },
+            "execution": config.execution(),
             "checkpoint": {"spec": str(checkpoint), "hash": label_model.checkpoint_hash},
         },
     )
@@ -271,7 +237,7 @@ def run_label_job(
         if job.pending_scenes:
             started_ray = _ensure_ray(address)
             try:
-                job.run_pipeline(workers, gpus_per_worker, cpus_per_worker, threads_per_worker, batch_size)
+                job.run_pipeline(config)
             finally:
                 if started_ray:
                     import ray
@@ -296,7 +262,7 @@ def label_dataset_config(
     else:
         root = Path(data).resolve()
         train = ((label_model.train_config.get("data") or {}).get("train") or {}) if label_model.train_config else {}
-        layout = _detect_layout(root)
+        layout = detect_layout(root)
         values = {
             "root": str(root),
             "layout": layout,
@@ -377,16 +343,8 @@ class _Job:
 
     # ----------------------------------------------------------------- tracking
 
-    def open_tracking(
-        self,
-        tracking_uri: str | None,
-        experiment: str,
-        run_name: str | None,
-        model_run_id: str | None,
-        parent_run_id: str | None,
-        params: dict,
-    ) -> None:
-        if not tracking_uri:
+    def open_tracking(self, tracking: LabelTracking, model_run_id: str | None, params: dict) -> None:
+        if not tracking.uri:
             return
         from umvs.train.tracking import MLflowTracker, open_run
 
@@ -397,11 +355,12 @@ class _Job:
         }
         if model_run_id:
             tags["umvs.model_run_id"] = model_run_id
-        name = run_name or f"label-{self.manifest['label_set_id']}"
-        self.run_id = open_run(tracking_uri, experiment, name, STAGE, params, tags=tags, parent_run_id=parent_run_id or model_run_id)
-        self.tracking_uri = tracking_uri
-        self.tracker = MLflowTracker(tracking_uri, self.run_id)
-        self.manifest["mlflow"] = {"tracking_uri": tracking_uri, "experiment": experiment, "run_id": self.run_id, "run_name": name}
+        name = tracking.run_name or f"label-{self.manifest['label_set_id']}"
+        parent = tracking.parent_run_id or model_run_id
+        self.run_id = open_run(tracking.uri, tracking.experiment, name, STAGE, params, tags=tags, parent_run_id=parent)
+        self.tracking_uri = tracking.uri
+        self.tracker = MLflowTracker(tracking.uri, self.run_id)
+        self.manifest["mlflow"] = {"tracking_uri": tracking.uri, "experiment": tracking.experiment, "run_id": self.run_id, "run_name": name}
         labelset.write_manifest(self.root, self.manifest)
 
     def fail(self) -> None:
@@ -415,11 +374,12 @@ class _Job:
 
     # ----------------------------------------------------------------- the pipeline
 
-    def run_pipeline(self, workers: int, gpus_per_worker: float, cpus_per_worker: float | None, threads: int, batch_size: int) -> None:
+    def run_pipeline(self, config: LabelJobConfig) -> None:
         import ray
         from tqdm import tqdm
 
-        cpus = _cpus_per_worker(ray.cluster_resources(), workers, gpus_per_worker, cpus_per_worker, threads)
+        workers, gpus_per_worker = config.workers, config.gpus_per_worker
+        cpus = _cpus_per_worker(ray.cluster_resources(), workers, gpus_per_worker, config.cpus_per_worker, config.threads_per_worker)
         pending = set(self.pending_scenes)
         items = [
             {
@@ -444,10 +404,10 @@ class _Job:
                     "dataset_config": to_dict(self.dataset.config),
                     "label_config": to_dict(self.label_config),
                     "use_gpu": gpus_per_worker > 0,
-                    "threads": threads,
+                    "threads": config.threads_per_worker,
                 },
                 compute=ray.data.ActorPoolStrategy(size=workers),
-                batch_size=batch_size,
+                batch_size=config.batch_size,
                 batch_format="numpy",
                 num_cpus=cpus,
                 **({"num_gpus": gpus_per_worker} if gpus_per_worker > 0 else {}),
@@ -604,36 +564,6 @@ def _clean_partial(root: Path, manifest: dict) -> dict:
         manifest = labelset.forget_scenes(manifest, stale)
     labelset.write_manifest(root, manifest)
     return labelset.read_manifest(root)
-
-
-def _detect_layout(root: Path) -> str:
-    if not root.is_dir():
-        from umvs.errors import MissingFileError
-
-        raise MissingFileError(root, "a dataset folder (DTU training layout or test layout)")
-    if DTUTrainLayout(root).pair_file().is_file():
-        return "dtu_train"
-    if (root / "dtu_train").is_dir() and (root / "test").is_dir():
-        raise DatasetFormatError(root, "one dataset layout (this folder holds dtu_train/ and test/: pass one of them)")
-    return "test"
-
-
-def _check_execution(workers, gpus, cpus, threads, batch_size, crash_after) -> None:
-    def need(ok: bool, field: str, expected: str, got: Any) -> None:
-        if not ok:
-            raise ConfigError(field, expected, got)
-
-    need(isinstance(workers, int) and workers >= 1, "workers", "an integer >= 1", workers)
-    need(gpus >= 0, "gpus_per_worker", "a number >= 0", gpus)
-    need(cpus is None or cpus > 0, "cpus_per_worker", "a positive number", cpus)
-    need(isinstance(threads, int) and threads >= 1, "threads_per_worker", "an integer >= 1", threads)
-    need(isinstance(batch_size, int) and batch_size >= 1, "batch_size", "an integer >= 1", batch_size)
-    need(
-        crash_after is None or (isinstance(crash_after, int) and crash_after >= 1),
-        "crash_after_scenes",
-        "None or an integer >= 1",
-        crash_after,
-    )
 
 
 def _cpus_per_worker(resources: Mapping[str, float], workers: int, gpus: float, cpus: float | None, threads: int) -> float:

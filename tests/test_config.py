@@ -1,6 +1,10 @@
 """Strict configs: unknown keys and wrong types are rejected naming the key."""
 
-from dataclasses import dataclass, field
+import subprocess
+import sys
+import textwrap
+from dataclasses import dataclass, field, fields
+from pathlib import Path
 from typing import Literal, Optional
 
 import pytest
@@ -92,3 +96,68 @@ def test_component_checks_get_the_dotted_key():
     with pytest.raises(ConfigError) as info:
         config.from_dict(Holder, {"dropout": {"rate": 2.0}})
     assert info.value.field == "dropout.rate"
+
+
+# --------------------------------------------------------------------------- the project's configs
+
+#: The repository root (``jobs`` and ``umvs`` import from there).
+ROOT = Path(__file__).resolve().parents[1]
+
+#: Modules that reading a config must not load.
+HEAVY_MODULES = ("torch", "open3d", "ray", "mlflow", "cv2")
+
+
+def test_reading_pipeline_configs_imports_no_heavy_module(tmp_path):
+    """Every shipped pipeline YAML, every stage's TrainConfig built from it as the
+    jobs build it (:func:`jobs.common.stage_config`), and every training preset: all
+    read without torch, open3d, Ray, MLflow or OpenCV (checked in a fresh interpreter)."""
+    (tmp_path / "data" / "test").mkdir(parents=True)
+    code = textwrap.dedent(
+        f"""
+        import sys
+        from jobs.common import stage_config
+        from jobs.config import CONFIG_DIR, load_pipeline_config
+        from umvs.config import replace
+        from umvs.train import config as train_config
+
+        paths = sorted(CONFIG_DIR.glob("*.yaml"))
+        for path in paths:
+            pipeline = replace(load_pipeline_config(path), data={str(tmp_path / "data")!r}, out={str(tmp_path / "out")!r})
+            for stage in train_config.STAGES:
+                stage_config(pipeline, stage)
+        for name in train_config._PRESETS:
+            for stage in train_config.STAGES:
+                train_config.preset(name, stage)
+        print(len(paths), sorted(m for m in {HEAVY_MODULES!r} if m in sys.modules))
+        """
+    )
+    result = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr
+    count, loaded = result.stdout.strip().split(" ", 1)
+    assert int(count) >= 1 and loaded == "[]"
+
+
+def test_stage_names_agree_everywhere():
+    """The stage names live in umvs.train.config; what restates them must agree."""
+    from jobs.config import StageOverrides
+    from umvs.train.config import DEPTH_STAGES, FLOW_DEPTH_STAGES, STAGES
+    from umvs.train.stages import TASKS, PretrainTask
+
+    assert [f.name for f in fields(StageOverrides)] == list(STAGES)
+    assert list(TASKS) == list(STAGES)
+    assert DEPTH_STAGES == tuple(stage for stage in STAGES if stage != "flow")
+    # L_fc is PretrainTask's (and its subclasses'): those stages need flows
+    assert {stage for stage, task in TASKS.items() if issubclass(task, PretrainTask)} == set(FLOW_DEPTH_STAGES)
+
+
+def test_backbone_scales_are_the_classes():
+    from umvs.models import BACKBONES
+    from umvs.models.casmvsnet import CasMVSNet
+    from umvs.models.config import STAGE_SCALES, stage_scales
+    from umvs.models.mvsnet import MVSNet
+
+    assert set(BACKBONES) == set(STAGE_SCALES)
+    assert MVSNet.stage_scales == stage_scales("mvsnet") == (0.25,)
+    assert CasMVSNet.stage_scales == stage_scales("casmvsnet") == (0.25, 0.5, 1.0)
+    with pytest.raises(ConfigError, match="model.name"):
+        stage_scales("resnet")

@@ -20,7 +20,6 @@ from torch.utils.data import DataLoader
 from umvs.config import from_dict, replace, to_dict
 from umvs.data.datasets import (
     NO_LIGHT,
-    PRESETS,
     DatasetConfig,
     MVSDataset,
     build_dataset,
@@ -36,6 +35,7 @@ from umvs.io.cams import Camera, read_cam, write_cam
 from umvs.io.images import write_image, write_mask
 from umvs.io.pairs import read_pairs, write_pairs
 from umvs.io.pfm import write_pfm
+from umvs.train.config import preset
 
 WIDTH, HEIGHT = 64, 48
 NUM_VIEWS = 6
@@ -565,10 +565,12 @@ def test_config_round_trips_and_presets_are_valid():
     config = dtu_config("/data", light="random", stage_scales=(0.25, 0.5, 1.0), num_stages=3, resize_to=(64, 48))
     assert from_dict(DatasetConfig, to_dict(config)) == config
     assert from_dict(DatasetConfig, {"light": 5}).light == 5
-    assert PRESETS["mvsnet_dtu_train"].interval_scale == 1.06 and PRESETS["mvsnet_dtu_train"].num_views == 7
-    assert PRESETS["mvsnet_dtu_test"].num_views == 5 and PRESETS["mvsnet_dtu_test"].interval_scale == 1.0
-    assert PRESETS["casmvsnet_dtu_train"].stage_scale_values() == (0.25, 0.5, 1.0)
-    assert replace(PRESETS["tiny_cpu"], root="/x").root == "/x"
+    # the datasets of the training presets (the one registry of recipes)
+    mvsnet, casmvsnet, tiny = (preset(name).data for name in ("mvsnet_dtu", "casmvsnet_dtu", "tiny_cpu"))
+    assert mvsnet.train.interval_scale == 1.06 and mvsnet.train.num_views == 7
+    assert mvsnet.test.num_views == 5 and mvsnet.test.interval_scale == 1.0
+    assert casmvsnet.train.stage_scale_values() == (0.25, 0.5, 1.0)
+    assert replace(tiny.train, root="/x").root == "/x"
 
 
 @pytest.mark.parametrize(

@@ -20,7 +20,16 @@ import pytest
 import torch
 from torch.utils.data import DataLoader
 
-from labeling import CRASH_EXIT_CODE, MCLabeler, load_label_model, resolve_checkpoint, run_label_job, view_seed
+from labeling import (
+    CRASH_EXIT_CODE,
+    LabelJobConfig,
+    LabelTracking,
+    MCLabeler,
+    load_label_model,
+    resolve_checkpoint,
+    run_label_job,
+    view_seed,
+)
 from labeling.model import parse_run_spec
 from umvs.config import to_dict
 from umvs.data.datasets import DatasetConfig, MVSDataset
@@ -83,12 +92,9 @@ def uninterrupted(ray_session, data, tracking, tmp_path_factory):
         f"runs:/{model_run}",
         data,
         out,
-        workers=2,
-        batch_size=2,
-        T=T,
+        LabelJobConfig(T=T, workers=2, batch_size=2),
+        tracking=LabelTracking(uri=uri, experiment="umvs-test"),
         dataset_overrides=OVERRIDES,
-        tracking_uri=uri,
-        experiment="umvs-test",
         progress=False,
     )
     return result
@@ -170,9 +176,9 @@ def test_killed_job_resumes_with_every_view_once_and_identical_content(ray_sessi
     script = (
         "import ray\n"
         f"ray.init(address={address!r}, log_to_driver=False)\n"
-        "from labeling import run_label_job\n"
-        f"run_label_job({str(checkpoint)!r}, {str(data)!r}, {str(out)!r}, workers=2, T={T}, dataset_overrides={OVERRIDES!r},\n"
-        "              progress=False, crash_after_scenes=1)\n"
+        "from labeling import LabelJobConfig, run_label_job\n"
+        f"run_label_job({str(checkpoint)!r}, {str(data)!r}, {str(out)!r}, LabelJobConfig(T={T}, workers=2),\n"
+        f"              dataset_overrides={OVERRIDES!r}, progress=False, crash_after_scenes=1)\n"
         "print('not reached')\n"
     )
     killed = subprocess.run([sys.executable, "-c", script], cwd=REPO, capture_output=True, text=True, timeout=180)
@@ -189,7 +195,7 @@ def test_killed_job_resumes_with_every_view_once_and_identical_content(ray_sessi
     shutil.copytree(labelset.scene_dir(out, done), labelset.scene_dir(out, pending[1]))
     done_bytes = labelset.scene_file(out, done).read_bytes()
 
-    resumed = run_label_job(checkpoint, data, out, workers=2, T=T, dataset_overrides=OVERRIDES, progress=False)
+    resumed = run_label_job(checkpoint, data, out, LabelJobConfig(T=T, workers=2), dataset_overrides=OVERRIDES, progress=False)
 
     assert resumed.skipped == [done] and sorted(resumed.labelled) == pending
     assert resumed.views == len(pending) * VIEWS_PER_SCENE
@@ -207,7 +213,7 @@ def test_killed_job_resumes_with_every_view_once_and_identical_content(ray_sessi
         for name in ("depth", "uncertainty", "aleatoric_var", "certain_mask"):
             np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
         assert labelset.scene_file(out, scene).read_bytes() == labelset.scene_file(uninterrupted.root, scene).read_bytes()
-    again = run_label_job(checkpoint, data, out, workers=2, T=T, dataset_overrides=OVERRIDES, progress=False)
+    again = run_label_job(checkpoint, data, out, LabelJobConfig(T=T, workers=2), dataset_overrides=OVERRIDES, progress=False)
     assert again.labelled == [] and again.views == 0 and sorted(again.skipped) == list(SCENES)
 
 
@@ -281,19 +287,19 @@ def test_post_training_dataset_names_missing_labels_and_wrong_resolution(uninter
 def test_checkpoint_of_another_backbone_is_refused_before_anything_is_written(data, checkpoint, tmp_path):
     out = tmp_path / "out"
     with pytest.raises(ConfigError, match="the backbone of the checkpoint .* \\('mvsnet'\\), got 'casmvsnet'"):
-        run_label_job(checkpoint, data, out, model="casmvsnet", T=T, progress=False)
+        run_label_job(checkpoint, data, out, LabelJobConfig(T=T), model="casmvsnet", progress=False)
     cascade = build_model("casmvsnet", CasMVSNetConfig(ndepths=(16, 8, 8)))
     wrong = save_checkpoint(
         tmp_path / "wrong", model=cascade, epoch=0, step=0, config={"model": {"name": "mvsnet", "mvsnet": {"num_depths": 16}}}
     )
     with pytest.raises(DatasetFormatError, match="expected the parameters of MVSNet, found missing: .*unexpected: "):
-        run_label_job(wrong, data, out, T=T, progress=False)
+        run_label_job(wrong, data, out, LabelJobConfig(T=T), progress=False)
     bare = tmp_path / "bare.pt"
     torch.save({"model": cascade.backbone.state_dict()}, bare)  # a public cascade-stereo checkpoint
     with pytest.raises(DatasetFormatError, match=f"{bare}: expected the parameters of MVSNet"):
-        run_label_job(bare, data, out, model="mvsnet", T=T, progress=False)
+        run_label_job(bare, data, out, LabelJobConfig(T=T), model="mvsnet", progress=False)
     with pytest.raises(ConfigError, match="describes no network"):
-        run_label_job(bare, data, out, T=T, progress=False)
+        run_label_job(bare, data, out, LabelJobConfig(T=T), progress=False)
     assert not out.exists()
 
 
@@ -303,7 +309,7 @@ def test_dataset_with_a_missing_view_is_refused_before_anything_is_written(data,
     (broken / "scan2" / "images" / "00000002.jpg").unlink()
     out = tmp_path / "out"
     with pytest.raises(MissingFileError, match=r"scan2/images/00000002.jpg: expected the image of view 2"):
-        run_label_job(checkpoint, broken, out, T=T, dataset_overrides=OVERRIDES, progress=False)
+        run_label_job(checkpoint, broken, out, LabelJobConfig(T=T), dataset_overrides=OVERRIDES, progress=False)
     assert not out.exists()
 
 
@@ -311,15 +317,15 @@ def test_output_holding_a_label_set_of_another_checkpoint_is_not_overwritten(uni
     other = mvsnet_checkpoint(tmp_path / "other", seed=1)
     before = {p: p.read_bytes() for p in uninterrupted.root.rglob("*") if p.is_file()}
     with pytest.raises(labelset.LabelSetMismatchError, match="checkpoint_hash: "):
-        run_label_job(other, data, uninterrupted.root, T=T, dataset_overrides=OVERRIDES, progress=False)
+        run_label_job(other, data, uninterrupted.root, LabelJobConfig(T=T), dataset_overrides=OVERRIDES, progress=False)
     with pytest.raises(labelset.LabelSetMismatchError, match="label.T: 4 in the label set, 5 in this job"):
         run_label_job(
             f"runs:/{uninterrupted.manifest['checkpoint']['run_id']}",
             data,
             uninterrupted.root,
-            T=5,
+            LabelJobConfig(T=5),
+            tracking=LabelTracking(uri=uninterrupted.manifest["mlflow"]["tracking_uri"]),
             dataset_overrides=OVERRIDES,
-            tracking_uri=uninterrupted.manifest["mlflow"]["tracking_uri"],
             progress=False,
         )
     assert {p: p.read_bytes() for p in uninterrupted.root.rglob("*") if p.is_file()} == before
@@ -327,15 +333,15 @@ def test_output_holding_a_label_set_of_another_checkpoint_is_not_overwritten(uni
 
 def test_bad_options_raise_config_errors(data, checkpoint, tmp_path):
     with pytest.raises(ConfigError, match="workers"):
-        run_label_job(checkpoint, data, tmp_path / "o", workers=0)
+        run_label_job(checkpoint, data, tmp_path / "o", LabelJobConfig(workers=0))
     with pytest.raises(ConfigError, match="field T"):
-        run_label_job(checkpoint, data, tmp_path / "o", T=0)
+        run_label_job(checkpoint, data, tmp_path / "o", LabelJobConfig(T=0))
     with pytest.raises(ConfigError, match="dataset.light"):
         run_label_job(checkpoint, data, tmp_path / "o", dataset_overrides={"light": "random"})
     with pytest.raises(ConfigError, match="cascade.*'full' for a mvsnet checkpoint"):
-        run_label_job(checkpoint, data, tmp_path / "o", cascade="stage1")
+        run_label_job(checkpoint, data, tmp_path / "o", LabelJobConfig(cascade="stage1"))
     with pytest.raises(ConfigError, match="cascade"):
-        run_label_job(checkpoint, data, tmp_path / "o", cascade="exact")
+        run_label_job(checkpoint, data, tmp_path / "o", LabelJobConfig(cascade="exact"))
     assert not (tmp_path / "o").exists()
 
 

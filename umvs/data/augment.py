@@ -29,43 +29,11 @@ from typing import Sequence
 import torch
 
 from umvs import geometry
+from umvs.data.config import AugmentConfig
 from umvs.errors import ConfigError, ShapeError
 
 #: ITU-R BT.601 luma weights, the grey of the saturation and contrast jitter.
 LUMA_WEIGHTS = (0.299, 0.587, 0.114)
-
-
-@dataclass(frozen=True)
-class AugmentConfig:
-    """Ranges of the photometric augmentations; a zero range disables an op."""
-
-    brightness: float = 0.4  # factor drawn from [1 - b, 1 + b]
-    contrast: float = 0.4  # factor drawn from [1 - c, 1 + c], around the mean grey
-    saturation: float = 0.4  # factor drawn from [1 - s, 1 + s], around the pixel's grey
-    gamma_range: tuple[float, float] = (0.8, 1.25)  # I ** gamma, gamma uniform in the range
-    noise_std: float = 0.02  # additive Gaussian noise, in [0, 1] intensity units
-    mask_probability: float = 0.5  # chance that a view gets a masked rectangle
-    mask_size_range: tuple[float, float] = (0.1, 0.3)  # rectangle side as a share of H (and of W)
-    mask_fill: float = 0.0
-    augment_reference: bool = True  # False: view 0 is left as it is
-    seed: int = 0
-
-    def __post_init__(self):
-        for name in ("brightness", "contrast", "saturation"):
-            if not 0 <= getattr(self, name) <= 1:
-                raise ConfigError(name, "a number in [0, 1]", getattr(self, name))
-        low, high = self.gamma_range
-        if not 0 < low <= high:
-            raise ConfigError("gamma_range", "0 < low <= high", self.gamma_range)
-        if not self.noise_std >= 0:
-            raise ConfigError("noise_std", "a number >= 0", self.noise_std)
-        if not 0 <= self.mask_probability <= 1:
-            raise ConfigError("mask_probability", "a number in [0, 1]", self.mask_probability)
-        low, high = self.mask_size_range
-        if not 0 <= low <= high <= 1:
-            raise ConfigError("mask_size_range", "0 <= low <= high <= 1", self.mask_size_range)
-        if self.seed < 0:
-            raise ConfigError("seed", "an integer >= 0", self.seed)
 
 
 @dataclass(frozen=True)
@@ -179,9 +147,7 @@ def crop_map(values: torch.Tensor, box: CropBox, scale: float = 1.0) -> torch.Te
     return values[..., scaled.top : scaled.top + height, scaled.left : scaled.left + width]
 
 
-def resize_views(
-    images: torch.Tensor, K: torch.Tensor, scale: float, *, antialias: bool = True
-) -> tuple[torch.Tensor, torch.Tensor]:
+def resize_views(images: torch.Tensor, K: torch.Tensor, scale: float, *, antialias: bool = True) -> tuple[torch.Tensor, torch.Tensor]:
     """Resize ``images (..., C, H, W)`` by ``scale`` under the project's convention —
     output pixel ``i`` is input coordinate ``i / scale``, size ``floor((H − 1)·scale) + 1``
     — and scale rows 0, 1 of ``K (..., 3, 3)``. When shrinking, a centred tent blur
@@ -288,8 +254,12 @@ def _sample_seeds(seed: int | Sequence[int], batch: int) -> list[int]:
 
 def _check_box(box: CropBox, height: int, width: int, name: str) -> None:
     if not (
-        box.top >= 0 and box.left >= 0 and box.height > 0 and box.width > 0
-        and box.top + box.height <= height and box.left + box.width <= width
+        box.top >= 0
+        and box.left >= 0
+        and box.height > 0
+        and box.width > 0
+        and box.top + box.height <= height
+        and box.left + box.width <= width
     ):
         raise ShapeError(name, f"a crop box inside {height}x{width}", f"{box}")
 
@@ -303,5 +273,3 @@ def _positions(out_height, out_width, scale, height, width, like) -> tuple[torch
     v = (torch.arange(out_height, dtype=like.dtype, device=like.device) / scale).clamp(max=height - 1)
     u = (torch.arange(out_width, dtype=like.dtype, device=like.device) / scale).clamp(max=width - 1)
     return v, u
-
-

@@ -32,19 +32,20 @@ from __future__ import annotations
 import dataclasses
 import math
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import cv2
 import numpy as np
 import torch
 from torch.utils.data import Dataset
 
+from umvs.data.config import CASCADE_STAGE_SCALES, DEPTH_SCALE, DTU_LISTS, DatasetConfig, dtu_scan_list
 from umvs.errors import ConfigError, DatasetFormatError, MissingFileError
 from umvs.geometry import scale_intrinsics
+from umvs.io import layouts
 from umvs.io.cams import Camera, read_cam
 from umvs.io.images import read_image, read_mask
-from umvs.io import layouts
-from umvs.io.layouts import DTU_NUM_LIGHTS, DTU_STANDARD_LIGHT
+from umvs.io.layouts import DTU_STANDARD_LIGHT
 from umvs.io.pairs import ViewPairs, read_pairs
 from umvs.io.pfm import read_pfm
 
@@ -55,7 +56,6 @@ __all__ = [
     "DTU_STANDARD_LIGHT",
     "DTU_TRAIN_CAM_SCALE",
     "NO_LIGHT",
-    "PRESETS",
     "DatasetConfig",
     "DatasetItem",
     "MVSDataset",
@@ -67,12 +67,8 @@ __all__ = [
     "target_size",
 ]
 
-#: MVSNet regresses depth at 1/4 of the image; ``depth_gt`` is given at this scale.
-DEPTH_SCALE = 0.25
 #: DTU training cam files hold K for images 4x smaller than ``Rectified/`` (160x128 for 640x512).
 DTU_TRAIN_CAM_SCALE = 4.0
-#: CasMVSNet's three stages, coarse to fine, as fractions of the image size.
-CASCADE_STAGE_SCALES = (0.25, 0.5, 1.0)
 #: ``light`` of a sample from a layout without lighting conditions (the test layout).
 NO_LIGHT = -1
 #: ``Depths_raw`` maps of MVSNet's DTU set are 1600x1200; the 640x512 training images are
@@ -81,133 +77,8 @@ DTU_RAW_SHAPE = (1200, 1600)
 DTU_TRAIN_IMAGE_SHAPE = (512, 640)
 DTU_RAW_FACTOR = 2
 DTU_RAW_CROP = (44, 80)
-#: MVSNet's DTU split (``lists/dtu/{train,val,test}.txt`` of MVSNet_pytorch): 79
-#: training, 18 validation and 22 evaluation scans.
-DTU_LISTS = Path(__file__).resolve().parent / "lists" / "dtu"
-DTU_SPLITS = ("train", "val", "test")
 #: Tolerance when rounding sizes and sample positions that should be integers.
 _EPS = 1e-6
-
-
-# --------------------------------------------------------------------------- config
-
-
-def _require(ok: bool, field: str, expected: str, got) -> None:
-    if not ok:
-        raise ConfigError(field, expected, got)
-
-
-@dataclasses.dataclass(frozen=True)
-class DatasetConfig:
-    """What a :class:`MVSDataset` reads and how.
-
-    Attributes:
-        root: the dataset folder.
-        layout: ``"dtu_train"`` (MVSNet's DTU training set) or ``"test"``.
-        scans: scan (scene) names to use; ``None``: every scan found (or ``scan_list``).
-        scan_list: a text file with one scan name a line (``#`` starts a comment),
-            e.g. MVSNet's ``lists/dtu/train.txt``; exclusive with ``scans``.
-        num_views: the reference plus ``num_views - 1`` source views (7 for training
-            as in the paper, 5 for testing).
-        num_depths: depth hypotheses ``D`` (192 for MVSNet).
-        interval_scale: multiplies the cam file's depth interval (1.06 is MVSNet's DTU
-            training value; 1.0 uses the cam files as they are).
-        light: ``"random"`` -- a light drawn per item and epoch from those on disk
-            (training); ``"all"`` -- every light is its own item (MVSNet's enumeration);
-            an int -- that light for every item (3 is DTU's standard light). The test
-            layout has one image per view and ignores this field.
-        load_gt: load ground truth depth and mask where the files exist.
-        num_stages: 1 (MVSNet) or more (cascade, 3 for CasMVSNet).
-        stage_scales: image fractions of the stages, coarse to fine; ``None``: (0.25,)
-            for one stage, (0.25, 0.5, 1.0) for three.
-        resize_to: ``(width, height)`` every image is resized to (K with it).
-        max_size: ``(max_width, max_height)``: larger images are shrunk to fit, keeping
-            their aspect ratio (exclusive with ``resize_to``).
-        divisible_by: without ``resize_to``, both sides are then reduced to a multiple
-            of this (the network's total stride; 1 turns it off).
-        repeat_sources: when ``pair.txt`` lists fewer than ``num_views - 1`` sources for
-            a reference, reuse them cyclically instead of raising.
-        seed: seeds the per-item light draw with ``(seed, epoch, index)``.
-    """
-
-    root: str = ""
-    layout: Literal["dtu_train", "test"] = "dtu_train"
-    scans: tuple[str, ...] | None = None
-    scan_list: str | None = None
-    num_views: int = 7
-    num_depths: int = 192
-    interval_scale: float = 1.0
-    light: Literal["random", "all"] | int = DTU_STANDARD_LIGHT
-    load_gt: bool = True
-    num_stages: int = 1
-    stage_scales: tuple[float, ...] | None = None
-    resize_to: tuple[int, int] | None = None
-    max_size: tuple[int, int] | None = None
-    divisible_by: int = 32
-    repeat_sources: bool = False
-    seed: int = 0
-
-    def __post_init__(self):
-        _require(self.layout in ("dtu_train", "test"), "layout", "'dtu_train' or 'test'", self.layout)
-        _require(self.num_views >= 2, "num_views", "an integer >= 2 (a reference and a source)", self.num_views)
-        _require(self.num_depths >= 2, "num_depths", "an integer >= 2", self.num_depths)
-        _require(self.interval_scale > 0, "interval_scale", "a positive number", self.interval_scale)
-        light_ok = self.light in ("random", "all") or (
-            isinstance(self.light, int) and not isinstance(self.light, bool) and 0 <= self.light < DTU_NUM_LIGHTS
-        )
-        _require(light_ok, "light", f"'random', 'all' or a light index 0..{DTU_NUM_LIGHTS - 1}", repr(self.light))
-        _require(self.num_stages >= 1, "num_stages", "an integer >= 1", self.num_stages)
-        if self.stage_scales is None:
-            _require(self.num_stages in (1, 3), "stage_scales", "a list of scales for num_stages other than 1 or 3", None)
-        else:
-            _require(len(self.stage_scales) == self.num_stages, "stage_scales", f"{self.num_stages} scales (num_stages)", list(self.stage_scales))
-            _require(all(0 < s <= 1 for s in self.stage_scales), "stage_scales", "scales in (0, 1]", list(self.stage_scales))
-        _require(self.divisible_by >= 1, "divisible_by", "an integer >= 1", self.divisible_by)
-        _require(self.scans is None or self.scan_list is None, "scan_list", "scans or scan_list, not both", self.scan_list)
-        _require(self.resize_to is None or self.max_size is None, "max_size", "resize_to or max_size, not both", self.max_size)
-        if self.resize_to is not None:
-            width, height = self.resize_to
-            ok = width > 0 and height > 0 and width % self.divisible_by == 0 and height % self.divisible_by == 0
-            _require(ok, "resize_to", f"positive (width, height) divisible by divisible_by={self.divisible_by}", list(self.resize_to))
-        if self.max_size is not None:
-            _require(min(self.max_size) >= self.divisible_by, "max_size", f"sides >= divisible_by={self.divisible_by}", list(self.max_size))
-        _require(self.seed >= 0, "seed", "a non-negative integer", self.seed)
-
-    def stage_scale_values(self) -> tuple[float, ...]:
-        """The stage scales in use, coarse to fine."""
-        if self.stage_scales is not None:
-            return tuple(float(s) for s in self.stage_scales)
-        return (DEPTH_SCALE,) if self.num_stages == 1 else CASCADE_STAGE_SCALES
-
-
-def dtu_scan_list(split: str) -> str:
-    """The shipped scan list of MVSNet's DTU ``split`` (``train``, ``val``, ``test``)."""
-    if split not in DTU_SPLITS:
-        raise ConfigError("split", "one of " + ", ".join(DTU_SPLITS), repr(split))
-    return str(DTU_LISTS / f"{split}.txt")
-
-
-#: Named presets; set ``root`` with ``umvs.config.replace(PRESETS[name], root=...)``.
-#: The DTU presets read MVSNet's split, so that no evaluation scan is trained on.
-PRESETS: dict[str, DatasetConfig] = {
-    "mvsnet_dtu_train": DatasetConfig(
-        layout="dtu_train", scan_list=dtu_scan_list("train"), num_views=7, num_depths=192, interval_scale=1.06, light="random"
-    ),
-    "casmvsnet_dtu_train": DatasetConfig(
-        layout="dtu_train", scan_list=dtu_scan_list("train"), num_views=7, num_depths=192, interval_scale=1.06, light="random", num_stages=3
-    ),
-    "mvsnet_dtu_val": DatasetConfig(layout="dtu_train", scan_list=dtu_scan_list("val"), num_views=5, num_depths=192, interval_scale=1.06),
-    "casmvsnet_dtu_val": DatasetConfig(
-        layout="dtu_train", scan_list=dtu_scan_list("val"), num_views=5, num_depths=192, interval_scale=1.06, num_stages=3
-    ),
-    "mvsnet_dtu_test": DatasetConfig(
-        layout="test", scan_list=dtu_scan_list("test"), num_views=5, num_depths=192, interval_scale=1.0, max_size=(1600, 1200)
-    ),
-    "casmvsnet_dtu_test": DatasetConfig(
-        layout="test", scan_list=dtu_scan_list("test"), num_views=5, num_depths=192, interval_scale=1.0, num_stages=3, max_size=(1600, 1200)
-    ),
-    "tiny_cpu": DatasetConfig(layout="test", num_views=3, num_depths=32, interval_scale=1.0, max_size=(160, 128)),
-}
 
 
 # --------------------------------------------------------------------------- dataset

@@ -15,7 +15,7 @@ import importlib
 
 _EXPORTS = {
     "depth_errors": "depth_metrics",
-    "DTUMetricConfig": "pointcloud",
+    "DTUMetricConfig": "config",
     "cloud_to_cloud": "pointcloud",
     "dtu_metrics": "pointcloud",
     "evaluate_ply": "pointcloud",

@@ -1,18 +1,22 @@
 """Settings of the evaluation that a YAML config names: plain dataclasses, no torch or
-open3d, so that loading a job config does not import them.
+open3d, so that loading a job config does not import them. :class:`FusionConfig` is
+for :mod:`umvs.eval.fusion`, :class:`DTUMetricConfig` for :mod:`umvs.eval.pointcloud`.
 
 Example:
     >>> FusionConfig(min_consistent_views=2).num_sources
     10
+    >>> DTUMetricConfig().max_dist
+    20.0
 """
 
 from __future__ import annotations
 
 import dataclasses
+from typing import Literal
 
 from umvs.errors import ConfigError
 
-__all__ = ["FusionConfig"]
+__all__ = ["DTU_DOWNSAMPLE_DENSITY", "DTU_MAX_DIST", "DTU_PATCH_MARGIN", "DTUMetricConfig", "FusionConfig"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -52,3 +56,42 @@ class FusionConfig:
             raise ConfigError("confidence_threshold", "a number in [0, 1)", self.confidence_threshold)
         if not 0.0 <= self.min_certainty < 1.0:
             raise ConfigError("min_certainty", "a number in [0, 1)", self.min_certainty)
+
+
+#: DTU's thinning radius of the estimated cloud (mm).
+DTU_DOWNSAMPLE_DENSITY = 0.2
+#: Distances at or beyond this (mm) are outliers, left out of DTU's means.
+DTU_MAX_DIST = 20.0
+#: The Python port's margin (mm) around ``BB`` of the estimated points used for completeness.
+DTU_PATCH_MARGIN = 60.0
+
+
+@dataclasses.dataclass(frozen=True)
+class DTUMetricConfig:
+    """How :func:`~umvs.eval.pointcloud.dtu_metrics` evaluates a cloud (DTU's defaults).
+
+    Attributes:
+        downsample_density: thinning spacing of the estimated cloud (scene units).
+        downsample: ``"radius"`` (DTU's), ``"voxel"`` (open3d) or ``"none"``.
+        max_dist: distances below this count in the means.
+        bbox_margin: margin around ``BB`` of the estimated points matched for completeness.
+        stl_in_obs_mask: also restrict the stl points to the observation mask.
+        seed: seeds the visiting order of radius thinning.
+    """
+
+    downsample_density: float = DTU_DOWNSAMPLE_DENSITY
+    downsample: Literal["radius", "voxel", "none"] = "radius"
+    max_dist: float = DTU_MAX_DIST
+    bbox_margin: float = DTU_PATCH_MARGIN
+    stl_in_obs_mask: bool = False
+    seed: int = 0
+
+    def __post_init__(self):
+        if not self.downsample_density > 0:
+            raise ConfigError("downsample_density", "a positive number", self.downsample_density)
+        if self.downsample not in ("radius", "voxel", "none"):
+            raise ConfigError("downsample", "'radius', 'voxel' or 'none'", repr(self.downsample))
+        if not self.max_dist > 0:
+            raise ConfigError("max_dist", "a positive number", self.max_dist)
+        if not self.bbox_margin >= 0:
+            raise ConfigError("bbox_margin", "a number >= 0", self.bbox_margin)

@@ -34,16 +34,16 @@ Example:
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import os
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 import open3d as o3d
 from scipy.spatial import cKDTree
 
 from umvs.errors import ConfigError, DatasetFormatError, ShapeError, UMVSError
+from umvs.eval.config import DTU_DOWNSAMPLE_DENSITY, DTU_MAX_DIST, DTU_PATCH_MARGIN, DTUMetricConfig
 from umvs.io.dtu_eval import (
     DTUEvalLayout,
     ObsMask,
@@ -67,45 +67,8 @@ __all__ = [
     "nearest_distances",
 ]
 
-#: DTU's thinning radius of the estimated cloud (mm).
-DTU_DOWNSAMPLE_DENSITY = 0.2
-#: Distances at or beyond this (mm) are outliers, left out of DTU's means.
-DTU_MAX_DIST = 20.0
-#: The Python port's margin (mm) around ``BB`` of the estimated points used for completeness.
-DTU_PATCH_MARGIN = 60.0
 #: Points of the cloud queried per batch while thinning (bounds the neighbour lists in memory).
 _THIN_BATCH = 65536
-
-
-@dataclasses.dataclass(frozen=True)
-class DTUMetricConfig:
-    """How :func:`dtu_metrics` evaluates a cloud (DTU's defaults).
-
-    Attributes:
-        downsample_density: thinning spacing of the estimated cloud (scene units).
-        downsample: ``"radius"`` (DTU's), ``"voxel"`` (open3d) or ``"none"``.
-        max_dist: distances below this count in the means.
-        bbox_margin: margin around ``BB`` of the estimated points matched for completeness.
-        stl_in_obs_mask: also restrict the stl points to the observation mask.
-        seed: seeds the visiting order of radius thinning.
-    """
-
-    downsample_density: float = DTU_DOWNSAMPLE_DENSITY
-    downsample: Literal["radius", "voxel", "none"] = "radius"
-    max_dist: float = DTU_MAX_DIST
-    bbox_margin: float = DTU_PATCH_MARGIN
-    stl_in_obs_mask: bool = False
-    seed: int = 0
-
-    def __post_init__(self):
-        if not self.downsample_density > 0:
-            raise ConfigError("downsample_density", "a positive number", self.downsample_density)
-        if self.downsample not in ("radius", "voxel", "none"):
-            raise ConfigError("downsample", "'radius', 'voxel' or 'none'", repr(self.downsample))
-        if not self.max_dist > 0:
-            raise ConfigError("max_dist", "a positive number", self.max_dist)
-        if not self.bbox_margin >= 0:
-            raise ConfigError("bbox_margin", "a number >= 0", self.bbox_margin)
 
 
 def dtu_metrics(

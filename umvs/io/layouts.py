@@ -19,7 +19,8 @@
   plus, where ground truth exists (our synthetic scenes), the project's extension
   ``{scan}/depth_gt/{vid:08d}.pfm`` and ``{scan}/depth_gt/{vid:08d}_mask.png``.
 
-Only paths and discovery here; the readers are in their format modules.
+:func:`detect_layout` tells the two apart. Only paths and discovery here; the readers
+are in their format modules.
 
 Example:
     >>> TestLayout("/data").cam("scan1", 3).as_posix()
@@ -34,6 +35,7 @@ import dataclasses
 import os
 import re
 from pathlib import Path
+from typing import Literal
 
 from umvs.errors import DatasetFormatError, MissingFileError
 
@@ -166,6 +168,33 @@ class TestLayout:
             if stem.isdigit():
                 ids.append(int(stem))
         return sorted(ids)
+
+
+def detect_layout(root: str | os.PathLike) -> Literal["dtu_train", "test"]:
+    """The layout of one dataset folder: ``"dtu_train"`` where it holds ``Cameras/``
+    (MVSNet's DTU training layout), else ``"test"``.
+
+    Raises:
+        MissingFileError: ``root`` is not a folder.
+        DatasetFormatError: ``root`` holds both ``dtu_train/`` and ``test/`` (a
+            pipeline's data folder, not one dataset).
+
+    Example:
+        >>> import tempfile
+        >>> with tempfile.TemporaryDirectory() as root:
+        ...     before = detect_layout(root)
+        ...     (Path(root) / "Cameras").mkdir()
+        ...     print(before, detect_layout(root))
+        test dtu_train
+    """
+    root = Path(root)
+    if not root.is_dir():
+        raise MissingFileError(root, "a dataset folder (DTU training layout or test layout)")
+    if (root / "Cameras").is_dir():
+        return "dtu_train"
+    if (root / "dtu_train").is_dir() and (root / "test").is_dir():
+        raise DatasetFormatError(root, "one dataset layout (this folder holds dtu_train/ and test/: pass one of them)")
+    return "test"
 
 
 def natural_key(name: str) -> list:

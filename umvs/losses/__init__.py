@@ -6,21 +6,34 @@
 * :mod:`~umvs.losses.self_training` — the uncertainty mask and L_uc (Eq. 11-12);
 * :mod:`~umvs.losses.supervised` — the supervised baseline and the semi-supervised mix.
 
-The unsupervised optical-flow losses of RGB2Flow live in ``umvs.losses.flow_unsup``.
+The unsupervised optical-flow losses of RGB2Flow live in ``umvs.losses.flow_unsup``; the
+configs of every loss in :mod:`~umvs.losses.config` (no torch). The names below are
+imported from their submodules on first use, so that importing a config does not load
+torch.
 """
 
-from umvs.losses.combined import self_supervised_loss
-from umvs.losses.flow_depth import FlowDepthConfig, flow_depth_loss
-from umvs.losses.occlusion import forward_backward_occlusion
-from umvs.losses.photometric import PhotometricConfig, downsample_views, edge_aware_smoothness, photometric_loss
-from umvs.losses.self_training import SelfTrainingConfig, uncertainty_loss, uncertainty_mask
-from umvs.losses.supervised import (
-    SemiSupervisedConfig,
-    SupervisedConfig,
-    select_labeled_scenes,
-    semi_supervised_loss,
-    supervised_loss,
-)
+from __future__ import annotations
+
+from umvs.lazy import lazy_exports
+
+_EXPORTS = {
+    "FlowDepthConfig": "config",
+    "PhotometricConfig": "config",
+    "SelfTrainingConfig": "config",
+    "SemiSupervisedConfig": "config",
+    "SupervisedConfig": "config",
+    "self_supervised_loss": "combined",
+    "flow_depth_loss": "flow_depth",
+    "forward_backward_occlusion": "occlusion",
+    "downsample_views": "photometric",
+    "edge_aware_smoothness": "photometric",
+    "photometric_loss": "photometric",
+    "uncertainty_loss": "self_training",
+    "uncertainty_mask": "self_training",
+    "select_labeled_scenes": "supervised",
+    "semi_supervised_loss": "supervised",
+    "supervised_loss": "supervised",
+}
 
 __all__ = [
     "FlowDepthConfig",
@@ -40,3 +53,6 @@ __all__ = [
     "uncertainty_loss",
     "uncertainty_mask",
 ]
+
+
+__getattr__, __dir__ = lazy_exports(__name__, _EXPORTS, globals())

@@ -15,29 +15,14 @@ this project must not).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import torch
 
 from umvs import geometry
-from umvs.errors import ConfigError, ShapeError
+from umvs.errors import ShapeError
+from umvs.losses.config import FlowDepthConfig
 from umvs.losses.occlusion import forward_backward_occlusion, lands_inside
 from umvs.losses.photometric import as_sample_mask, finite_cameras, finite_depth
-
-
-@dataclass(frozen=True)
-class FlowDepthConfig:
-    """λ of Eq. 7/9 and the thresholds of the forward-backward check (UnFlow's)."""
-
-    weight: float = 0.1  # λ; the paper's default (the authors' script used 8.0 with its own scaling)
-    alpha1: float = 0.01  # relative tolerance of Eq. 5, times |F_1j|² + |F_j1|²
-    alpha2: float = 0.5  # absolute tolerance of Eq. 5, in pixels²
-    require_inside: bool = True  # also drop pixels whose forward flow leaves the source image
-
-    def __post_init__(self):
-        for name in ("weight", "alpha1", "alpha2"):
-            if not getattr(self, name) >= 0:
-                raise ConfigError(name, "a number >= 0", getattr(self, name))
 
 
 def flow_depth_loss(

@@ -29,19 +29,14 @@ Example:
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import torch
 import torch.nn.functional as F
 
 from umvs.errors import ConfigError, ShapeError
 from umvs.geometry import flow_warp
+from umvs.losses.config import FlowLossConfig
 from umvs.losses.occlusion import forward_backward_occlusion, lands_inside
 from umvs.losses.ssim import ssim_dissimilarity
-
-#: ARFlow's KITTI schedule switches to census and forward-backward occlusion at
-#: epoch 50 of 1000 iterations ("stage1"); the default step of both switches.
-ARFLOW_STAGE1_STEP = 50_000
 
 #: Census (ternary) transform constants of UnFlow / ARFlow: 3×3 patches of grey levels
 #: in [0, 255], soft sign ``d / sqrt(0.81 + d²)``, soft Hamming ``e / (0.1 + e)``.
@@ -56,54 +51,6 @@ MIN_MASK_MEAN = 1e-6
 #: SSIM and census read 3×3 windows: a flow level smaller than this in either dimension
 #: (the 1/32 level of a 96×64 image scored at its own resolution) has no photometric term.
 PHOTOMETRIC_MIN_SIZE = 3
-
-
-@dataclass(frozen=True)
-class FlowLossConfig:
-    """Weights of the unsupervised flow loss; the defaults are ARFlow's (KITTI raw).
-
-    Attributes:
-        w_l1, w_ssim: photometric weights before ``census_from_step``.
-        w_census: photometric weight of the census loss from ``census_from_step`` on
-            (L1 and SSIM are then off, as in ARFlow's stage 1).
-        census_from_step: step of the switch from L1+SSIM to census; None = never.
-        smoothness_order: 1 or 2 (ARFlow: 2).
-        w_smooth: weight of the smoothness term.
-        edge_constant: ``α`` of the edge-aware weights ``exp(-α·|∇I|)``.
-        occlusion: mask occluded pixels (forward-backward check) out of the photometric term.
-        occlusion_from_step: step from which the occlusion mask is used.
-        occlusion_alpha1, occlusion_alpha2: the check's relative and absolute thresholds.
-        level_weights: photometric weight per output level, finest first (a level
-            under 3 pixels high or wide has none: :data:`PHOTOMETRIC_MIN_SIZE`).
-        smooth_level_weights: smoothness weight per output level, finest first.
-        with_backward: also score the backward flow (image 2 from image 1) and average.
-    """
-
-    w_l1: float = 0.15
-    w_ssim: float = 0.85
-    w_census: float = 1.0
-    census_from_step: int | None = ARFLOW_STAGE1_STEP
-    smoothness_order: int = 2
-    w_smooth: float = 75.0
-    edge_constant: float = 10.0
-    occlusion: bool = True
-    occlusion_from_step: int = ARFLOW_STAGE1_STEP
-    occlusion_alpha1: float = 0.01
-    occlusion_alpha2: float = 0.5
-    level_weights: tuple[float, ...] = (1.0, 1.0, 1.0, 1.0, 0.0)
-    smooth_level_weights: tuple[float, ...] = (1.0, 0.0, 0.0, 0.0, 0.0)
-    with_backward: bool = True
-
-    def __post_init__(self):
-        if self.smoothness_order not in (1, 2):
-            raise ConfigError("smoothness_order", "1 or 2", self.smoothness_order)
-        for name in ("w_l1", "w_ssim", "w_census", "w_smooth", "edge_constant", "occlusion_alpha1", "occlusion_alpha2"):
-            if getattr(self, name) < 0:
-                raise ConfigError(name, "a non-negative number", getattr(self, name))
-        for name in ("level_weights", "smooth_level_weights"):
-            weights = getattr(self, name)
-            if len(weights) == 0 or any(w < 0 for w in weights):
-                raise ConfigError(name, "a non-empty list of non-negative weights, one per output level", list(weights))
 
 
 def unsupervised_flow_loss(

@@ -36,15 +36,14 @@ Deviations from the authors' code, on purpose:
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
-from typing import Literal
 
 import torch
 import torch.nn.functional as F
 
 from umvs import geometry
 from umvs.errors import ConfigError, ShapeError
-from umvs.losses.ssim import SSIM_C1, SSIM_C2, ssim_dissimilarity
+from umvs.losses.config import PhotometricConfig
+from umvs.losses.ssim import ssim_dissimilarity
 
 #: A warped "finite" indicator below this means a non-finite source pixel took part
 #: in the bilinear sample (exactly 1 up to float rounding otherwise).
@@ -60,59 +59,6 @@ MAX_DEPTH = 1e12
 #: clamp at ±30 there froze the head (zero gradient) while a later depth change put a
 #: real error under an exp(30) ≈ 1e13 weight: post-training's loss reached 4e4-4e8.
 LOG_VAR_LIMIT = 10.0
-
-
-@dataclass(frozen=True)
-class PhotometricConfig:
-    """Weights and choices of L_pc / L'_pc (defaults: the authors' code, DESIGN.md)."""
-
-    reconstr_weight: float = 24.0  # authors: 12 * 2
-    ssim_weight: float = 6.0
-    smooth_weight: float = 0.18
-    image_weight: float = 0.5  # share of the image term in the reconstruction error
-    gradient_weight: float = 0.5  # share of the x/y image-gradient term
-    smooth_l1_beta: float = 1.0  # F.smooth_l1_loss's default, as in the authors' code
-    top_k: int = 3  # per pixel, keep the k best source views
-    topk_reduction: Literal["sum", "mean"] = "sum"
-    ssim_views: int = 2  # SSIM on the first n source views (authors: view < 3)
-    ssim_window: int = 3
-    ssim_c1: float = SSIM_C1
-    ssim_c2: float = SSIM_C2
-    smooth_edge_constant: float = 1.0  # weight = exp(-c · mean_c |∇I|)
-    # Divide depth by its mean before the smoothness term (Monodepth2). The authors'
-    # code uses raw depth; at 0.18 on millimetre depths that term outweighs the image
-    # terms on slanted surfaces and stalls training: 150 stage-1 steps on the default
-    # synthetic set left the depth error at 87.9 mm (from 88.1) with raw depth and
-    # brought it to 17.3 mm normalised (bench notes of issue 4). False: the authors' loss.
-    smooth_normalise_depth: bool = True
-    use_aleatoric: bool = True  # apply Eq. 8 whenever log_var is given
-    aleatoric_log_var_weight: float = 1.0  # Eq. 8: ½ log Σ² (authors' code: 0.1)
-    downsample_antialias: bool = True  # tent blur before subsampling in downsample_views
-
-    def __post_init__(self):
-        for name in (
-            "reconstr_weight",
-            "ssim_weight",
-            "smooth_weight",
-            "image_weight",
-            "gradient_weight",
-            "smooth_edge_constant",
-            "aleatoric_log_var_weight",
-        ):
-            if not getattr(self, name) >= 0:
-                raise ConfigError(name, "a number >= 0", getattr(self, name))
-        if not self.smooth_l1_beta > 0:
-            raise ConfigError("smooth_l1_beta", "a number > 0", self.smooth_l1_beta)
-        if self.top_k < 1:
-            raise ConfigError("top_k", "an integer >= 1", self.top_k)
-        if self.ssim_views < 0:
-            raise ConfigError("ssim_views", "an integer >= 0", self.ssim_views)
-        if self.ssim_window < 1 or self.ssim_window % 2 == 0:
-            raise ConfigError("ssim_window", "an odd integer >= 1", self.ssim_window)
-        if self.topk_reduction not in ("sum", "mean"):
-            raise ConfigError("topk_reduction", "'sum' or 'mean'", repr(self.topk_reduction))
-        if not (self.ssim_c1 > 0 and self.ssim_c2 > 0):
-            raise ConfigError("ssim_c1/ssim_c2", "numbers > 0", (self.ssim_c1, self.ssim_c2))
 
 
 def photometric_loss(

@@ -10,29 +10,11 @@ a small weight (0.1 in the authors' code).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import torch
 import torch.nn.functional as F
 
-from umvs.errors import ConfigError, ShapeError
-
-
-@dataclass(frozen=True)
-class SelfTrainingConfig:
-    """Threshold and weights of L_uc."""
-
-    xi: float = 0.3  # ξ of Eq. 11
-    stage1_weight: float = 0.1  # weight of the stage-1 loss added to L_uc (authors' code)
-    smooth_l1_beta: float = 1.0  # in depth units; F.smooth_l1_loss's default
-
-    def __post_init__(self):
-        if not 0 <= self.xi < 1:
-            raise ConfigError("xi", "a number in [0, 1)", self.xi)
-        if not self.stage1_weight >= 0:
-            raise ConfigError("stage1_weight", "a number >= 0", self.stage1_weight)
-        if not self.smooth_l1_beta > 0:
-            raise ConfigError("smooth_l1_beta", "a number > 0", self.smooth_l1_beta)
+from umvs.errors import ShapeError
+from umvs.losses.config import SelfTrainingConfig
 
 
 def uncertainty_mask(U: torch.Tensor, xi: float = 0.3) -> torch.Tensor:

@@ -22,11 +22,7 @@ import torch
 import torch.nn.functional as F
 
 from umvs.errors import ConfigError
-
-#: SSIM constants for images in [0, 1]: ``(0.01·L)²`` and ``(0.03·L)²`` with ``L = 1``
-#: (Wang et al.; MonoDepth, ARFlow, the authors' code).
-SSIM_C1 = 0.01**2
-SSIM_C2 = 0.03**2
+from umvs.losses.config import SSIM_C1, SSIM_C2
 
 
 def ssim_dissimilarity(

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import hashlib
 import math
-from dataclasses import dataclass, field
 from typing import Any, Mapping, Sequence
 
 import torch
@@ -19,38 +18,8 @@ import torch.nn.functional as F
 
 from umvs.errors import ConfigError, ShapeError, UMVSError
 from umvs.losses.combined import self_supervised_loss
-from umvs.losses.flow_depth import FlowDepthConfig
-from umvs.losses.photometric import PhotometricConfig, as_sample_mask
-
-
-@dataclass(frozen=True)
-class SupervisedConfig:
-    """The supervised baseline's loss."""
-
-    smooth_l1_beta: float = 1.0  # in depth units; MVSNet uses F.smooth_l1_loss's default
-
-    def __post_init__(self):
-        if not self.smooth_l1_beta > 0:
-            raise ConfigError("smooth_l1_beta", "a number > 0", self.smooth_l1_beta)
-
-
-@dataclass(frozen=True)
-class SemiSupervisedConfig:
-    """Ground truth on ``labeled_fraction`` of the scenes, self-supervision elsewhere."""
-
-    labeled_fraction: float = 0.1
-    supervised_weight: float = 1.0
-    self_supervised_weight: float = 1.0
-    self_supervised_on_labeled: bool = False  # also apply Eq. 7/9 to the labelled samples
-    seed: int = 0  # for select_labeled_scenes
-    supervised: SupervisedConfig = field(default_factory=SupervisedConfig)
-
-    def __post_init__(self):
-        if not 0 <= self.labeled_fraction <= 1:
-            raise ConfigError("labeled_fraction", "a number in [0, 1]", self.labeled_fraction)
-        for name in ("supervised_weight", "self_supervised_weight"):
-            if not getattr(self, name) >= 0:
-                raise ConfigError(name, "a number >= 0", getattr(self, name))
+from umvs.losses.config import FlowDepthConfig, PhotometricConfig, SemiSupervisedConfig, SupervisedConfig
+from umvs.losses.photometric import as_sample_mask
 
 
 def supervised_loss(

@@ -65,10 +65,11 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from umvs.errors import ConfigError
 from umvs.geometry import scale_intrinsics
+from umvs.models.config import CASMVSNET_STAGE_STRIDES as STAGE_STRIDES
+from umvs.models.config import CASMVSNET_STAGES as STAGES
+from umvs.models.config import STAGE_SCALES, UNET_STRIDE, CasMVSNetConfig
 from umvs.models.modules import (
-    UNET_STRIDE,
     ConvBnReLU,
     CostRegNet,
     check_mvs_inputs,
@@ -81,48 +82,9 @@ from umvs.models.modules import (
 )
 from umvs.models.mvsnet import HEAD_FLOATS_PER_VOXEL
 
-#: Stage names and their feature strides (¼, ½, full resolution).
-STAGES = ("stage1", "stage2", "stage3")
-STAGE_STRIDES = (4, 2, 1)
-
 #: Variance-volume construction holds about this many volumes of a stage's feature
 #: channels at once (sum, sum of squares, one warped source).
 VOLUME_COPIES = 3
-
-
-@dataclass(frozen=True)
-class CasMVSNetConfig:
-    """CasMVSNet as U-MVS trains it (defaults: the paper / cascade-stereo)."""
-
-    #: hypotheses per stage (coarse to fine).
-    ndepths: tuple[int, ...] = (48, 32, 8)
-    #: hypothesis spacing of each stage in units of the input interval. Stage 1 spans
-    #: the whole given range (as in cascade-stereo), so its ratio is informational.
-    depth_interval_ratios: tuple[float, ...] = (4.0, 2.0, 1.0)
-    #: FPN base width: features of 4b, 2b, b channels at ¼, ½, full resolution.
-    feature_base_channels: int = 8
-    #: base width of each stage's 3D U-Net (cascade-stereo's cr_base_chs).
-    stage_channels: tuple[int, ...] = (8, 8, 8)
-    #: MC-Dropout rate of stage 1's Drop_6 / Drop_7.
-    dropout_rate: float = 0.5
-    #: the authors' extra dropout after stage 1's ¼-scale encoder block.
-    extra_dropout_quarter: bool = False
-    #: forward() checks depth hypotheses are positive and increasing (one device sync).
-    validate_inputs: bool = True
-
-    def __post_init__(self):
-        for name in ("ndepths", "depth_interval_ratios", "stage_channels"):
-            if len(getattr(self, name)) != len(STAGES):
-                raise ConfigError(name, f"{len(STAGES)} values, one per stage", list(getattr(self, name)))
-        for count in self.ndepths:
-            if count < UNET_STRIDE or count % UNET_STRIDE:
-                raise ConfigError("ndepths", f"positive multiples of {UNET_STRIDE}", list(self.ndepths))
-        if any(ratio <= 0 for ratio in self.depth_interval_ratios):
-            raise ConfigError("depth_interval_ratios", "positive numbers", list(self.depth_interval_ratios))
-        if self.feature_base_channels < 1 or any(c < 1 for c in self.stage_channels):
-            raise ConfigError("stage_channels", "positive channel counts", list(self.stage_channels))
-        if not 0.0 <= self.dropout_rate < 1.0:
-            raise ConfigError("dropout_rate", "a number in [0, 1)", self.dropout_rate)
 
 
 class FeatureNet(nn.Module):
@@ -190,7 +152,7 @@ class CasMVSNet(nn.Module):
     stride = STAGE_STRIDES[0] * UNET_STRIDE
     #: the resolution contract (:mod:`umvs.models.outputs`): ``stage1..3`` at ¼, ½, 1;
     #: the top-level ``depth`` / ``confidence`` are stage 3's.
-    stage_scales = tuple(1.0 / stride for stride in STAGE_STRIDES)
+    stage_scales = STAGE_SCALES["casmvsnet"]
 
     def __init__(self, config: CasMVSNetConfig = CasMVSNetConfig()):
         super().__init__()

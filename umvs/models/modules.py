@@ -26,9 +26,6 @@ from umvs.errors import ShapeError, UMVSError
 from umvs.geometry import homography_warp, relative_transform
 from umvs.models.dropout import MCDropout
 
-#: The 3D U-Net halves depth, height and width three times (Conv_1, Conv_3, Conv_5).
-UNET_STRIDE = 8
-
 #: Photometric confidence sums this many probability bins around the regressed index.
 CONFIDENCE_BINS = 4
 

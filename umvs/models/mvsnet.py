@@ -60,10 +60,10 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from umvs.errors import ConfigError
 from umvs.geometry import scale_intrinsics
+from umvs.models.config import MVSNET_FEATURE_STRIDE as FEATURE_STRIDE
+from umvs.models.config import STAGE_SCALES, UNET_STRIDE, MVSNetConfig
 from umvs.models.modules import (
-    UNET_STRIDE,
     ConvBn,
     ConvBnReLU,
     CostRegNet,
@@ -77,44 +77,11 @@ from umvs.models.modules import (
     variance_volume,
 )
 
-#: FeatureNet's two stride-2 convolutions put features at ¼ of the image resolution.
-FEATURE_STRIDE = 4
-
 #: Floats per full-resolution cost-volume voxel that :meth:`MVSNet.head` holds at its
 #: peak for one sample (Deconv_11's 8 channels, Shortcut_12's sum, the 1-channel cost,
 #: softmax, confidence temporaries): measured 47 MB per extra stacked sample at
 #: 320x256, 96 planes (491k voxels) on the CPU, i.e. 24.
 HEAD_FLOATS_PER_VOXEL = 24
-
-
-@dataclass(frozen=True)
-class MVSNetConfig:
-    """MVSNet as U-MVS trains it (defaults: the paper / MVSNet_pytorch)."""
-
-    #: depth hypotheses the data pipeline samples (forward accepts any D divisible by 8).
-    num_depths: int = 192
-    #: channels of FeatureNet's output (32 in MVSNet; inner widths are ¼, ½ of it).
-    feature_channels: int = 32
-    #: base width of the 3D U-Net (8, 16, 32, 64 channels at its four scales).
-    unet_base_channels: int = 8
-    #: MC-Dropout rate of Drop_6 / Drop_7 (paper's table: 0.5).
-    dropout_rate: float = 0.5
-    #: the authors' code has one more dropout after the ¼-scale encoder (conv4).
-    extra_dropout_quarter: bool = False
-    #: MVSNet's depth refinement network (off in U-MVS and MVSNet_pytorch training).
-    refine: bool = False
-    #: forward() checks depth hypotheses are positive and increasing (one device sync).
-    validate_inputs: bool = True
-
-    def __post_init__(self):
-        if self.num_depths < UNET_STRIDE or self.num_depths % UNET_STRIDE:
-            raise ConfigError("num_depths", f"a positive multiple of {UNET_STRIDE}", self.num_depths)
-        if self.feature_channels < 4 or self.feature_channels % 4:
-            raise ConfigError("feature_channels", "a positive multiple of 4", self.feature_channels)
-        if self.unet_base_channels < 1:
-            raise ConfigError("unet_base_channels", "a positive integer", self.unet_base_channels)
-        if not 0.0 <= self.dropout_rate < 1.0:
-            raise ConfigError("dropout_rate", "a number in [0, 1)", self.dropout_rate)
 
 
 class FeatureNet(nn.Module):
@@ -192,7 +159,7 @@ class MVSNet(nn.Module):
     #: image sizes must be multiples of this: feature stride × U-Net stride.
     stride = FEATURE_STRIDE * UNET_STRIDE
     #: the resolution contract (:mod:`umvs.models.outputs`): one output, ``depth`` at ¼.
-    stage_scales = (1.0 / FEATURE_STRIDE,)
+    stage_scales = STAGE_SCALES["mvsnet"]
 
     def __init__(self, config: MVSNetConfig = MVSNetConfig()):
         super().__init__()

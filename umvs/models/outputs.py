@@ -1,9 +1,10 @@
 """The resolution contract of the depth networks.
 
-Every backbone class declares ``stage_scales``: the resolution of each of its depth
-outputs relative to the input image, coarse to fine -- MVSNet ``(0.25,)`` (its ``depth``),
-CasMVSNet ``(0.25, 0.5, 1.0)`` (its ``stage1`` .. ``stage3``; the top-level ``depth`` is
-the last). A map at scale ``s`` of ``(H, W)`` images is ``(H·s, W·s)`` and, in the
+Every backbone declares its ``stage_scales`` (:data:`umvs.models.config.STAGE_SCALES`,
+torch-free; its class carries them as ``stage_scales``): the resolution of each of its
+depth outputs relative to the input image, coarse to fine -- MVSNet ``(0.25,)`` (its
+``depth``), CasMVSNet ``(0.25, 0.5, 1.0)`` (its ``stage1`` .. ``stage3``; the top-level
+``depth`` is the last). A map at scale ``s`` of ``(H, W)`` images is ``(H·s, W·s)`` and, in the
 project's pixel convention, equals the full-resolution map subsampled ``[::1/s, ::1/s]``;
 K scales row-wise with it. Losses, the flow cache, label sets, post-training and
 evaluation read their scales from here (by backbone name, so no model is needed).
@@ -17,31 +18,16 @@ Example:
 
 from __future__ import annotations
 
-import functools
-import importlib
-
 import torch
 
-from umvs.errors import ConfigError, ShapeError
+from umvs.errors import ShapeError
+from umvs.models.config import stage_scales
 from umvs.models.modules import resize_image
 
 __all__ = ["at_scale", "depth_scale", "flow_scale", "stage_outputs", "stage_scales", "subsample_step"]
 
 #: Output keys that are per-pixel maps (and so follow a change of scale).
 MAP_KEYS = ("depth", "confidence", "log_var", "uncertainty")
-
-
-@functools.cache
-def stage_scales(name: str) -> tuple[float, ...]:
-    """The scales of backbone ``name``'s depth outputs, coarse to fine (read once per
-    name: every training step asks)."""
-    from umvs.models import BACKBONES
-
-    if name not in BACKBONES:
-        raise ConfigError("model.name", "one of " + ", ".join(BACKBONES), repr(name))
-    module_name, class_name, _ = BACKBONES[name]
-    backbone = getattr(importlib.import_module(f"umvs.models.{module_name}"), class_name)
-    return tuple(float(scale) for scale in backbone.stage_scales)
 
 
 def depth_scale(name: str) -> float:

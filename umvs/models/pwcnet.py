@@ -51,14 +51,14 @@ Example:
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from umvs.errors import ConfigError, ShapeError
+from umvs.errors import ShapeError
 from umvs.geometry import flow_warp
+from umvs.models.config import PWCLiteConfig
 
 #: LeakyReLU slope of every conv of PWC-Net (and ARFlow).
 LEAKY_SLOPE = 0.1
@@ -68,54 +68,6 @@ REDUCED_CHANNELS = 32
 
 #: Added to the variance in :func:`normalize_features` (constant features stay finite).
 FEATURE_NORM_EPS = 1e-8
-
-
-@dataclass(frozen=True)
-class PWCLiteConfig:
-    """PWC-Lite (ARFlow) hyper-parameters; the defaults are ARFlow's but ``normalize_features``
-    (training configs also set ``upsample=False``: :data:`umvs.train.config.TRAIN_FLOW_UPSAMPLED`).
-
-    Attributes:
-        pyramid_channels: channels of the feature pyramid's levels, finest (1/2) first;
-            level ``l`` (1-based) has stride ``2^l``.
-        search_range: maximum displacement of the cost volume, in pixels of each level
-            (``(2r+1)²`` correlation channels).
-        output_level: index of the last decoded level, counting from the coarsest
-            (0 = 1/64); 4 stops at 1/4 resolution for 6 levels.
-        upsample: upsample every output flow by the finest decoded level's stride (×4),
-            as ARFlow does; False returns the flows at the decoded levels' resolutions.
-        dropout: rate of a channel dropout on the cost volume and reduced features that
-            enter the flow estimator (not on the flow itself), or None (ARFlow has none).
-        normalize_features: centre and scale the two images' features of each level by
-            their joint mean and standard deviation before the cost volume (UFlow,
-            Jonschkowski et al. 2020; no parameters). ARFlow correlates the raw
-            features, whose scale drifts per level and during training; trained from
-            scratch on the default synthetic set, the normalised network reached 2.96×
-            below the zero-flow error after 200 supervised steps where ARFlow's reached
-            1.22× (``bench/stage_measurements.py`` measures the unsupervised case).
-    """
-
-    pyramid_channels: tuple[int, ...] = (16, 32, 64, 96, 128, 192)
-    search_range: int = 4
-    output_level: int = 4
-    upsample: bool = True
-    dropout: float | None = None
-    normalize_features: bool = True
-
-    def __post_init__(self):
-        if len(self.pyramid_channels) < 1 or any(c < 1 for c in self.pyramid_channels):
-            raise ConfigError("pyramid_channels", "a non-empty list of positive channel counts", list(self.pyramid_channels))
-        if self.search_range < 0:
-            raise ConfigError("search_range", "a non-negative integer", self.search_range)
-        if not 0 <= self.output_level < len(self.pyramid_channels):
-            raise ConfigError("output_level", f"an integer in [0, {len(self.pyramid_channels) - 1}]", self.output_level)
-        if self.dropout is not None and not 0.0 <= self.dropout < 1.0:
-            raise ConfigError("dropout", "None or a rate in [0, 1)", self.dropout)
-
-    @property
-    def output_stride(self) -> int:
-        """Stride of the finest decoded level (4 for the defaults)."""
-        return 2 ** (len(self.pyramid_channels) - self.output_level)
 
 
 class PWCLite(nn.Module):

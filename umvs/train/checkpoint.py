@@ -4,6 +4,9 @@ scheduler, epoch, step and config, loadable with ``torch.load(weights_only=True)
 The model entry uses the public MVSNet / CasMVSNet convention ``{'model': state_dict,
 ...}`` so a backbone checkpoint of ours loads where theirs does and vice versa.
 
+torch is imported when a checkpoint is written or read, not with this module, so that
+a job that only needs :data:`CHECKPOINT_FILE` (reading its config) does not load it.
+
 Example:
     >>> import tempfile, torch
     >>> model = torch.nn.Linear(2, 1)
@@ -18,12 +21,13 @@ from __future__ import annotations
 import hashlib
 import os
 from pathlib import Path
-from typing import Any
-
-import torch
+from typing import TYPE_CHECKING, Any
 
 from umvs.errors import DatasetFormatError, MissingFileError
 from umvs.io.atomic import atomic_path
+
+if TYPE_CHECKING:
+    import torch
 
 #: The file name of a checkpoint inside its folder (a Ray Train checkpoint folder).
 CHECKPOINT_FILE = "checkpoint.pt"
@@ -49,6 +53,8 @@ def save_checkpoint(
     wrapped in DDP; the saved names are those of the bare module. ``network``
     (``{"name", "config"}``, :func:`umvs.train.loading.network_spec`) describes the
     network so that :func:`umvs.train.loading.load_model` rebuilds it."""
+    import torch
+
     content = {
         "version": CHECKPOINT_VERSION,
         "model": unwrap(model).state_dict(),
@@ -71,6 +77,8 @@ def save_checkpoint(
 def load_checkpoint(path: str | os.PathLike, map_location: str | torch.device = "cpu") -> dict:
     """Read a checkpoint (a file, or a folder holding ``checkpoint.pt``) with
     ``weights_only=True``."""
+    import torch
+
     path = Path(path)
     if path.is_dir():
         path = path / CHECKPOINT_FILE
@@ -88,6 +96,8 @@ def load_checkpoint(path: str | os.PathLike, map_location: str | torch.device = 
 def checkpoint_hash(path: str | os.PathLike) -> str:
     """SHA-256 of the model weights in a checkpoint (not of the file: the optimizer
     state and epoch do not change the hash), so label sets can name their model."""
+    import torch
+
     state = load_checkpoint(path)["model"]
     digest = hashlib.sha256()
     for name in sorted(state):
@@ -102,6 +112,8 @@ def checkpoint_hash(path: str | os.PathLike) -> str:
 
 def unwrap(model: torch.nn.Module) -> torch.nn.Module:
     """The bare module inside DDP / DataParallel wrappers."""
+    import torch
+
     while hasattr(model, "module") and isinstance(model.module, torch.nn.Module):
         model = model.module
     return model

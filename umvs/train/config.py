@@ -5,10 +5,15 @@ plain dict (YAML, MLflow params, Ray's ``train_loop_config``) and is rebuilt wit
 :func:`umvs.config.from_dict`, which rejects unknown keys and wrong types naming the
 key — in the driver, before any worker starts.
 
-Presets (:func:`preset`): ``mvsnet_dtu`` and ``casmvsnet_dtu`` follow the paper and
-the authors' code (Adam 1e-3 halved every 2 epochs; MVSNet 10+10 epochs, CasMVSNet
-16+16; 640×512 input, 7 views, 192 planes / 48-32-8); ``tiny_cpu`` is the same recipe
-shrunk for a laptop CPU.
+Presets (:func:`preset`, the one registry of training recipes: a pipeline YAML names
+one): ``mvsnet_dtu`` and ``casmvsnet_dtu`` follow the paper and the authors' code (Adam
+1e-3 halved every 2 epochs; MVSNet 10+10 epochs, CasMVSNet 16+16; 640×512 input, 7
+views, 192 planes / 48-32-8; MVSNet's DTU split); ``tiny_cpu`` is the same recipe shrunk
+for a laptop CPU. A preset holds its datasets too (without ``root``: the pipeline sets
+it).
+
+The stage names (:data:`STAGES`) and the subsets the jobs need (:data:`DEPTH_STAGES`,
+:data:`FLOW_DEPTH_STAGES`) are defined here. Nothing here imports torch.
 
 Example:
     >>> cfg = preset("tiny_cpu", "pretrain")
@@ -20,25 +25,31 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Literal, get_args
 
 from umvs.config import replace
-from umvs.data.augment import AugmentConfig
-from umvs.data.datasets import PRESETS as DATASET_PRESETS
-from umvs.data.datasets import DatasetConfig
+from umvs.data.config import AugmentConfig, DatasetConfig, dtu_scan_list
 from umvs.errors import ConfigError
-from umvs.losses.flow_depth import FlowDepthConfig
-from umvs.losses.flow_unsup import FlowLossConfig
-from umvs.losses.photometric import PhotometricConfig
-from umvs.losses.self_training import SelfTrainingConfig
-from umvs.losses.supervised import SemiSupervisedConfig, SupervisedConfig
-from umvs.models.casmvsnet import CasMVSNetConfig
-from umvs.models.mvsnet import MVSNetConfig
-from umvs.models.pwcnet import PWCLiteConfig
+from umvs.losses.config import (
+    FlowDepthConfig,
+    FlowLossConfig,
+    PhotometricConfig,
+    SelfTrainingConfig,
+    SemiSupervisedConfig,
+    SupervisedConfig,
+)
+from umvs.models.config import CasMVSNetConfig, MVSNetConfig, PWCLiteConfig, stage_scales
 
-#: The training stages of U-MVS and its references.
-STAGES = ("flow", "pretrain", "posttrain", "supervised", "semisupervised")
+#: A training stage: ``flow`` (stage 0, RGB2Flow), ``pretrain`` (stage 1), ``posttrain``
+#: (stage 3), and the references ``supervised`` and ``semisupervised``.
 Stage = Literal["flow", "pretrain", "posttrain", "supervised", "semisupervised"]
+#: The training stages of U-MVS and its references, in the order of the chain.
+STAGES: tuple[Stage, ...] = get_args(Stage)
+#: The stages that train a depth network (every stage but RGB2Flow's).
+DEPTH_STAGES: tuple[Stage, ...] = tuple(stage for stage in STAGES if stage != "flow")
+#: The stages whose loss holds λ·L_fc (Eq. 6) where ``loss.use_flow_depth`` is set, and
+#: so need flows: a flow cache or an RGB2Flow checkpoint.
+FLOW_DEPTH_STAGES: tuple[Stage, ...] = ("pretrain", "posttrain", "semisupervised")
 
 
 @dataclass(frozen=True)
@@ -230,8 +241,6 @@ class TrainConfig:
     flow_checkpoint: str | None = None
 
     def __post_init__(self):
-        from umvs.models.outputs import stage_scales
-
         stages = len(stage_scales(self.model.name))
         if stages > 1 and len(self.loss.stage_weights) != stages:
             raise ConfigError("loss.stage_weights", f"{stages} weights, one per stage of {self.model.name}", list(self.loss.stage_weights))
@@ -248,7 +257,7 @@ def preset(name: str, stage: str = "pretrain", **changes) -> TrainConfig:
         raise ConfigError("preset", "one of " + ", ".join(sorted(_PRESETS)), repr(name))
     if stage not in STAGES:
         raise ConfigError("stage", "one of " + ", ".join(STAGES), repr(stage))
-    config = dataclasses.replace(_PRESETS[name](stage), stage=stage)  # type: ignore[arg-type]  # checked against STAGES above
+    config = dataclasses.replace(_PRESETS[name](stage), stage=stage)
     if stage == "flow":
         # ARFlow trains PWC-Lite at a constant learning rate; the paper's halving every
         # 2 epochs is the depth networks' schedule (and at the tiny preset's 36-item
@@ -257,12 +266,39 @@ def preset(name: str, stage: str = "pretrain", **changes) -> TrainConfig:
     return replace(config, **changes) if changes else config
 
 
+def _dtu_data(num_stages: int) -> DataSection:
+    """MVSNet's DTU split (``lists/dtu/``), so that no evaluation scan is trained on: 7
+    views and 1.06× the cam files' depth interval for training, 5 views for validation
+    and for the evaluation of the test layout (images up to 1600×1200)."""
+    return DataSection(
+        train=DatasetConfig(
+            layout="dtu_train",
+            scan_list=dtu_scan_list("train"),
+            num_views=7,
+            num_depths=192,
+            interval_scale=1.06,
+            light="random",
+            num_stages=num_stages,
+        ),
+        val=DatasetConfig(
+            layout="dtu_train", scan_list=dtu_scan_list("val"), num_views=5, num_depths=192, interval_scale=1.06, num_stages=num_stages
+        ),
+        test=DatasetConfig(
+            layout="test",
+            scan_list=dtu_scan_list("test"),
+            num_views=5,
+            num_depths=192,
+            interval_scale=1.0,
+            num_stages=num_stages,
+            max_size=(1600, 1200),
+        ),
+    )
+
+
 def _mvsnet_dtu(stage: str) -> TrainConfig:
     epochs = 10  # the paper: 10 epochs of pre-training, 10 of post-training
     return TrainConfig(
-        data=DataSection(
-            train=DATASET_PRESETS["mvsnet_dtu_train"], val=DATASET_PRESETS["mvsnet_dtu_val"], test=DATASET_PRESETS["mvsnet_dtu_test"]
-        ),
+        data=_dtu_data(num_stages=1),
         model=ModelSection(name="mvsnet"),
         schedule=ScheduleSection(epochs=epochs, batch_size=4 if stage != "flow" else 8, log_every=50),
         runtime=RuntimeSection(workers=4, gpus_per_worker=1.0, cpus_per_worker=4.0),
@@ -272,20 +308,22 @@ def _mvsnet_dtu(stage: str) -> TrainConfig:
 def _casmvsnet_dtu(stage: str) -> TrainConfig:
     epochs = 16  # the paper: 16 + 16 for CasMVSNet
     return TrainConfig(
-        data=DataSection(
-            train=DATASET_PRESETS["casmvsnet_dtu_train"],
-            val=DATASET_PRESETS["casmvsnet_dtu_val"],
-            test=DATASET_PRESETS["casmvsnet_dtu_test"],
-        ),
+        data=_dtu_data(num_stages=3),
         model=ModelSection(name="casmvsnet"),
         schedule=ScheduleSection(epochs=epochs, batch_size=2 if stage != "flow" else 8, log_every=50),
         runtime=RuntimeSection(workers=4, gpus_per_worker=1.0, cpus_per_worker=4.0),
     )
 
 
+#: ``tiny_cpu``'s images: at most 160×128 (the default synthetic set's size).
+_TINY_MAX_SIZE = (160, 128)
+
+
 def _tiny_cpu(stage: str) -> TrainConfig:
-    tiny_train = replace(DATASET_PRESETS["tiny_cpu"], layout="dtu_train", light="random", num_views=3, num_depths=32)
-    tiny_val = replace(DATASET_PRESETS["tiny_cpu"], layout="test", num_views=3, num_depths=32)
+    # 3 views and 32 planes; the training layout's lights drawn at random, validation
+    # (and evaluation) on the test layout with every scan it holds.
+    tiny_train = DatasetConfig(layout="dtu_train", light="random", num_views=3, num_depths=32, interval_scale=1.0, max_size=_TINY_MAX_SIZE)
+    tiny_val = DatasetConfig(layout="test", num_views=3, num_depths=32, interval_scale=1.0, max_size=_TINY_MAX_SIZE)
     return TrainConfig(
         data=DataSection(train=tiny_train, val=tiny_val, test=tiny_val),
         model=ModelSection(

@@ -1,6 +1,10 @@
 """What the synthetic generator builds: :class:`SyntheticConfig` and its validation, the
 lights (:class:`Light`, :data:`LIGHTS`, :data:`DTU_LIGHTS`) and the named presets
-(:data:`PRESETS`, :func:`preset`)."""
+(:data:`PRESETS`, :func:`preset`).
+
+These are *synthetic-data presets*: how to generate a dataset (scenes, views, image
+sizes, lights). How to train on one is a training preset of
+:func:`umvs.train.config.preset` (``tiny_cpu``, ``mvsnet_dtu``, ``casmvsnet_dtu``)."""
 
 from __future__ import annotations
 
@@ -247,13 +251,14 @@ dtu_like = SyntheticConfig(
     obs_mask_resolution_mm=1.0,
 )
 
-#: Presets by name (for the CLI).
+#: Synthetic-data presets by name (for the CLI): what :func:`umvs.data.synthetic.generate`
+#: builds, not how to train (:func:`umvs.train.config.preset`).
 PRESETS: dict[str, SyntheticConfig] = {"micro": micro, "default": default, "dtu_like": dtu_like}
 
 
 def preset(name: str, **overrides: Any) -> SyntheticConfig:
-    """The preset ``name`` with ``overrides`` applied (``None`` values are ignored, so
-    unset CLI options keep the preset's values).
+    """The synthetic-data preset ``name`` with ``overrides`` applied (``None`` values are
+    ignored, so unset CLI options keep the preset's values).
 
     Example:
         >>> preset("micro", seed=3, num_scenes=None).seed

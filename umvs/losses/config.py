@@ -1,0 +1,210 @@
+"""The configs of the losses, and the constants their defaults read: plain
+dataclasses, no torch, so that reading a training or pipeline config does not import
+it. The loss modules import them from here.
+
+* :class:`PhotometricConfig` -- L_pc / L'_pc (:mod:`umvs.losses.photometric`);
+* :class:`FlowDepthConfig` -- L_fc and λ (:mod:`umvs.losses.flow_depth`);
+* :class:`SelfTrainingConfig` -- L_uc (:mod:`umvs.losses.self_training`);
+* :class:`SupervisedConfig`, :class:`SemiSupervisedConfig` -- the references
+  (:mod:`umvs.losses.supervised`);
+* :class:`FlowLossConfig` -- RGB2Flow's unsupervised loss (:mod:`umvs.losses.flow_unsup`).
+
+Example:
+    >>> FlowDepthConfig().weight, SemiSupervisedConfig().supervised
+    (0.1, SupervisedConfig(smooth_l1_beta=1.0))
+    >>> SelfTrainingConfig(xi=1.5)
+    Traceback (most recent call last):
+    ...
+    umvs.errors.ConfigError: config field xi: expected a number in [0, 1), got 1.5
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+from umvs.errors import ConfigError
+
+__all__ = [
+    "ARFLOW_STAGE1_STEP",
+    "SSIM_C1",
+    "SSIM_C2",
+    "FlowDepthConfig",
+    "FlowLossConfig",
+    "PhotometricConfig",
+    "SelfTrainingConfig",
+    "SemiSupervisedConfig",
+    "SupervisedConfig",
+]
+
+#: SSIM constants for images in [0, 1]: ``(0.01·L)²`` and ``(0.03·L)²`` with ``L = 1``
+#: (Wang et al.; MonoDepth, ARFlow, the authors' code).
+SSIM_C1 = 0.01**2
+SSIM_C2 = 0.03**2
+
+#: ARFlow's KITTI schedule switches to census and forward-backward occlusion at
+#: epoch 50 of 1000 iterations ("stage1"); the default step of both switches.
+ARFLOW_STAGE1_STEP = 50_000
+
+
+@dataclass(frozen=True)
+class PhotometricConfig:
+    """Weights and choices of L_pc / L'_pc (defaults: the authors' code, DESIGN.md)."""
+
+    reconstr_weight: float = 24.0  # authors: 12 * 2
+    ssim_weight: float = 6.0
+    smooth_weight: float = 0.18
+    image_weight: float = 0.5  # share of the image term in the reconstruction error
+    gradient_weight: float = 0.5  # share of the x/y image-gradient term
+    smooth_l1_beta: float = 1.0  # F.smooth_l1_loss's default, as in the authors' code
+    top_k: int = 3  # per pixel, keep the k best source views
+    topk_reduction: Literal["sum", "mean"] = "sum"
+    ssim_views: int = 2  # SSIM on the first n source views (authors: view < 3)
+    ssim_window: int = 3
+    ssim_c1: float = SSIM_C1
+    ssim_c2: float = SSIM_C2
+    smooth_edge_constant: float = 1.0  # weight = exp(-c · mean_c |∇I|)
+    # Divide depth by its mean before the smoothness term (Monodepth2). The authors'
+    # code uses raw depth; at 0.18 on millimetre depths that term outweighs the image
+    # terms on slanted surfaces and stalls training: 150 stage-1 steps on the default
+    # synthetic set left the depth error at 87.9 mm (from 88.1) with raw depth and
+    # brought it to 17.3 mm normalised (bench notes of issue 4). False: the authors' loss.
+    smooth_normalise_depth: bool = True
+    use_aleatoric: bool = True  # apply Eq. 8 whenever log_var is given
+    aleatoric_log_var_weight: float = 1.0  # Eq. 8: ½ log Σ² (authors' code: 0.1)
+    downsample_antialias: bool = True  # tent blur before subsampling in downsample_views
+
+    def __post_init__(self):
+        for name in (
+            "reconstr_weight",
+            "ssim_weight",
+            "smooth_weight",
+            "image_weight",
+            "gradient_weight",
+            "smooth_edge_constant",
+            "aleatoric_log_var_weight",
+        ):
+            if not getattr(self, name) >= 0:
+                raise ConfigError(name, "a number >= 0", getattr(self, name))
+        if not self.smooth_l1_beta > 0:
+            raise ConfigError("smooth_l1_beta", "a number > 0", self.smooth_l1_beta)
+        if self.top_k < 1:
+            raise ConfigError("top_k", "an integer >= 1", self.top_k)
+        if self.ssim_views < 0:
+            raise ConfigError("ssim_views", "an integer >= 0", self.ssim_views)
+        if self.ssim_window < 1 or self.ssim_window % 2 == 0:
+            raise ConfigError("ssim_window", "an odd integer >= 1", self.ssim_window)
+        if self.topk_reduction not in ("sum", "mean"):
+            raise ConfigError("topk_reduction", "'sum' or 'mean'", repr(self.topk_reduction))
+        if not (self.ssim_c1 > 0 and self.ssim_c2 > 0):
+            raise ConfigError("ssim_c1/ssim_c2", "numbers > 0", (self.ssim_c1, self.ssim_c2))
+
+
+@dataclass(frozen=True)
+class FlowDepthConfig:
+    """λ of Eq. 7/9 and the thresholds of the forward-backward check (UnFlow's)."""
+
+    weight: float = 0.1  # λ; the paper's default (the authors' script used 8.0 with its own scaling)
+    alpha1: float = 0.01  # relative tolerance of Eq. 5, times |F_1j|² + |F_j1|²
+    alpha2: float = 0.5  # absolute tolerance of Eq. 5, in pixels²
+    require_inside: bool = True  # also drop pixels whose forward flow leaves the source image
+
+    def __post_init__(self):
+        for name in ("weight", "alpha1", "alpha2"):
+            if not getattr(self, name) >= 0:
+                raise ConfigError(name, "a number >= 0", getattr(self, name))
+
+
+@dataclass(frozen=True)
+class SelfTrainingConfig:
+    """Threshold and weights of L_uc."""
+
+    xi: float = 0.3  # ξ of Eq. 11
+    stage1_weight: float = 0.1  # weight of the stage-1 loss added to L_uc (authors' code)
+    smooth_l1_beta: float = 1.0  # in depth units; F.smooth_l1_loss's default
+
+    def __post_init__(self):
+        if not 0 <= self.xi < 1:
+            raise ConfigError("xi", "a number in [0, 1)", self.xi)
+        if not self.stage1_weight >= 0:
+            raise ConfigError("stage1_weight", "a number >= 0", self.stage1_weight)
+        if not self.smooth_l1_beta > 0:
+            raise ConfigError("smooth_l1_beta", "a number > 0", self.smooth_l1_beta)
+
+
+@dataclass(frozen=True)
+class SupervisedConfig:
+    """The supervised baseline's loss."""
+
+    smooth_l1_beta: float = 1.0  # in depth units; MVSNet uses F.smooth_l1_loss's default
+
+    def __post_init__(self):
+        if not self.smooth_l1_beta > 0:
+            raise ConfigError("smooth_l1_beta", "a number > 0", self.smooth_l1_beta)
+
+
+@dataclass(frozen=True)
+class SemiSupervisedConfig:
+    """Ground truth on ``labeled_fraction`` of the scenes, self-supervision elsewhere."""
+
+    labeled_fraction: float = 0.1
+    supervised_weight: float = 1.0
+    self_supervised_weight: float = 1.0
+    self_supervised_on_labeled: bool = False  # also apply Eq. 7/9 to the labelled samples
+    seed: int = 0  # for select_labeled_scenes
+    supervised: SupervisedConfig = field(default_factory=SupervisedConfig)
+
+    def __post_init__(self):
+        if not 0 <= self.labeled_fraction <= 1:
+            raise ConfigError("labeled_fraction", "a number in [0, 1]", self.labeled_fraction)
+        for name in ("supervised_weight", "self_supervised_weight"):
+            if not getattr(self, name) >= 0:
+                raise ConfigError(name, "a number >= 0", getattr(self, name))
+
+
+@dataclass(frozen=True)
+class FlowLossConfig:
+    """Weights of the unsupervised flow loss; the defaults are ARFlow's (KITTI raw).
+
+    Attributes:
+        w_l1, w_ssim: photometric weights before ``census_from_step``.
+        w_census: photometric weight of the census loss from ``census_from_step`` on
+            (L1 and SSIM are then off, as in ARFlow's stage 1).
+        census_from_step: step of the switch from L1+SSIM to census; None = never.
+        smoothness_order: 1 or 2 (ARFlow: 2).
+        w_smooth: weight of the smoothness term.
+        edge_constant: ``α`` of the edge-aware weights ``exp(-α·|∇I|)``.
+        occlusion: mask occluded pixels (forward-backward check) out of the photometric term.
+        occlusion_from_step: step from which the occlusion mask is used.
+        occlusion_alpha1, occlusion_alpha2: the check's relative and absolute thresholds.
+        level_weights: photometric weight per output level, finest first (a level
+            under 3 pixels high or wide has none: :data:`~umvs.losses.flow_unsup.PHOTOMETRIC_MIN_SIZE`).
+        smooth_level_weights: smoothness weight per output level, finest first.
+        with_backward: also score the backward flow (image 2 from image 1) and average.
+    """
+
+    w_l1: float = 0.15
+    w_ssim: float = 0.85
+    w_census: float = 1.0
+    census_from_step: int | None = ARFLOW_STAGE1_STEP
+    smoothness_order: int = 2
+    w_smooth: float = 75.0
+    edge_constant: float = 10.0
+    occlusion: bool = True
+    occlusion_from_step: int = ARFLOW_STAGE1_STEP
+    occlusion_alpha1: float = 0.01
+    occlusion_alpha2: float = 0.5
+    level_weights: tuple[float, ...] = (1.0, 1.0, 1.0, 1.0, 0.0)
+    smooth_level_weights: tuple[float, ...] = (1.0, 0.0, 0.0, 0.0, 0.0)
+    with_backward: bool = True
+
+    def __post_init__(self):
+        if self.smoothness_order not in (1, 2):
+            raise ConfigError("smoothness_order", "1 or 2", self.smoothness_order)
+        for name in ("w_l1", "w_ssim", "w_census", "w_smooth", "edge_constant", "occlusion_alpha1", "occlusion_alpha2"):
+            if getattr(self, name) < 0:
+                raise ConfigError(name, "a non-negative number", getattr(self, name))
+        for name in ("level_weights", "smooth_level_weights"):
+            weights = getattr(self, name)
+            if len(weights) == 0 or any(w < 0 for w in weights):
+                raise ConfigError(name, "a non-empty list of non-negative weights, one per output level", list(weights))
