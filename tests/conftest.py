@@ -1,5 +1,7 @@
-"""Shared fixtures: one local Ray per test session (small object store, no
-dashboard), tiny synthetic datasets generated once per session, and one torch
+"""Shared fixtures, each built once per test session: one local Ray (small object
+store, no dashboard), one local head + worker cluster, the tiny synthetic dataset, and
+one run of the whole chain (``chain``) whose flow model, flow cache, checkpoints and
+label set the training, labelling, evaluation and pipeline tests read; and one torch
 thread for the model tests."""
 
 from __future__ import annotations
@@ -27,9 +29,10 @@ def pytest_collection_modifyitems(config, items):
     ``slow`` is set by hand. ``make test-fast`` runs the rest."""
     for item in items:
         module = item.path.name
-        if "ray_session" in getattr(item, "fixturenames", ()) or module in RAY_MODULES:
+        fixtures = getattr(item, "fixturenames", ())
+        if "ray_session" in fixtures or module in RAY_MODULES:
             item.add_marker(pytest.mark.ray)
-        if module in CLUSTER_MODULES:
+        if "cluster" in fixtures or module in CLUSTER_MODULES:
             item.add_marker(pytest.mark.cluster)
 
 
@@ -39,6 +42,9 @@ def ray_session():
     import ray
 
     os.environ.setdefault("RAY_TRAIN_V2_ENABLED", "1")
+    # The Ray Train controller polls its workers at this interval (default 2 s); each
+    # of the session's short runs would otherwise wait for the next poll to end.
+    os.environ.setdefault("RAY_TRAIN_HEALTH_CHECK_INTERVAL_S", "0.25")
     if not ray.is_initialized():
         ray.init(num_cpus=2, object_store_memory=RAY_OBJECT_STORE_BYTES, include_dashboard=False, log_to_driver=False)
     yield ray
@@ -53,6 +59,38 @@ def micro_data(tmp_path_factory):
     root = tmp_path_factory.mktemp("micro") / "data"
     synthetic.generate(synthetic.preset("micro"), root)
     return root
+
+
+@pytest.fixture(scope="session")
+def chain(ray_session, tmp_path_factory):
+    """``umvs demo --preset micro`` run once: every step of ``jobs/configs/micro.yaml``
+    (2 Ray Train workers per stage, labels on 2 Ray Data actors) on its own micro
+    dataset. The demo's outcome: ``steps`` (per step: ``checkpoint``, ``run_id``,
+    ``metrics``; the label step's ``label_set``; the flow step's ``flow_cache``),
+    ``evaluation``, ``tracking_uri``, ``parent_run_id``, ``table``; plus ``root`` (the
+    demo's folder) and ``printed`` (what it printed)."""
+    import contextlib
+    import io
+
+    from jobs import demo
+
+    root = tmp_path_factory.mktemp("chain") / "demo"
+    printed = io.StringIO()
+    with contextlib.redirect_stdout(printed):
+        outcome = demo.run(root, preset="micro")
+    return {**outcome, "root": root, "printed": printed.getvalue()}
+
+
+@pytest.fixture(scope="session")
+def cluster(tmp_path_factory):
+    """A local two-node cluster (a head and a worker node with resource ``node_b``,
+    each its own ``ray start`` on loopback), started once and stopped at the end.
+    Tests talk to it through driver subprocesses and the Jobs API only: the test
+    process may hold the session's other Ray."""
+    from cluster.local import LocalCluster
+
+    with LocalCluster(tmp_path_factory.mktemp("cluster")) as running:
+        yield running
 
 
 @pytest.fixture

@@ -206,11 +206,7 @@ def test_failed_start_ends_what_it_started(tmp_path):
 # -- a running cluster (head + worker) ---------------------------------------------------
 
 
-@pytest.fixture(scope="module")
-def cluster(tmp_path_factory):
-    """One head + one worker (resource node_b) for this module, stopped at its end."""
-    with LocalCluster(tmp_path_factory.mktemp("cluster")) as running:
-        yield running
+# ``cluster``: the session's head + worker (tests/conftest.py).
 
 
 def _driver(cluster: LocalCluster, code: str, env: dict | None = None, timeout_s: float = 90.0) -> subprocess.CompletedProcess:

@@ -1,6 +1,7 @@
 """``jobs/pipeline.py`` submitted through the Jobs API to a local two-node cluster
-(a head and a worker node as separate ``ray start`` processes on this machine): Ray
-Train places one worker per node, and the outputs land in the shared folder."""
+(the session's head and worker node, separate ``ray start`` processes on this
+machine): Ray Train places one worker per node, and the outputs land in the shared
+folder."""
 
 from __future__ import annotations
 
@@ -9,28 +10,26 @@ import json
 
 import yaml
 
-from cluster.local import LocalCluster
 from cluster.submit import submit
 from jobs.config import CONFIG_DIR
 
 
-def test_pipeline_job_on_two_node_cluster(micro_data, tmp_path):
+def test_pipeline_job_on_two_node_cluster(cluster, micro_data, tmp_path):
     config = yaml.safe_load((CONFIG_DIR / "micro.yaml").read_text())
     out = tmp_path / "shared"
     config.update(data=str(micro_data), out=str(out), name="multinode", steps=["flow", "pretrain", "label", "evaluate"])
     config_file = tmp_path / "micro_multinode.yaml"
     config_file.write_text(yaml.safe_dump(config))
 
-    with LocalCluster(tmp_path / "cluster") as cluster:
-        log = io.StringIO()
-        result = submit(
-            cluster.dashboard_url,
-            ["python", "-m", "jobs.pipeline", "--config", str(config_file)],
-            working_dir=".",
-            token=cluster.token,
-            timeout_s=600,
-            out=log,
-        )
+    log = io.StringIO()
+    result = submit(
+        cluster.dashboard_url,
+        ["python", "-m", "jobs.pipeline", "--config", str(config_file)],
+        working_dir=".",
+        token=cluster.token,
+        timeout_s=600,
+        out=log,
+    )
     assert result["status"] == "SUCCEEDED", result["logs_tail"]
     outcome = json.loads((out / "pipeline.json").read_text())
     assert set(outcome["steps"]) == {"flow", "pretrain", "label", "evaluate"}

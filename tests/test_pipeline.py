@@ -1,6 +1,7 @@
-"""The main job end to end at the micro preset: every step runs on the session's
-local Ray, every step is an MLflow run under the pipeline's parent run, the final
-table lists the three models, and a second run skips the finished steps."""
+"""The main job end to end at the micro preset (the session's ``chain``): every step
+runs on the session's local Ray, every step is an MLflow run under the pipeline's
+parent run, the final table lists the three models, and a second run skips the
+finished steps."""
 
 from __future__ import annotations
 
@@ -15,9 +16,8 @@ from jobs import demo
 from umvs.io.ply import read_ply
 
 
-def test_demo_micro_runs_the_whole_chain(ray_session, tmp_path, capsys):
-    outcome = demo.run(tmp_path / "demo", preset="micro")
-    printed = capsys.readouterr().out
+def test_demo_micro_runs_the_whole_chain(chain, capsys):
+    outcome, printed = chain, chain["printed"]
     steps = outcome["steps"]
     assert set(steps) == {"flow", "pretrain", "label", "posttrain", "supervised", "evaluate"}
 
@@ -31,7 +31,7 @@ def test_demo_micro_runs_the_whole_chain(ray_session, tmp_path, capsys):
         metrics = outcome["evaluation"][name]
         assert np.isfinite(metrics["depth/mean_abs"]) and metrics["cloud/num_points"] > 0
         assert np.isfinite(metrics["cloud/accuracy"]) and np.isfinite(metrics["ause"])
-    pipeline_out = tmp_path / "demo" / "pipeline"
+    pipeline_out = chain["root"] / "pipeline"
     clouds = sorted((pipeline_out / "predictions" / "posttrain").glob("*.ply"))
     assert clouds and len(read_ply(clouds[0])[0]) > 0
     label_files = sorted((pipeline_out / "labels").rglob("*.parquet"))
@@ -48,6 +48,7 @@ def test_demo_micro_runs_the_whole_chain(ray_session, tmp_path, capsys):
     assert posttrain.data.tags["umvs.pretrain_run"] == steps["pretrain"]["run_id"]
     assert posttrain.data.tags["umvs.label_run"] == steps["label"]["run_id"]
 
-    again = demo.run(tmp_path / "demo", preset="micro")
+    again = demo.run(chain["root"], preset="micro")
+    capsys.readouterr()
     assert all(again["steps"][name]["skipped"] for name in ("flow", "pretrain", "posttrain", "supervised"))
     assert json.loads((Path(pipeline_out) / "pipeline.json").read_text())["steps"]["flow"]["skipped"] is True

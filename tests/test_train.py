@@ -1,7 +1,10 @@
 """Training platform: every stage on a real local Ray (2 gloo workers) with a real
-MLflow store, resume by run name, recovery from a killed worker, strict configs."""
+MLflow store (RGB2Flow and the supervised stage: the session's ``chain``), resume by
+run name, recovery from a killed worker, strict configs."""
 
 from __future__ import annotations
+
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -43,27 +46,30 @@ def tiny_config(data_root, tmp_path, stage, name, **changes) -> TrainConfig:
     return preset("tiny_cpu", stage, **base)
 
 
+def test_flow_and_supervised_stages_on_two_workers(chain):
+    """The session chain's RGB2Flow and supervised stages: 2 Ray Train workers each."""
+    for name, weights in (("flow", "feature_pyramid_extractor."), ("supervised", "backbone.feature.")):
+        step = chain["steps"][name]
+        assert step["metrics"]["ddp/params_in_sync"] == 1.0 and step["metrics"]["step"] == 2, name
+        assert np.isfinite(step["metrics"]["train/total"]), name
+        state = load_checkpoint(Path(step["checkpoint"]).parent)
+        assert state["config"]["stage"] == name and state["epoch"] == 0
+        assert any(k.startswith(weights) for k in state["model"]), (name, sorted(state["model"])[:3])
+
+
 @pytest.fixture(scope="module")
-def flow_run(ray_session, micro_data, tmp_path_factory):
-    tmp = tmp_path_factory.mktemp("flow")
-    return train(tiny_config(micro_data, tmp, "flow", "flow0")), tmp
-
-
-def test_flow_stage_two_workers(flow_run):
-    result, tmp = flow_run
-    assert result.metrics["epoch"] == 1 and result.metrics["step"] == 6
-    assert result.metrics["ddp/params_in_sync"] == 1.0
-    state = load_checkpoint(result.checkpoint)
-    assert state["epoch"] == 1 and any(k.startswith("feature_pyramid_extractor.") for k in state["model"])
-    assert state["config"]["stage"] == "flow"
-
-
-def test_pretrain_with_on_the_fly_flows_and_mlflow(flow_run, micro_data):
-    flow, tmp = flow_run
+def pretrained(chain, micro_data, tmp_path_factory):
+    """Pre-training with flows from the chain's RGB2Flow computed on the fly (no cache),
+    2 epochs x 3 steps on 2 workers: the uninterrupted run the resume test matches."""
+    tmp = tmp_path_factory.mktemp("pretrain")
     config = tiny_config(
-        micro_data, tmp, "pretrain", "pre0", loss={"use_flow_depth": True}, flow_checkpoint=str(flow.checkpoint / "checkpoint.pt")
+        micro_data, tmp, "pretrain", "pre0", loss={"use_flow_depth": True}, flow_checkpoint=chain["steps"]["flow"]["checkpoint"]
     )
-    result = train(config)
+    return config, train(config), tmp
+
+
+def test_pretrain_with_on_the_fly_flows_and_mlflow(pretrained):
+    config, result, _ = pretrained
     assert result.metrics["ddp/params_in_sync"] == 1.0
     assert np.isfinite(result.metrics["train/fc/total"])  # L_fc ran, with RGB2Flow's flows
     assert "val/mean_abs" in result.metrics
@@ -83,20 +89,23 @@ def test_pretrain_with_on_the_fly_flows_and_mlflow(flow_run, micro_data):
     assert set(state) >= {"model", "optimizer", "scheduler", "epoch", "step", "config"}
 
 
-@pytest.mark.parametrize("stage", ["supervised", "semisupervised"])
-def test_reference_stages_two_workers(ray_session, micro_data, tmp_path, stage):
-    result = train(tiny_config(micro_data, tmp_path, stage, f"ref_{stage}", schedule={"epochs": 1}))
+def test_semisupervised_stage_two_workers(ray_session, micro_data, tmp_path):
+    result = train(tiny_config(micro_data, tmp_path, "semisupervised", "ref_semisupervised", schedule={"epochs": 1}))
     assert result.metrics["ddp/params_in_sync"] == 1.0
     assert np.isfinite(result.metrics["train/total"])
-    if stage == "semisupervised":
-        assert 0.0 <= result.metrics["train/labeled_ratio"] <= 1.0
+    assert 0.0 <= result.metrics["train/labeled_ratio"] <= 1.0
 
 
-def test_resume_continues_at_next_epoch_with_same_state(ray_session, micro_data, tmp_path):
-    whole = train(tiny_config(micro_data, tmp_path, "pretrain", "whole"))
-    first = train(tiny_config(micro_data, tmp_path, "pretrain", "split", schedule={"epochs": 1}))
+def test_resumed_run_with_a_killed_worker_ends_in_the_uninterrupted_state(pretrained, micro_data):
+    """Epoch 0, then a second call by the same run name resumes at epoch 1 in the same
+    MLflow run; a worker killed at step 4 restarts the group from the last
+    checkpoint. The end state equals the uninterrupted run's, bit for bit."""
+    config, whole, tmp = pretrained
+    changes = {"loss": {"use_flow_depth": True}, "flow_checkpoint": config.flow_checkpoint}
+    first = train(tiny_config(micro_data, tmp, "pretrain", "split", schedule={"epochs": 1}, **changes))
     assert first.metrics["epoch"] == 0
-    resumed = train(tiny_config(micro_data, tmp_path, "pretrain", "split"))
+    resumed = train(tiny_config(micro_data, tmp, "pretrain", "split", runtime={"crash_at_step": 4, "max_failures": 1}, **changes))
+    assert (tmp / "runs" / "split" / CRASH_MARKER).exists()
     assert resumed.metrics["epoch"] == 1 and resumed.metrics["step"] == 6
     assert resumed.run_id == first.run_id  # the same MLflow run continues
     a, b = load_checkpoint(whole.checkpoint), load_checkpoint(resumed.checkpoint)
@@ -104,13 +113,6 @@ def test_resume_continues_at_next_epoch_with_same_state(ray_session, micro_data,
         assert torch.equal(a["model"][key], b["model"][key]), key
     assert a["optimizer"]["state"][0]["step"] == b["optimizer"]["state"][0]["step"]
     assert a["scheduler"] == b["scheduler"]
-
-
-def test_killed_worker_recovers_from_last_checkpoint(ray_session, micro_data, tmp_path):
-    config = tiny_config(micro_data, tmp_path, "pretrain", "crash", runtime={"crash_at_step": 4, "max_failures": 1})
-    result = train(config)
-    assert (tmp_path / "runs" / "crash" / CRASH_MARKER).exists()
-    assert result.metrics["epoch"] == 1 and result.metrics["step"] == 6
 
 
 def test_unknown_key_and_wrong_type_rejected_before_workers(micro_data, tmp_path):
