@@ -7,8 +7,12 @@ thread for the model tests."""
 from __future__ import annotations
 
 import os
+from pathlib import Path
 
 import pytest
+
+#: The repository: the working folder a submitted job uploads.
+REPO = Path(__file__).resolve().parents[1]
 
 #: Object store of the test session's Ray: small, the tests move little data.
 RAY_OBJECT_STORE_BYTES = 200 * 1024**2
@@ -19,8 +23,8 @@ collect_ignore = ["mvs_cases.py"]
 
 
 #: Modules whose tests start Ray or a local cluster even without the fixtures below.
-RAY_MODULES = {"test_labeling.py", "test_pipeline.py"}
-CLUSTER_MODULES = {"test_cluster.py", "test_multinode.py"}
+RAY_MODULES = {"test_labeling.py"}
+CLUSTER_MODULES = {"test_cluster.py"}
 
 
 def pytest_collection_modifyitems(config, items):
@@ -62,23 +66,34 @@ def micro_data(tmp_path_factory):
 
 
 @pytest.fixture(scope="session")
-def chain(ray_session, tmp_path_factory):
-    """``umvs demo --preset micro`` run once: every step of ``jobs/configs/micro.yaml``
-    (2 Ray Train workers per stage, labels on 2 Ray Data actors) on its own micro
-    dataset. The demo's outcome: ``steps`` (per step: ``checkpoint``, ``run_id``,
-    ``metrics``; the label step's ``label_set``; the flow step's ``flow_cache``),
-    ``evaluation``, ``tracking_uri``, ``parent_run_id``, ``table``; plus ``root`` (the
-    demo's folder) and ``printed`` (what it printed)."""
-    import contextlib
+def chain(cluster, tmp_path_factory):
+    """``umvs demo --preset micro`` submitted once to the session's two-node cluster
+    through the Jobs API: every step of ``jobs/configs/micro.yaml`` (2 Ray Train
+    workers per stage, one per node; labels on 2 Ray Data actors) on its own micro
+    dataset. The pipeline's outcome (``pipeline.json``: ``steps`` with each step's
+    ``checkpoint``, ``run_id``, ``metrics``, the label step's ``label_set``, the flow
+    step's ``flow_cache``; ``evaluation``, ``tracking_uri``, ``parent_run_id``), plus
+    ``table`` (the final table), ``root`` (the demo's folder), ``printed`` (the job's
+    log) and ``job`` (what :func:`cluster.submit.submit` returned)."""
     import io
+    import json
 
-    from jobs import demo
+    from cluster.submit import submit
+    from jobs.pipeline import final_table
 
     root = tmp_path_factory.mktemp("chain") / "demo"
-    printed = io.StringIO()
-    with contextlib.redirect_stdout(printed):
-        outcome = demo.run(root, preset="micro")
-    return {**outcome, "root": root, "printed": printed.getvalue()}
+    log = io.StringIO()
+    job = submit(
+        cluster.dashboard_url,
+        ["python", "-m", "jobs.cli", "demo", "--preset", "micro", "--out", str(root)],
+        working_dir=str(REPO),
+        token=cluster.token,
+        timeout_s=900,
+        out=log,
+    )
+    assert job["status"] == "SUCCEEDED", job["logs_tail"]
+    outcome = json.loads((root / "pipeline" / "pipeline.json").read_text())
+    return {**outcome, "table": final_table(outcome), "root": root, "printed": log.getvalue(), "job": job}
 
 
 @pytest.fixture(scope="session")

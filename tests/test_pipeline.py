@@ -1,12 +1,13 @@
-"""The main job end to end at the micro preset (the session's ``chain``): every step
-runs on the session's local Ray, every step is an MLflow run under the pipeline's
-parent run, the final table lists the three models, and a second run skips the
-finished steps."""
+"""The main job end to end: ``umvs demo --preset micro`` submitted through the Jobs API
+to the session's two-node cluster (the session's ``chain``: a head and a worker node,
+separate ``ray start`` processes on this machine). Every step runs, Ray Train keeps
+the two workers' weights in sync across the nodes, every step is an MLflow run under
+the pipeline's parent run, the final table lists the three models, the outputs land
+in the shared folder, and a second run, on a local Ray, skips the finished steps."""
 
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
 import numpy as np
 import pyarrow.parquet as pq
@@ -16,31 +17,33 @@ from jobs import demo
 from umvs.io.ply import read_ply
 
 
-def test_demo_micro_runs_the_whole_chain(chain, capsys):
-    outcome, printed = chain, chain["printed"]
-    steps = outcome["steps"]
+def test_demo_micro_runs_the_whole_chain_on_two_nodes(chain, ray_session, capsys):
+    steps = chain["steps"]
     assert set(steps) == {"flow", "pretrain", "label", "posttrain", "supervised", "evaluate"}
+    for name in ("flow", "pretrain", "posttrain", "supervised"):
+        assert steps[name]["metrics"]["ddp/params_in_sync"] == 1.0, name
 
-    table = outcome["table"].splitlines()
+    table = chain["table"].splitlines()
     assert table[0].split()[:3] == ["model", "depth", "MAE"]
     rows = {line.split("  ")[0].strip() for line in table[1:]}
     assert rows == {"after pre-training (L'_ssp)", "after post-training (U-MVS)", "supervised reference"}
-    assert outcome["table"] in printed and "mlflow ui --backend-store-uri sqlite:///" in printed
+    assert chain["table"] in chain["printed"] and "mlflow ui --backend-store-uri sqlite:///" in chain["printed"]
 
     for name in ("pretrain", "posttrain", "supervised"):
-        metrics = outcome["evaluation"][name]
+        metrics = chain["evaluation"][name]
         assert np.isfinite(metrics["depth/mean_abs"]) and metrics["cloud/num_points"] > 0
         assert np.isfinite(metrics["cloud/accuracy"]) and np.isfinite(metrics["ause"])
     pipeline_out = chain["root"] / "pipeline"
+    assert (pipeline_out / "runs" / "micro-pretrain").is_dir()
     clouds = sorted((pipeline_out / "predictions" / "posttrain").glob("*.ply"))
     assert clouds and len(read_ply(clouds[0])[0]) > 0
     label_files = sorted((pipeline_out / "labels").rglob("*.parquet"))
     assert label_files and pq.read_table(label_files[0]).num_rows > 0
 
-    client = MlflowClient(outcome["tracking_uri"])
+    client = MlflowClient(chain["tracking_uri"])
     children = client.search_runs(
-        [client.get_run(outcome["parent_run_id"]).info.experiment_id],
-        filter_string=f"tags.`mlflow.parentRunId` = '{outcome['parent_run_id']}'",
+        [client.get_run(chain["parent_run_id"]).info.experiment_id],
+        filter_string=f"tags.`mlflow.parentRunId` = '{chain['parent_run_id']}'",
     )
     stages = {run.data.tags.get("umvs.stage") for run in children}
     assert {"flow", "pretrain", "posttrain", "supervised", "evaluate"} <= stages
@@ -51,4 +54,4 @@ def test_demo_micro_runs_the_whole_chain(chain, capsys):
     again = demo.run(chain["root"], preset="micro")
     capsys.readouterr()
     assert all(again["steps"][name]["skipped"] for name in ("flow", "pretrain", "posttrain", "supervised"))
-    assert json.loads((Path(pipeline_out) / "pipeline.json").read_text())["steps"]["flow"]["skipped"] is True
+    assert json.loads((pipeline_out / "pipeline.json").read_text())["steps"]["flow"]["skipped"] is True

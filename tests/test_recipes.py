@@ -7,6 +7,7 @@ checks hold for them. A new YAML is covered by adding the file."""
 from __future__ import annotations
 
 import copy
+import json
 from pathlib import Path
 
 import numpy as np
@@ -18,7 +19,7 @@ from jobs import pipeline as pipeline_job
 from jobs.common import flow_cache_changes, stage_config
 from jobs.config import CONFIG_DIR, PipelineConfig, load_pipeline_config
 from jobs.stage import run_stage
-from umvs.config import from_dict
+from umvs.config import from_dict, to_dict
 from umvs.data.datasets import DTU_LISTS, build_dataset
 from umvs.errors import ConfigError, DatasetFormatError, UMVSError
 from umvs.io.labelset import LabelSet
@@ -59,15 +60,36 @@ def micro_recipe(path: Path, backbone: str, data: Path, out: Path) -> dict:
         test_list=str(out / "test.txt"),
         stages=stages,
         label={**(recipe.get("label") or {}), "T": 2, "workers": 1},
-        evaluate={"num_views": 3, "mc_samples": 2, "fusion": {"min_consistent_views": 1, "confidence_threshold": 0.0}},
+        # MC-Dropout's U for AUSE once per backbone (the session chain has it too)
+        evaluate={
+            "num_views": 3,
+            "mc_samples": 2 if path.stem == "casmvsnet_dtu" else 0,
+            "fusion": {"min_consistent_views": 1, "confidence_threshold": 0.0},
+        },
     )
     return recipe
+
+
+#: The shrunk recipes this session has run and passed, by :func:`recipe_run`.
+RUN_RECIPES: set[str] = set()
+
+
+def recipe_run(pipeline: PipelineConfig) -> str:
+    """What a shrunk recipe runs: its config less its name, outputs and list files
+    (the same scans for every recipe)."""
+    fields = to_dict(pipeline)
+    for name in ("name", "experiment", "out", "train_list", "val_list", "test_list"):
+        fields.pop(name)
+    return json.dumps(fields, sort_keys=True)
 
 
 @pytest.mark.parametrize("backbone", BACKBONES)
 @pytest.mark.parametrize("path", CONFIGS, ids=[p.stem for p in CONFIGS])
 def test_every_recipe_runs_every_step_with_both_backbones(path, backbone, micro_data, ray_session, tmp_path, one_thread):
     pipeline = from_dict(PipelineConfig, micro_recipe(path, backbone, micro_data, tmp_path / "out"), source=str(path))
+    run = recipe_run(pipeline)
+    if run in RUN_RECIPES:
+        return  # shrunk, this YAML is a recipe already run (tiny_cpu and micro differ only in sizes the shrink sets)
     outcome = pipeline_job.run(pipeline)
     steps = outcome["steps"]
     assert set(steps) == set(pipeline.steps) - ({"supervised"} if not pipeline_job.has_ground_truth(pipeline) else set())
@@ -83,6 +105,8 @@ def test_every_recipe_runs_every_step_with_both_backbones(path, backbone, micro_
     assert labels.shape(labels.scenes[0])[0] == round(record["image_size"][0] * depth_scale(backbone))
     for name, metrics in outcome["evaluation"].items():
         assert np.isfinite(metrics["depth/mean_abs"]) and metrics["cloud/num_points"] > 0, (name, metrics)
+        assert np.isfinite(metrics["ause"]) if pipeline.evaluate.mc_samples else "ause" not in metrics, (name, metrics)
+    RUN_RECIPES.add(run)
 
 
 def test_dtu_presets_never_train_on_an_evaluation_scan(tmp_path):

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import mlflow
 import numpy as np
 import pytest
 import torch
@@ -16,6 +17,7 @@ from umvs.errors import ConfigError, MissingFileError
 from umvs.train.checkpoint import load_checkpoint
 from umvs.train.config import TrainConfig, preset
 from umvs.train.loop import CRASH_MARKER
+from umvs.train.tracking import _template_store, local_tracking_uri, mlflow_client, open_run
 from umvs.train.trainer import train
 
 #: Depth planes of the tiny test model (a multiple of the U-Net's stride 8).
@@ -135,3 +137,17 @@ def test_single_process_without_ray(micro_data, tmp_path):
     result = train(tiny_config(micro_data, tmp_path, "pretrain", "local", runtime={"workers": 0}, schedule={"epochs": 1}))
     assert result.checkpoint.name == "checkpoint_000000"
     assert load_checkpoint(result.checkpoint)["epoch"] == 0
+
+
+def test_a_new_sqlite_store_starts_from_the_cached_empty_store(tmp_path):
+    first = local_tracking_uri(tmp_path / "a")
+    run_id = open_run(first, "tests", "one", "pretrain", {"optim": {"lr": 0.5}})
+    template = _template_store()
+    assert template.is_file() and template.name.startswith(f"mlflow-{mlflow.__version__}")
+    client = mlflow_client(first)
+    assert client.get_run(run_id).data.params["optim.lr"] == "0.5"
+    default = client.get_experiment("0")
+    assert default.artifact_location == (tmp_path / "a" / "mlartifacts" / "0").resolve().as_uri()
+    mlflow_client(first)  # an existing store is left as it is
+    assert client.get_run(run_id).info.run_id == run_id
+    assert [e.name for e in mlflow_client(local_tracking_uri(tmp_path / "b")).search_experiments()] == ["Default"]

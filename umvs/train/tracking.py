@@ -7,7 +7,10 @@ Everything goes through ``MlflowClient`` with an explicit run id, so nothing dep
 MLflow's process-global "active run".
 
 Local default: a SQLite store with a project-local artifact folder
-(:func:`local_tracking_uri`); any tracking URI (an MLflow server) works the same.
+(:func:`local_tracking_uri`); any tracking URI (an MLflow server) works the same. A new
+SQLite store starts as a copy of an empty, migrated one kept per MLflow version in the
+user's cache (:func:`mlflow_client`): MLflow would otherwise run its schema migrations
+for every new store.
 """
 
 from __future__ import annotations
@@ -15,6 +18,8 @@ from __future__ import annotations
 import json
 import logging
 import os
+import shutil
+import sqlite3
 import tempfile
 import time
 from pathlib import Path
@@ -43,12 +48,61 @@ def local_tracking_uri(folder: str | os.PathLike) -> str:
     return f"sqlite:///{folder / 'mlflow.db'}"
 
 
+def mlflow_client(tracking_uri: str):
+    """An ``MlflowClient`` of ``tracking_uri``; a SQLite store that does not exist yet
+    is first created from the cached empty store (:func:`_template_store`)."""
+    from mlflow.tracking import MlflowClient
+
+    path = tracking_uri[len("sqlite:///") :]
+    if tracking_uri.startswith("sqlite:///") and path and "?" not in path and path != ":memory:":
+        _create_sqlite_store(Path(path).absolute())
+    return MlflowClient(tracking_uri)
+
+
+def _create_sqlite_store(db: Path) -> None:
+    """Put a copy of the empty migrated store at ``db`` unless a file is there. The
+    copy lands under a temp name and is hard-linked into place, so a store another
+    process created meanwhile is never overwritten; where that fails, MLflow creates
+    the store itself."""
+    if db.exists() or not db.parent.is_dir():
+        return
+    try:
+        template = _template_store()
+        with tempfile.TemporaryDirectory(dir=db.parent, prefix=".mlflow-") as tmp:
+            copy = Path(tmp) / db.name
+            shutil.copyfile(template, copy)
+            default_artifacts = (db.parent / "mlartifacts" / "0").as_uri()  # MLflow's Default experiment, beside the store
+            with sqlite3.connect(copy) as con:
+                con.execute("UPDATE experiments SET artifact_location = ? WHERE experiment_id = 0", (default_artifacts,))
+            con.close()
+            os.link(copy, db)
+    except (OSError, sqlite3.Error) as exc:
+        if not db.exists():
+            log.debug("no template MLflow store for %s (%s): MLflow creates it", db, exc)
+
+
+def _template_store() -> Path:
+    """An empty SQLite store with this MLflow version's schema, in ``$UMVS_CACHE_DIR``
+    (default ``~/.cache/umvs``), created once (temp name, then rename)."""
+    import mlflow
+    from mlflow.tracking import MlflowClient
+
+    cache = Path(os.environ.get("UMVS_CACHE_DIR") or Path.home() / ".cache" / "umvs")
+    template = cache / f"mlflow-{mlflow.__version__}-empty.db"
+    if template.is_file():
+        return template
+    cache.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(dir=cache, prefix=".mlflow-") as tmp:
+        fresh = Path(tmp) / template.name
+        MlflowClient(f"sqlite:///{fresh}").search_experiments()  # runs the migrations
+        os.replace(fresh, template)
+    return template
+
+
 def ensure_experiment(tracking_uri: str, name: str, artifact_root: str | None = None) -> str:
     """The experiment's id, creating it (with an explicit artifact location next to
     a SQLite store) when missing. Call it in the driver, before workers log."""
-    from mlflow.tracking import MlflowClient
-
-    client = MlflowClient(tracking_uri)
+    client = mlflow_client(tracking_uri)
     experiment = client.get_experiment_by_name(name)
     if experiment is not None:
         return experiment.experiment_id
@@ -63,9 +117,8 @@ def open_run(
     """The run id of the stage ``run_name``: an unfinished or finished run with that
     name is reused (resume), else a new one is created with ``params`` logged."""
     from mlflow.entities import Param, RunTag
-    from mlflow.tracking import MlflowClient
 
-    client = MlflowClient(tracking_uri)
+    client = mlflow_client(tracking_uri)
     experiment_id = ensure_experiment(tracking_uri, experiment)
     existing = client.search_runs(
         [experiment_id], filter_string=f"tags.`{TAG_RUN_NAME}` = '{run_name}' and tags.`{TAG_STAGE}` = '{stage}'", max_results=1
