@@ -2,28 +2,13 @@
 machine, as separate ``ray start`` processes (:class:`LocalCluster`). Its command line,
 ``python -m cluster.local up|status|down`` (``umvs cluster``), is :mod:`cluster.local_cli`.
 
-:meth:`LocalCluster.start` runs ``ray start --head`` and ``ray start --address …`` (the
-virtualenv's own ``ray``) in new sessions, waits until both nodes are alive, and records
-the cluster's ports, address, session ids and temp folder in ``<root>/cluster.json``;
-:meth:`LocalCluster.load` reads that record back (from another process) and
-:meth:`LocalCluster.stop` ends exactly those processes. ``ray stop`` is never used: it
-ends every Ray process on the machine, including other users' clusters and a test's
-in-process Ray.
-
-The worker node carries the custom resource ``node_b`` (``{"node_b": 1}``), so a task
-that asks for it runs on the second node; the head has no GPUs, as on the real
-cluster (``cluster/launcher/umvs-gpu.yaml``). Token authentication stays on: the cluster
-gets its own token in ``<root>/auth_token`` (or the file ``token_file`` names), and
-its nodes, drivers and job clients use that file (``RAY_AUTH_TOKEN_PATH``).
-
-Addresses: the dashboard (Jobs API) binds 127.0.0.1 only. Ray's gRPC servers (GCS,
-raylet, object manager) listen on every interface whatever ``--node-ip-address`` says,
-and Ray replaces a loopback node address by the machine's routable one; the token is
-what keeps others out of them.
-
-The Jobs API (``umvs submit``) needs the dashboard's dependencies (``ray[default]``);
-without them the cluster still runs drivers that connect with
-``ray.init(address=cluster.address)``, and :attr:`LocalCluster.jobs_api` is False.
+It records ports, address, session ids and temp folder in ``<root>/cluster.json``;
+:meth:`LocalCluster.stop` ends exactly those processes (never ``ray stop``, which ends
+every Ray process on the machine). The worker carries the custom resource ``node_b``
+and the head has no GPUs, as on the real cluster. Token authentication stays on
+(``<root>/auth_token``): Ray's gRPC servers listen on every interface, and the token is
+what keeps others out; the dashboard binds 127.0.0.1 only. Without ``ray[default]``
+there is no Jobs API (:attr:`LocalCluster.jobs_api` is False).
 """
 
 from __future__ import annotations
@@ -104,7 +89,6 @@ class ClusterStartError(UMVSError, RuntimeError):
     Args:
         what: which step failed, in words.
         log: the log file of that step.
-        tail: its last lines.
     """
 
     def __init__(self, what: str, log: str | os.PathLike | None = None, tail: str = ""):

@@ -6,7 +6,7 @@ pre-training, MC-Dropout pseudo-labels, post-training, the supervised reference,
 fusion and evaluation — on a local Ray cluster with a local MLflow store, and prints
 the comparison table and how to open MLflow.
 
-    umvs demo                       # what `make demo` runs (tiny_cpu, ~10 minutes on 2 cores)
+    umvs demo                       # what `make demo` runs (tiny_cpu)
     umvs demo --preset micro        # a one-minute smoke run
     umvs demo --data PATH           # the same chain on your own data (test layout)
 """

@@ -2,10 +2,8 @@
 ``label:`` section of a pipeline config is a :class:`LabelJobConfig`, checked when
 the file is read, before any worker starts.
 
-* :class:`LabelJobConfig` -- what the labels are (T, seed, ξ, cascade: the label set's
-  identity, as :class:`labeling.compute.LabelConfig`) and how the job runs them
-  (actors, their resources, items per call, logged samples);
-* :class:`LabelTracking` -- the job's MLflow run.
+:class:`LabelJobConfig` holds what the labels are (T, seed, ξ, cascade) and how the
+job runs them; :class:`LabelTracking` the job's MLflow run.
 
 Example:
     >>> config = LabelJobConfig(T=8, workers=2)
@@ -59,7 +57,7 @@ class LabelJobConfig:
         sample_images: scenes (of one run) whose first view is logged as PNGs.
 
     T, seed, xi and cascade make the labels (:meth:`label_config`); the others only
-    change how fast they come.
+    change how they are computed.
     """
 
     T: int = 20

@@ -2,29 +2,14 @@
 ``(scene, reference view)`` of a dataset and the driver commits the labels scene by
 scene into a Parquet label set (:mod:`umvs.io.labelset`).
 
-The flow of :func:`run_label_job`:
+:func:`run_label_job` checks everything before any worker starts or any file is
+written (checkpoint loads strictly, dataset opens, the output folder is empty, new, or
+a label set of the same identity), skips committed scenes and removes what a killed
+run left, runs ``map_batches(MCLabeler, ActorPoolStrategy)`` over the pending items
+sorted by scene, and commits each scene as soon as all its views are in. MLflow, with a
+tracking URI, gets one run per label set, found again by name on resume.
 
-1. check everything before any worker starts or any file is written: the checkpoint
-   (a path or an MLflow run) loads strictly into the backbone it names; the dataset
-   opens (every view's image and cam file found); the output folder is empty, new, or
-   a label set of the same identity (checkpoint hash, T, seed, ξ, model and data
-   settings) -- anything else raises and nothing is touched;
-2. resume: scenes the manifest lists with complete files are skipped; what a killed
-   run left (temp files, uncommitted scene folders) is removed;
-3. ``ray.data.from_items`` over the pending items (sorted by scene, so blocks and
-   batches follow scenes) → ``map_batches(MCLabeler, compute=ActorPoolStrategy(size=
-   workers))``: each actor loads the model once and labels its batches
-   (:mod:`labeling.compute`);
-4. the driver streams the rows (``iter_batches``), gathers them per scene, and commits
-   a scene as soon as all its views are in: its Parquet file through a temp name and a
-   rename, then the manifest, atomically. A job killed at any point leaves only
-   committed scenes and debris that step 2 removes;
-5. MLflow (with a tracking URI): one run per label set (found again by name on
-   resume), linked to the model's run; params, per-scene timing, throughput,
-   uncertainty histograms, sample PNGs, and the manifest as an artifact.
-
-Labels depend only on the checkpoint, the data and the label config (per-view seeds,
-one item per forward pass, fixed torch threads), so an interrupted and resumed job
+Labels depend only on the checkpoint, the data and the label config, so a resumed job
 writes the same bytes as an uninterrupted one.
 """
 

@@ -20,13 +20,7 @@ from umvs.models.pwcnet import PWCLite, PWCLiteConfig
 ONE_LEVEL = {"level_weights": (1.0,), "smooth_level_weights": (1.0,)}
 
 
-@pytest.fixture(autouse=True, scope="module")
-def single_thread():
-    """One intra-op thread: small ops run several times faster so on a shared CPU."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_thread")  # tests/conftest.py
 
 
 def _texture(height, width, margin=0, seed=0):

@@ -10,14 +10,7 @@ from umvs.errors import ConfigError, ShapeError
 from umvs.losses.flow_unsup import FlowLossConfig, unsupervised_flow_loss
 from umvs.models.pwcnet import Correlation, PWCLite, PWCLiteConfig, estimate_flow, full_resolution, normalize_features, upsample_flow
 
-
-@pytest.fixture(autouse=True, scope="module")
-def single_thread():
-    """One intra-op thread: these many small ops run several times faster so on a shared CPU."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_thread")  # tests/conftest.py
 
 
 @pytest.fixture(scope="module")

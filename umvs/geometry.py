@@ -82,8 +82,7 @@ def backproject(depth: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
     """Lift every pixel to its camera-frame 3-D point ``D(p) K^{-1} p``.
 
     Args:
-        depth: ``(B, H, W)``.
-        K: ``(B, 3, 3)``.
+        depth: ``(B, H, W)``; ``K``: ``(B, 3, 3)``.
 
     Returns:
         ``(B, 3, H, W)`` points in the camera frame.
@@ -103,8 +102,7 @@ def project(points: torch.Tensor, K: torch.Tensor) -> tuple[torch.Tensor, torch.
     """Pinhole projection of camera-frame points.
 
     Args:
-        points: ``(B, 3, N)`` in the camera frame.
-        K: ``(B, 3, 3)``.
+        points: ``(B, 3, N)`` in the camera frame; ``K``: ``(B, 3, 3)``.
 
     Returns:
         ``pixels (B, 2, N)`` and their depth ``z (B, N)``. Points with
@@ -199,13 +197,11 @@ def homography_warp(
     depth_hypotheses: torch.Tensor,
 ) -> torch.Tensor:
     """Plane-sweep warp of source features into the reference view: for every depth
-    hypothesis of every reference pixel, the source feature at that point's
-    projection (what MVSNet's variance cost volume is built from).
+    hypothesis of every reference pixel, the source feature at its projection.
 
     Args:
-        src_feature: ``(B, C, Hs, Ws)``.
+        src_feature: ``(B, C, Hs, Ws)``; ``K_src`` at ``(Hs, Ws)``.
         K_ref: ``(B, 3, 3)`` at the reference grid's resolution ``(H, W)``.
-        K_src: ``(B, 3, 3)`` at ``(Hs, Ws)``.
         ref_to_src: ``(B, 4, 4)``.
         depth_hypotheses: ``(B, D)`` fronto-parallel planes shared by all pixels
             (the reference grid is then ``(Hs, Ws)``), or ``(B, D, H, W)`` per pixel.

@@ -1,30 +1,13 @@
 """Torch datasets over the DTU training layout and the test layout.
 
-One item is a reference view plus the first ``num_views - 1`` source views that
-``pair.txt`` lists for it, in one scan (and, with ``light="all"``, one lighting
-condition). :class:`MVSDataset` reads both layouts of :mod:`umvs.io.layouts`:
+One item is a reference view plus the first ``num_views - 1`` source views of
+``pair.txt`` in one scan (and one lighting condition). Layouts: ``"dtu_train"``
+(MVSNet's DTU training set, cam intrinsics for 4x smaller images, seven lights,
+optional ``Depths/`` and ``Depths_raw/``) and ``"test"`` (DTU / Tanks&Temples: per
+scene ``images/``, ``cams/``, ``pair.txt``, optional ``depth_gt/``). Ground truth is
+optional everywhere.
 
-* ``"dtu_train"`` -- MVSNet's DTU training set: one shared ``Cameras/pair.txt`` and
-  ``Cameras/train/*_cam.txt`` whose intrinsics are for images 4x smaller than the
-  ``Rectified`` images; seven lights per view; ground truth in ``Depths/`` (1/4 scale)
-  and ``Depths_raw/`` (full resolution, CasMVSNet).
-* ``"test"`` -- the DTU / Tanks&Temples test layout: per scene ``images/``, ``cams/``
-  (intrinsics at image resolution) and ``pair.txt``; ground truth, where it exists,
-  in the project's ``depth_gt/`` extension at image resolution.
-
-Ground truth is optional everywhere: the self-supervised stages run with no depth file
-on disk. Every matrix a sample holds follows the project's conventions: ``K`` at the
-resolution of the tensor it goes with (rows 0 and 1 scale with the image, so a 1/4
-scale depth map is the full one subsampled ``[::4, ::4]``), ``world_to_cam`` as in the
-cam files.
-
-Example:
-    >>> from umvs.config import replace
-    >>> config = DatasetConfig(root="/data/dtu", layout="dtu_train", light="random")
-    >>> config.stage_scale_values()
-    (0.25,)
-    >>> replace(config, num_stages=3).stage_scale_values()
-    (0.25, 0.5, 1.0)
+Its config, :class:`~umvs.data.config.DatasetConfig`, lives in :mod:`umvs.data.config`.
 """
 
 from __future__ import annotations
@@ -102,8 +85,9 @@ class DatasetItem:
 class MVSDataset(Dataset):
     """Reference + source views of one layout, as dicts of tensors.
 
-    Construction checks the root, the layout, every scan's ``pair.txt`` and the cam
-    files and images the items need (errors name the file); images and ground truth
+    Construction checks the root, layout, ``pair.txt``, cam files and images (errors
+    name the file); images and ground truth are read per item. ``V = num_views``,
+    ``S = num_stages``, ``D = num_depths``,
     are read per item. ``V = num_views``, ``S = num_stages``, ``D = num_depths``,
     ``(H, W)`` the image size after resizing, ``(h, w) = ceil(H/4), ceil(W/4)``,
     ``(h_s, w_s)`` the size at stage scale ``s``.
@@ -125,21 +109,15 @@ class MVSDataset(Dataset):
     * ``"scene"`` str, ``"ref_view"`` int, ``"src_views"`` ``(V-1,)`` int64,
       ``"light"`` int (:data:`NO_LIGHT` in the test layout).
 
-    PyTorch's default ``DataLoader`` collate batches it (strings become lists, the
-    stage lists lists of batched maps); a batch needs equal image sizes.
+    Batches with the default ``DataLoader`` collate if image sizes are equal.
 
-    Ground truth sources. DTU training layout: ``depth_gt`` from ``Depths/`` (1/4
-    scale), else ``Depths_raw/``; the stages from ``Depths_raw/`` (at image size, or
-    DTU's 1600x1200 maps of 640x512 images), else ``Depths/``. Test layout:
-    ``depth_gt/`` at image size. A missing mask file means ``depth > 0``. Maps are
-    resampled to each size by nearest neighbour at the positions the K convention
-    gives: exact subsampling where the ratio is an integer (``[::4, ::4]``),
-    approximate where a stage is finer than its source map.
+    Ground truth: DTU training layout ``depth_gt`` from ``Depths/``, else
+    ``Depths_raw/`` (stages the other way round); test layout ``depth_gt/``. A missing
+    mask means ``depth > 0``. Maps are resampled by nearest neighbour at the positions
+    the K convention gives (exact ``[::4, ::4]`` for integer ratios).
 
-    Lighting: with ``light="random"`` the light of item ``i`` is drawn from the
-    lights every view of the item has on disk by a generator seeded with
-    ``(seed, epoch, i)``; call :meth:`set_epoch` each epoch (DataLoader workers copy
-    the dataset when an epoch starts, unless ``persistent_workers`` is set).
+    With ``light="random"`` item ``i``'s light is drawn with seed ``(seed, epoch, i)``;
+    call :meth:`set_epoch` each epoch.
     """
 
     def __init__(self, config: DatasetConfig):
@@ -330,11 +308,9 @@ def depth_hypotheses(camera: Camera, num_depths: int, interval_scale: float = 1.
     """``(D,)`` float64 depth hypotheses from a reference cam file.
 
     With only ``depth_min depth_interval`` in the file, MVSNet's
-    ``depth_min + i * depth_interval * interval_scale`` for ``i < num_depths``. When
-    the file also gives ``depth_num`` (and maybe ``depth_max``), its range
-    ``[depth_min, depth_max]`` is kept and divided into ``num_depths`` planes, so the
-    far end stays where the file puts it whatever ``num_depths`` is; ``interval_scale``
-    then stretches that spacing as well.
+    ``depth_min + i * depth_interval * interval_scale``. When the file also gives
+    ``depth_num`` (and maybe ``depth_max``), ``[depth_min, depth_max]`` is divided into
+    ``num_depths`` planes and ``interval_scale`` stretches that spacing.
 
     Example:
         >>> import numpy as np
@@ -377,9 +353,8 @@ def target_size(native_shape: tuple[int, int], config: DatasetConfig) -> tuple[i
 def resample_image(image: np.ndarray, height: int, width: int) -> np.ndarray:
     """Resize ``(H0, W0, C)`` to ``(height, width, C)`` consistently with scaling K's
     rows 0, 1: output pixel ``(u, v)`` samples the input at ``(u / sx, v / sy)``
-    (bilinear), after a Gaussian low-pass where it shrinks. (``cv2.resize`` uses
-    half-pixel centres instead, which shifts the image against K by ``(1/s - 1)/2``
-    pixels.)
+    (bilinear), after a Gaussian low-pass where it shrinks (``cv2.resize``'s half-pixel
+    centres would shift the image against K).
 
     Example:
         >>> ramp = np.tile(np.arange(4, dtype=np.float32), (2, 1))

@@ -11,23 +11,14 @@ reprojection, ref -> src -> ref:
 3. the pixel is *consistent* with that source where ``|p' - p| < max_reproj_error_px``
    (1 px) and ``|d' - D_r(p)| / D_r(p) < max_rel_depth_diff`` (0.01).
 
-A reference pixel is kept when it is consistent with at least ``min_consistent_views``
-sources (3), its confidence exceeds ``confidence_threshold`` (0.8 in MVSNet; 0 turns
-the test off) and, optionally, its certainty ``exp(-U)`` exceeds ``min_certainty``
-(the paper's filter of Eq. 12 applied to fusion; 0, the default, turns it off). Its
-depth is the mean of the reference depth and the consistent sources' ``d'``; it is
-lifted to world coordinates and coloured by the reference image. The clouds of all
-views are concatenated and written as binary PLY (``xyz float32, rgb uint8``, what
-DTU's evaluation reads) with :func:`umvs.io.ply.write_ply`, atomically.
+A pixel is kept when consistent with at least ``min_consistent_views`` sources, its
+confidence exceeds ``confidence_threshold`` and, optionally, its certainty ``exp(-U)``
+exceeds ``min_certainty`` (Eq. 12's filter; 0 turns a test off). Its depth is the mean
+of the reference and consistent ``d'``, coloured by the reference image; all views'
+points go to one binary PLY (``xyz float32, rgb uint8``, what DTU's evaluation reads).
 
-Depth maps may be smaller than the images (MVSNet's are 1/4): the cam files hold ``K``
-at the image resolution, and ``K`` is scaled to the depth map's by rows
-(:func:`umvs.geometry.scale_intrinsics`), so depth pixel ``(u, v)`` sits at image
-position ``(u / s_x, v / s_y)``, where its colour is sampled (bilinearly; exactly
-``image[::4, ::4]`` at 1/4).
-
-The predictions are read from :class:`umvs.io.predictions.PredictionLayout`; the
-settings are :class:`umvs.eval.config.FusionConfig`.
+Depth maps may be smaller than the images: ``K`` is scaled by rows, so depth pixel
+``(u, v)`` takes its colour at image position ``(u / s_x, v / s_y)``.
 """
 
 from __future__ import annotations
@@ -160,9 +151,7 @@ def fuse_scene(
 
     Args:
         test_root: the dataset in :class:`umvs.io.layouts.TestLayout` (images, cams, pair.txt).
-        scan: the scan (scene) name.
         predictions_root: the predictions in :class:`PredictionLayout`.
-        config: see :class:`FusionConfig`.
         ply_path: where to write the cloud; default :meth:`PredictionLayout.point_cloud`.
         write: write the PLY (``False``: only return the points).
 

@@ -8,21 +8,13 @@ A label set is a folder::
     scene=scan2/part-0.parquet
     ...
 
-Plain pyarrow + numpy (no torch, no Ray), like every other format of :mod:`umvs.io`;
-the labelling job (``labeling/``) writes it, the post-training dataset
-(:mod:`umvs.data.labels`) reads it. Every file is readable by tools that know nothing
-of this project:
-
-* ``pyarrow.parquet.read_table("scene=scan1/part-0.parquet")`` -- the 2-D maps are
-  Arrow's canonical ``arrow.fixed_shape_tensor`` (shape ``(h, w)``, row-major), so
-  ``table["depth"].combine_chunks().to_numpy_ndarray()`` is ``(N, h, w)`` float32;
-* ``pyarrow.parquet.read_table(root)`` / ``pandas.read_parquet(root)`` read the whole
-  set (hive partitioning: the folder's ``scene=`` and the files' dictionary-encoded
-  ``scene`` column agree), provided all scenes have the same ``(h, w)``; pandas gives
-  each map as a flat array, to reshape with the ``height`` / ``width`` columns.
+Plain pyarrow + numpy. The labelling job (``labeling/``) writes it and
+:mod:`umvs.data.labels` reads it; ``pyarrow.parquet.read_table(root)`` and
+``pandas.read_parquet(root)`` read it too (maps are ``arrow.fixed_shape_tensor``,
+row-major; all scenes must share ``(h, w)``).
 
 Columns of a scene file (rows sorted by ``ref_view``; maps ``(h, w)`` at the depth
-network's output resolution, 1/4 of the image for MVSNet):
+network's output resolution):
 
 ==================  ==========================  ==========================================
 column              type                        meaning
@@ -34,7 +26,8 @@ height, width       int32                       ``(h, w)`` of the maps
 depth               tensor<float32, (h, w)>     the pseudo label: mean of T MC samples
 uncertainty         tensor<float32, (h, w)>     ``U`` of Eq. 10 (epistemic + aleatoric)
 aleatoric_var       tensor<float32, (h, w)>     the mean aleatoric ``σ²`` over the samples
-certain_mask        tensor<uint8, (h, w)>       1 where ``exp(-U) > ξ`` (Eq. 11)
+certain_mask        tensor<uint8, (h, w)>       1 where ``exp(-U) > ξ`` (Eq. 11); uint8
+                                                because Arrow bit-packs bools
 xi                  float32                     the ``ξ`` of ``certain_mask``
 mean_aleatoric_var  float32                     mean of ``aleatoric_var`` over the map
 mean_uncertainty    float32                     mean of finite ``U`` over the map
@@ -46,18 +39,10 @@ view_seed           int64                       the seed of this view's dropout 
 checkpoint_hash     string                      SHA-256 of the model weights
 ==================  ==========================  ==========================================
 
-(The mask is ``uint8``, not ``bool``: Arrow packs booleans into bits, which a tensor
-view cannot address.)
-
-Commit protocol (resume and idempotence): a scene file is written under a temp name
-starting with ``.`` (which pyarrow's dataset discovery ignores) and renamed into
-place; then the manifest, rewritten atomically, records the scene with its row count
-and content checksum. A scene is *committed* when the manifest lists it and its file
-holds that many rows; anything else under ``scene=...`` is partial and
-:func:`remove_partial` deletes it. The checksum is SHA-256 over each row's
-``ref_view`` and map bytes (little-endian), rows sorted by ``ref_view`` -- the
-same labels give the same checksum whichever run, worker or batch made them.
-
+A scene is *committed* when the manifest lists it and its file holds that many rows;
+files are written under ``.``-prefixed temp names and renamed, and
+:func:`remove_partial` deletes anything else. The checksum depends only on the labels,
+not on which run, worker or batch made them.
 Example:
     >>> import tempfile
     >>> root = tempfile.mkdtemp()
@@ -474,15 +459,11 @@ def open_label_set(
 ) -> dict[str, Any]:
     """The manifest of the label set at ``root``, created when there is none.
 
-    Args:
-        root: the label set's folder; it must not exist, be empty, or hold a label
-            set of the same ``identity``.
+        root: must not exist, be empty, or hold a label set of the same ``identity``.
         identity: what makes two label sets the same (checkpoint hash, T, seed, ξ, data
-            ...); a different one raises :class:`LabelSetMismatchError` naming the
-            differing keys, and nothing is written.
+            ...); compared on resume.
         config: the label set's full config (stored; not compared).
-        info: further top-level manifest entries (checkpoint, MLflow run ids ...);
-            on resume they update the stored ones.
+        info: further top-level manifest entries; on resume they update the stored ones.
 
     Raises:
         LabelSetMismatchError: ``root`` holds a label set of another identity.
@@ -490,7 +471,7 @@ def open_label_set(
             label set.
     """
     root = Path(root)
-    identity = json.loads(json.dumps(identity, sort_keys=True))  # plain JSON values, as stored
+    identity = json.loads(json.dumps(identity, sort_keys=True))
     if root.exists() and not root.is_dir():
         raise DatasetFormatError(root, "a folder for the label set", found="a file")
     if (root / MANIFEST_FILE).is_file():
@@ -556,7 +537,7 @@ def remove_partial(root: str | os.PathLike, manifest: Mapping[str, Any]) -> list
     removed = []
     for entry in sorted(root.iterdir()):
         if _is_temp(entry.name) and entry.is_file():
-            removed.append(entry)  # a manifest temp file
+            removed.append(entry)
             entry.unlink()
             continue
         if not (entry.is_dir() and entry.name.startswith(SCENE_PREFIX)):
@@ -642,7 +623,7 @@ class LabelSet:
             raise MissingFileError(self.root / MANIFEST_FILE, f"scene {scene} in the label set", found="scenes " + ", ".join(self.scenes))
         return self.manifest["scenes"][scene]
 
-    def __getstate__(self):  # DataLoader workers get the manifest, not the decoded cache
+    def __getstate__(self):
         state = dict(self.__dict__)
         state["_cache"] = OrderedDict()
         return state

@@ -53,11 +53,9 @@ FINITE_SAMPLE_THRESHOLD = 0.999
 #: and it keeps ``K·T·X`` finite in float32 (a depth near 3e38 would overflow).
 MAX_DEPTH = 1e12
 
-#: ``log Σ²`` is clamped to ±this in Eq. 8's value (σ² in [4.5e-5, 2.2e4] for image
-#: errors of at most a few units), with the gradient passed straight through. Where the
-#: photometric error is exactly 0 (black background) Eq. 8 drives log Σ² to −∞; a hard
-#: clamp at ±30 there froze the head (zero gradient) while a later depth change put a
-#: real error under an exp(30) ≈ 1e13 weight: post-training's loss reached 4e4-4e8.
+#: ``log Σ²`` is clamped to ±this in Eq. 8's value, with the gradient passed straight
+#: through: where the error is 0 Eq. 8 drives log Σ² to −∞, and a hard clamp would
+#: freeze the head under a huge ``exp(-log Σ²)`` weight once an error appears.
 LOG_VAR_LIMIT = 10.0
 
 
@@ -79,7 +77,6 @@ def photometric_loss(
             (see :func:`downsample_views`).
         K: ``(B, V, 3, 3)`` at the depth's resolution.
         world_to_cam: ``(B, V, 4, 4)``.
-        config: weights and choices.
         log_var: ``(B, h, w)`` log Σ² of the aleatoric head, or None.
         sample_mask: ``(B,)`` bool; samples where it is False contribute nothing
             (used by the semi-supervised mix). None: all samples.
@@ -150,16 +147,13 @@ def downsample_views(images: torch.Tensor, K: torch.Tensor, scale: float, *, ant
     depth at ¼ resolution is full-resolution depth ``[::4, ::4]``), and ``K`` rows 0, 1
     are multiplied by ``scale``.
 
-    Bilinear area resizing (``F.interpolate``) would sample at ``(i + ½)/scale − ½``
-    instead, a 1.5-pixel shift at full resolution for ``scale = ¼``. Here the images
-    are (with ``antialias`` and ``scale < 1``) blurred with a centred separable tent of
-    radius ``floor(1/scale)`` — which does not move content — and then sampled at
-    ``i / scale``: plain slicing for integer ``1/scale``, bilinear sampling otherwise.
+    With ``antialias`` and ``scale < 1`` the images are first blurred with a centred
+    tent of radius ``floor(1/scale)``, which (unlike ``F.interpolate``'s area resize,
+    1.5 px off at ``scale = ¼``) does not move content.
 
     Args:
         images: ``(B, V, C, H, W)``.
         K: ``(B, V, 3, 3)`` at ``(H, W)``.
-        scale: e.g. ``0.25``.
 
     Returns:
         ``images (B, V, C, h, w)`` with ``h = floor((H − 1)·scale) + 1`` (likewise

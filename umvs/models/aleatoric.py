@@ -1,11 +1,8 @@
 """The aleatoric-uncertainty head (Eq. 8) and the backbone + head wrapper.
 
-:class:`AleatoricNet` is the paper's 6-layer CNN (table "Network structure of the
-6-layer CNN utilized to estimate aleatoric uncertainty"): five 3×3 conv+BN+ReLU
-layers with 16, 32, 128, 256, 32 channels and a final 3×3 convolution to one channel,
-predicting ``log Σ²`` per pixel from the reference image at the depth map's
-resolution. Eq. 8 weights the photometric error by ``½ exp(-log Σ²)`` and adds
-``½ log Σ²``; Eq. 10 adds the mean ``σ² = exp(log Σ²)`` to the MC variance.
+:class:`AleatoricNet` is the paper's 6-layer CNN (five 3×3 conv+BN+ReLU layers, then
+a 3×3 convolution to one channel) predicting ``log Σ²`` per pixel from the reference
+image at the depth map's resolution.
 
 :class:`UncertaintyMVS` pairs a depth backbone (MVSNet or CasMVSNet) with the head;
 its ``backbone`` attribute holds exactly the public network, so public checkpoints
@@ -57,15 +54,12 @@ class AleatoricNet(nn.Module):
 class UncertaintyMVS(nn.Module):
     """A depth backbone plus the aleatoric head.
 
-    ``forward(images, K, world_to_cam, depth_values, **kwargs)`` returns the
-    backbone's dict plus ``log_var (B, h, w)``: :class:`AleatoricNet` applied to the
-    reference image resized to the depth map's resolution ``(h, w)`` (area averaging
-    for integer factors, see :func:`umvs.models.modules.resize_image`).
+    ``forward`` returns the backbone's dict plus ``log_var (B, h, w)`` of the reference
+    image resized to the depth map's resolution.
 
     Attributes:
         backbone: :class:`~umvs.models.mvsnet.MVSNet` or
             :class:`~umvs.models.casmvsnet.CasMVSNet`.
-        aleatoric: :class:`AleatoricNet`.
     """
 
     def __init__(self, backbone: nn.Module, aleatoric: nn.Module):

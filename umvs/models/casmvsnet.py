@@ -1,59 +1,20 @@
 """CasMVSNet (cascade cost volumes) with Monte-Carlo Dropout in its first stage.
 
-``forward`` reads top-down:
+An FPN gives features at ¼, ½ and full resolution; stage 1 sweeps ``ndepths[0]``
+planes uniformly over the given range at ¼ resolution, and each later stage sweeps
+``ndepths[s]`` per-pixel hypotheses, ``ndepths[s] · ratio_s · interval`` wide, around
+the upsampled (detached) previous depth. MC-Dropout is only in stage 1's U-Net, as
+in the paper. ``interval`` is ``(d_max - d_min) / D`` of the given ``depth_values
+(B, D)``, so pass the cam file's full hypothesis list (e.g. D = 192 on DTU).
 
-1. :class:`FeatureNet` -- an FPN giving features at ¼, ½ and full resolution
-   (32, 16 and 8 channels);
-2. three stages, coarse to fine. Stage 1 sweeps ``ndepths[0]`` (48) planes spread
-   uniformly over the given hypothesis range at ¼ resolution; stage ``s > 1``
-   upsamples the previous stage's depth (detached) and sweeps ``ndepths[s]`` (32, 8)
-   per-pixel hypotheses centred on it, ``ndepths[s] · ratio_s · interval`` wide
-   (ratios 2, 1), at ½ and full resolution. Each stage builds a variance cost volume,
-   regularises it with its own 3D U-Net (:class:`~umvs.models.modules.CostRegNet`)
-   and regresses depth by soft-argmin with MVSNet's photometric confidence;
-3. MC-Dropout (Drop_6, Drop_7 of the paper's table, rate 0.5) only in stage 1's U-Net
-   ("the MC-Dropout layers are only activated on the first stage").
+For MC sampling, :meth:`CasMVSNet.trunk` runs once (all features, stage 1 down to
+its first dropout layer) and :meth:`CasMVSNet.head` runs per sample (stage 1's
+decoder, then stages 2-3, whose hypotheses follow the sampled depth).
 
-``interval`` is cascade-stereo's ``(d_max - d_min) / D`` of the given ``depth_values
-(B, D)``, so pass the full hypothesis list of the cam file (e.g. D = 192 on DTU), not
-48 planes. Unlike the public code it is taken per batch item, on the device.
-
-Split for MC sampling: :meth:`CasMVSNet.trunk` computes the features of every stage
-and stage 1's U-Net down to its first dropout layer once; :meth:`CasMVSNet.head`
-runs the rest -- stage 1's decoder (:meth:`CasMVSNet.stage1_head`), then stages 2
-and 3 in full (:meth:`CasMVSNet.refine`), since their hypotheses follow the sampled
-stage-1 depth.
-
-Checkpoint compatibility with cascade-stereo (alibaba, ``CasMVSNet/models/cas_mvsnet.py``
-and ``models/module.py``, ``arch_mode="fpn"``, ``share_cr=False``, ``cr_base_chs=[8, 8, 8]``)
----------------------------------------------------------------------------------------------
-Our parameter names are theirs, so ``{'model': state_dict}`` checkpoints load with
-``strict=True`` (:func:`umvs.models.load_backbone_checkpoint`). ``+bn`` stands for
-``bn.weight, bn.bias, bn.running_mean, bn.running_var, bn.num_batches_tracked``::
-
-    their key (= ours)                              block                       weight shape
-    feature.conv0.0 / .1 .conv.weight +bn           3->8, 8->8, k3               (8, 3 | 8, 3, 3)
-    feature.conv1.0 .conv.weight +bn                8->16, k5 s2                 (16, 8, 5, 5)
-    feature.conv1.1 / .2 .conv.weight +bn           16->16, k3                   (16, 16, 3, 3)
-    feature.conv2.0 .conv.weight +bn                16->32, k5 s2                (32, 16, 5, 5)
-    feature.conv2.1 / .2 .conv.weight +bn           32->32, k3                   (32, 32, 3, 3)
-    feature.out1.weight                             1x1, no bias (stage 1)       (32, 32, 1, 1)
-    feature.inner1.weight, .bias                    1x1 lateral from conv1       (32, 16, 1, 1)
-    feature.inner2.weight, .bias                    1x1 lateral from conv0       (32, 8, 1, 1)
-    feature.out2.weight                             3x3, no bias (stage 2)       (16, 32, 3, 3)
-    feature.out3.weight                             3x3, no bias (stage 3)       (8, 32, 3, 3)
-    cost_regularization.{i}.conv0.conv.weight +bn   Conv_0, C_i -> 8 (32/16/8)   (8, C_i, 3, 3, 3)
-    cost_regularization.{i}.conv1 .. conv6 +bn      as MVSNet's U-Net            (16, 8, 3, 3, 3) ...
-    cost_regularization.{i}.conv7.conv.weight +bn   Deconv3d module (.conv/.bn)  (64, 32, 3, 3, 3)
-    cost_regularization.{i}.conv9 / conv11 .conv +bn                             (32, 16 | 16, 8, 3, 3, 3)
-    cost_regularization.{i}.prob.weight             Conv_13, no bias             (1, 8, 3, 3, 3)
-
-``DepthNet`` of the public code has no parameters (its work is :func:`_stage` here);
-the dropout layers hold none either. Behavioural differences, none of which changes
-a key: the previous stage's depth is upsampled with this project's pixel-centre
-convention (stage pixel ``j`` samples the coarser map at ``j · h_coarse / h_fine``)
-instead of ``align_corners=False`` bilinear then trilinear (a quarter-pixel shift);
-features of all views are extracted in one batch; refinement is not offered.
+Parameter names are cascade-stereo's (``arch_mode="fpn"``, ``share_cr=False``), so
+its checkpoints load with ``strict=True``. Unlike it, the previous depth is
+upsampled with this project's pixel-centre convention (see :func:`upsample_depth`)
+and refinement is not offered.
 """
 
 from __future__ import annotations
@@ -192,8 +153,7 @@ class CasMVSNet(nn.Module):
         return self.head(self.trunk(images, K, world_to_cam, depth_values))
 
     def validate_inputs(self, images, K, world_to_cam, depth_values) -> None:
-        """Shape checks plus the value check of the hypotheses (reads values: one
-        device sync; ``forward`` calls it only if ``config.validate_inputs``)."""
+        """Shape checks plus the hypotheses' value check (one device sync)."""
         check_mvs_inputs(images, K, world_to_cam, depth_values, stride=self.stride)
         validate_depth_values(depth_values)
 

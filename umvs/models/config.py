@@ -46,9 +46,7 @@ CASMVSNET_STAGES = ("stage1", "stage2", "stage3")
 CASMVSNET_STAGE_STRIDES = (4, 2, 1)
 
 #: The resolution contract (:mod:`umvs.models.outputs`): the scales of each backbone's
-#: depth outputs relative to the input image, coarse to fine -- MVSNet's ``depth`` at ¼;
-#: CasMVSNet's ``stage1..3`` at ¼, ½, 1. The backbone classes carry theirs as
-#: ``stage_scales``.
+#: depth outputs relative to the input image, coarse to fine.
 STAGE_SCALES: dict[str, tuple[float, ...]] = {
     "mvsnet": (1.0 / MVSNET_FEATURE_STRIDE,),
     "casmvsnet": tuple(1.0 / stride for stride in CASMVSNET_STAGE_STRIDES),
@@ -145,11 +143,8 @@ class PWCLiteConfig:
             enter the flow estimator (not on the flow itself), or None (ARFlow has none).
         normalize_features: centre and scale the two images' features of each level by
             their joint mean and standard deviation before the cost volume (UFlow,
-            Jonschkowski et al. 2020; no parameters). ARFlow correlates the raw
-            features, whose scale drifts per level and during training; trained from
-            scratch on the default synthetic set, the normalised network reached 2.96×
-            below the zero-flow error after 200 supervised steps where ARFlow's reached
-            1.22× (``bench/stage_measurements.py`` measures the unsupervised case).
+            Jonschkowski et al. 2020; no parameters): ARFlow's raw features drift in
+            scale per level and during training (bench/RESULTS.md, "Flow training").
     """
 
     pyramid_channels: tuple[int, ...] = (16, 32, 64, 96, 128, 192)

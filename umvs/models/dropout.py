@@ -1,19 +1,10 @@
 """Monte-Carlo Dropout: a parameter-free dropout layer and the switches that control it.
 
-Three behaviours, chosen by the state of the model:
-
-* **training** (``model.train()``): ordinary element-wise dropout at ``rate``, as the
-  backbone is trained with dropout so that MC sampling is meaningful;
-* **inference / validation** (``model.eval()``): dropout is off, the layer is the
-  identity -- "the Monte-Carlo Dropout is frozen when predicting depth map";
-* **MC mode** (:func:`mc_mode`): every module in eval mode (BatchNorm uses its running
-  statistics and does not update them) and only the dropout layers on.
-
-Inside :func:`seeded_dropout` the masks are reproducible: the mask of sample ``t`` of
-batch item ``b`` in a layer depends only on ``(seed_b, t, layer name)``, not on how
-the samples are stacked into chunks or how many items share the batch. The MC
-sampler (:mod:`umvs.models.mc_dropout`) relies on this to prove that its shared-trunk
-fast path equals independent forward passes.
+``model.train()``: ordinary dropout at ``rate``; ``model.eval()``: identity;
+:func:`mc_mode`: every module in eval mode (BatchNorm on running statistics) and only
+the dropout layers on. Inside :func:`seeded_dropout` the mask of sample ``t`` of batch
+item ``b`` depends only on ``(seed_b, t, layer name)``, not on chunking or batch
+composition, which :mod:`umvs.models.mc_dropout` relies on.
 
 Example:
     >>> import torch.nn as nn
@@ -43,9 +34,8 @@ from umvs.errors import ConfigError, ShapeError
 
 
 class MCDropout(nn.Module):
-    """Element-wise dropout that MC mode can switch on while the model is in eval mode.
-
-    It has no parameters and no buffers, so adding it changes no ``state_dict`` key.
+    """Element-wise dropout that MC mode can switch on while the model is in eval mode
+    (no parameters or buffers, so no ``state_dict`` key).
 
     Args:
         rate: probability of zeroing an element, in ``[0, 1)``; kept elements are
@@ -134,7 +124,6 @@ def seeded_dropout(model: nn.Module, seed: int | Sequence[int], samples: Sequenc
         seed: one seed for all batch items, or one per item (e.g. per view, so a
             label does not depend on which views share its batch).
         samples: the MC sample indices stacked in the next forward passes.
-        batch_size: the batch size ``B`` of those passes.
     """
     seeds = _per_item_seeds(seed, batch_size)
     layers = dropout_layers(model)

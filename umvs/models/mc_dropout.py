@@ -1,31 +1,14 @@
 """Fast Monte-Carlo Dropout sampling (Eq. 10) that pays only for what dropout changes.
 
-The paper samples the network ``T = 20`` times with dropout on and names the 20×
-cost its first limitation. Dropout only changes what lies *below* the first dropout
-layer, so :func:`mc_sample` computes the rest once per input:
-
-* MVSNet -- features, homography warping, the variance cost volume and the 3D U-Net
-  encoder down to Conv_6 (Conv_4 with the extra dropout) are shared; Drop_6 ..
-  Conv_13, softmax and regression run per sample;
-* CasMVSNet -- the FPN features of all stages and stage 1's encoder are shared;
-  stage 1's decoder and stages 2-3 run per sample (their hypotheses follow the
-  sampled stage-1 depth).
-
-CasMVSNet's stages 2-3 are most of its forward, so its exact sampler costs several
-forwards. ``cascade="stage1"`` is the cheap alternative, an approximation: the ``T``
-samples stop after stage 1 (the only stage with dropout), stages 2-3 run once around
-the samples' mean stage-1 depth, and the epistemic variance is the stage-1 samples'
-variance upsampled to the final resolution. It is not equal to ``T`` full passes: the
-label is the refinement of the mean rather than the mean of refinements, and the
-variance is the one stage 1 hands to the refinement (an upper bound where stages 2-3
-would pull the samples together).
-
-The per-sample part runs for several samples at once, stacked along the batch
-dimension, in chunks sized to ``memory_budget_bytes``. Masks are seeded per
-``(seed, sample, layer)`` (:func:`umvs.models.dropout.seeded_dropout`), so chunking
-does not change results, and :func:`mc_sample_naive` -- ``T`` full forward passes
-with the same masks -- is the reference it is tested against. BatchNorm stays in
-eval mode; no autograd graph is built.
+Dropout only changes what lies below the first dropout layer, so :func:`mc_sample`
+computes the rest once per input (MVSNet: features, cost volume and U-Net encoder;
+CasMVSNet: all FPN features and stage 1's encoder) and runs the remainder per sample,
+stacked along the batch in chunks sized to ``memory_budget_bytes``. Masks are seeded
+per ``(seed, sample, layer)``, so chunking does not change results;
+:func:`mc_sample_naive` (``T`` full passes, same masks) is the reference it is tested
+against. ``cascade="stage1"`` is an approximation for CasMVSNet: the ``T`` samples stop
+after stage 1, stages 2-3 run once around their mean, and the stage-1 variance
+(upsampled) is the epistemic part.
 
 Example:
     >>> from umvs.models import build_model, MVSNetConfig
@@ -55,8 +38,8 @@ DEFAULT_SAMPLES = 20
 #: How :func:`mc_sample` treats a cascade's later stages (see the module docstring).
 CASCADE_MODES = ("full", "stage1")
 
-#: Memory for one chunk of stacked per-sample work: 2 GiB leaves room for the shared
-#: trunk on a 24 GB machine at 640×512×192 (MVSNet's head needs ~0.4 GB per sample).
+#: Memory for one chunk of stacked per-sample work (leaves room for the shared trunk on
+#: a 24 GB machine at 640×512×192).
 DEFAULT_MEMORY_BUDGET = 2 * 1024**3
 
 
@@ -101,7 +84,6 @@ def mc_sample(
     Args:
         model: :class:`~umvs.models.aleatoric.UncertaintyMVS`.
         images, K, world_to_cam, depth_values: as the backbone's ``forward``.
-        T: number of samples.
         seed: one seed, or one per batch item (e.g. per view, for labels that do not
             depend on batch composition); sample ``t``'s masks depend only on
             ``(seed, t, layer)``.
@@ -186,7 +168,7 @@ def _summarise(depths, confidences, aleatoric, return_samples) -> MCResult:
         mean=mean,
         epistemic_var=epistemic,
         aleatoric_var=aleatoric_var,
-        uncertainty=epistemic + aleatoric_var,  # Eq. 10
+        uncertainty=epistemic + aleatoric_var,
         confidence=confidences.mean(dim=0),
         samples=depths if return_samples else None,
     )
@@ -195,7 +177,7 @@ def _summarise(depths, confidences, aleatoric, return_samples) -> MCResult:
 def _refined_stage1(model, backbone, trunk, images, stage1_samples: torch.Tensor, return_samples: bool) -> MCResult:
     """``cascade="stage1"``: stages 2-3 once around the mean of the ``(T, B, h/4, w/4)``
     stage-1 samples; their variance, upsampled, is the epistemic part."""
-    from umvs.models.casmvsnet import upsample_depth  # the cascade's own upsampling convention
+    from umvs.models.casmvsnet import upsample_depth
 
     stage1_mean = stage1_samples.mean(dim=0)
     refined = backbone.refine(trunk, {"depth": stage1_mean}, num_samples=1)

@@ -1,19 +1,8 @@
 """Building blocks shared by the depth networks: conv+BN+ReLU blocks and the 3D U-Net
 (``CostRegNet``) with its Monte-Carlo Dropout layers.
 
-The attribute names are those of the public implementations, so that their
-checkpoints load with ``strict=True`` (see :mod:`umvs.models.mvsnet` and
-:mod:`umvs.models.casmvsnet` for the full key lists):
-
-* a conv block holds ``.conv`` (bias-free) and ``.bn``, as MVSNet_pytorch's
-  ``ConvBnReLU``/``ConvBnReLU3D`` and cascade-stereo's ``Conv2d``/``Conv3d`` wrappers;
-* MVSNet_pytorch's 3D deconvolutions are ``nn.Sequential(ConvTranspose3d, BatchNorm3d,
-  ReLU)`` (keys ``conv7.0.weight``, ``conv7.1.running_mean``), cascade-stereo's are a
-  module with ``.conv``/``.bn`` (keys ``conv7.conv.weight``, ``conv7.bn.running_mean``);
-  :class:`CostRegNet` builds either.
-
-Dropout layers (:class:`umvs.models.dropout.MCDropout`) have no parameters and no
-buffers, so they do not appear in a ``state_dict``.
+Attribute names follow the public implementations (MVSNet_pytorch, cascade-stereo) so
+their checkpoints load with ``strict=True``; dropout layers have no state.
 """
 
 from __future__ import annotations
@@ -107,24 +96,18 @@ class CostRegNet(nn.Module):
     prob      Conv 3, F=1             D   × H   × W (Conv_13)
     ========  ======================  ==============
 
-    The network is split at its first dropout layer so that MC sampling can compute
-    the deterministic part once: ``forward(x) == head(trunk(x))``.
-
-    * :meth:`trunk` -- everything above the first dropout layer; returns a dict of
-      the tensors the rest needs (batch ``B``).
-    * :meth:`head` -- the rest, for ``num_samples`` stacked samples: its outputs have
-      batch ``num_samples * B`` (sample-major, sample ``t`` is rows ``t*B:(t+1)*B``).
+    Split at its first dropout layer so MC sampling computes the deterministic part
+    once: ``forward(x) == head(trunk(x))``; :meth:`head` returns batch
+    ``num_samples * B``, sample-major (sample ``t`` is rows ``t*B:(t+1)*B``).
 
     Args:
-        in_channels: channels of the cost volume.
         base_channels: ``b`` above (8 in both public networks).
         dropout_rate: rate of Drop_6/Drop_7 (and drop4); ``None`` builds no dropout
             layers (CasMVSNet's stages 2 and 3).
         extra_dropout_quarter: add the authors' extra dropout after conv4.
         sequential_deconv: MVSNet_pytorch's ``Sequential`` deconvolutions (True) or
             cascade-stereo's ``.conv/.bn`` modules (False).
-        prob_bias: whether the last convolution has a bias (MVSNet_pytorch: yes,
-            cascade-stereo: no).
+        prob_bias: MVSNet_pytorch: True, cascade-stereo: False.
 
     Shapes: ``(B, in_channels, D, H, W) → (B, 1, D, H, W)``, ``D, H, W`` divisible by 8.
     """
@@ -195,8 +178,7 @@ class CostRegNet(nn.Module):
 
 
 def repeat_samples(x: torch.Tensor, num_samples: int) -> torch.Tensor:
-    """``(B, ...) → (num_samples * B, ...)``, sample-major (``x`` tiled ``num_samples``
-    times), keeping ``x``'s memory layout.
+    """``(B, ...) → (num_samples * B, ...)``, sample-major, keeping ``x``'s memory layout.
 
     Example:
         >>> repeat_samples(torch.tensor([[1.0], [2.0]]), 2).flatten().tolist()
@@ -208,9 +190,8 @@ def repeat_samples(x: torch.Tensor, num_samples: int) -> torch.Tensor:
 
 
 def preferred_layout(volume: torch.Tensor) -> torch.Tensor:
-    """The layout the 3D U-Net runs in: channels-last (NDHWC) on the CPU, where oneDNN
-    runs these 3-D (de)convolutions about twice as fast as on NCDHW tensors (measured
-    at 640x512, 96 planes); unchanged elsewhere."""
+    """Channels-last (NDHWC) on the CPU, where oneDNN runs 3-D (de)convolutions
+    faster; unchanged elsewhere."""
     if volume.device.type == "cpu" and volume.dim() == 5:
         return volume.contiguous(memory_format=torch.channels_last_3d)
     return volume
@@ -231,8 +212,6 @@ def add_shared(x: torch.Tensor, shared: torch.Tensor) -> torch.Tensor:
 
 
 # --------------------------------------------------------------------------- plane-sweep MVS pieces
-# Shared by MVSNet and CasMVSNet: input checks, the variance cost volume, soft-argmin
-# depth regression and MVSNet's photometric confidence.
 
 
 def check_mvs_inputs(
@@ -244,15 +223,15 @@ def check_mvs_inputs(
     stride: int,
     depth_multiple: int = 1,
 ) -> tuple[int, int, int, int, int]:
-    """Check the shapes of a network's inputs (cheap: no values are read).
+    """Check the shapes of a network's inputs (reads no values).
 
     Args:
         images: ``(B, V, 3, H, W)``, view 0 the reference, ``V >= 2``.
         K: ``(B, V, 3, 3)`` at image resolution.
         world_to_cam: ``(B, V, 4, 4)``.
         depth_values: ``(B, D)``.
-        stride: ``H`` and ``W`` must be multiples of it (feature stride × U-Net stride).
-        depth_multiple: ``D`` must be a multiple of it (MVSNet's U-Net halves ``D``).
+        stride: ``H`` and ``W`` must be multiples of it.
+        depth_multiple: ``D`` must be a multiple of it.
 
     Returns:
         ``(B, V, H, W, D)``.
@@ -314,20 +293,17 @@ def variance_volume(
     depth_hypotheses: torch.Tensor,
 ) -> torch.Tensor:
     """MVSNet's variance cost volume over ``V = 1 + len(src_features)`` views,
-    ``C = (1/V) Σ_i (F_i - F̄)² = mean(F_i²) - mean(F_i)²``, where the source features
-    are plane-swept into the reference view (:func:`umvs.geometry.homography_warp`).
+    ``C = mean(F_i²) - mean(F_i)²`` with sources plane-swept into the reference view.
 
     Args:
-        ref_feature: ``(B, C, H, W)``.
-        src_features: ``V-1`` tensors ``(B, C, H, W)``.
+        ref_feature: ``(B, C, H, W)``; ``src_features``: ``V-1`` of the same shape.
         K_ref: ``(B, 3, 3)`` at the features' resolution; ``K_src`` likewise per view.
         ref_to_src: ``V-1`` tensors ``(B, 4, 4)``.
         depth_hypotheses: ``(B, D)`` planes or ``(B, D, H, W)`` per pixel.
 
     Returns:
-        ``(B, C, D, H, W)``. Built in the features' precision with autocast off (pixel
-        coordinates in float16 would be off by up to half a pixel at 640 px);
-        accumulates in place when autograd is off, so it holds three volumes at most.
+        ``(B, C, D, H, W)``, built with autocast off (float16 pixel coordinates would
+        be off by up to half a pixel at 640 px).
     """
     num_views = 1 + len(src_features)
     num_depths = depth_hypotheses.shape[1]
@@ -352,9 +328,8 @@ def variance_volume(
 
 
 def reference_to_source(world_to_cam: torch.Tensor) -> torch.Tensor:
-    """``ref_to_src`` of every source view, ``(B, V, 4, 4) → (B, V-1, 4, 4)``, computed
-    with autocast off (a float16 matmul would round translations of hundreds of
-    scene units to a quarter unit)."""
+    """``ref_to_src`` of every source view, ``(B, V, 4, 4) → (B, V-1, 4, 4)``, with
+    autocast off (float16 would round large translations)."""
     with torch.autocast(device_type=world_to_cam.device.type, enabled=False):
         world_to_cam = _full_precision(world_to_cam)
         return relative_transform(world_to_cam[:, :1], world_to_cam[:, 1:])
@@ -368,8 +343,7 @@ def depth_regression(prob_volume: torch.Tensor, depth_values: torch.Tensor) -> t
         depth_values: ``(B, D)`` or ``(B, D, H, W)``.
 
     Returns:
-        ``(B, H, W)``, in full precision (autocast off: float16 would round depths of
-        hundreds of units to a quarter unit).
+        ``(B, H, W)`` in full precision (autocast off).
 
     Example:
         >>> prob = torch.zeros(1, 4, 1, 1); prob[0, 2] = 1.0
@@ -379,23 +353,19 @@ def depth_regression(prob_volume: torch.Tensor, depth_values: torch.Tensor) -> t
     with torch.autocast(device_type=prob_volume.device.type, enabled=False):
         prob_volume, depth_values = _full_precision(prob_volume), _full_precision(depth_values)
         if depth_values.dim() == 2:
-            # A batched matrix product: no (B, D, H, W) temporary.
             return torch.einsum("bd,bdhw->bhw", depth_values.to(prob_volume.dtype), prob_volume)
         return (prob_volume * depth_values).sum(dim=1)
 
 
 def photometric_confidence(prob_volume: torch.Tensor) -> torch.Tensor:
-    """MVSNet's photometric confidence: the probability mass of the 4 bins around the
-    regressed index ``i = floor(Σ_d P(d) · d_index)``, i.e. bins ``i-1 .. i+2`` (those
-    inside the volume).
+    """MVSNet's photometric confidence: the probability mass of bins ``i-1 .. i+2``
+    (those inside the volume) around ``i = floor(Σ_d P(d) · d_index)``.
 
     Args:
         prob_volume: ``(B, D, H, W)``.
 
     Returns:
-        ``(B, H, W)`` in ``[0, 1]``; computed without autograd, by gathering the 4 bins
-        (MVSNet_pytorch's 4-wide average pooling over D gives the same values at a
-        ``D/4``-fold cost).
+        ``(B, H, W)`` in ``[0, 1]``, without autograd.
 
     Example:
         >>> prob = torch.zeros(1, 8, 1, 1); prob[0, 3:5] = 0.5
@@ -428,7 +398,6 @@ def resize_image(image: torch.Tensor, size: tuple[int, ...]) -> torch.Tensor:
 
 
 def _upsampling_deconv(in_channels: int, out_channels: int) -> nn.ConvTranspose3d:
-    # kernel 3, padding 1, output_padding 1: exactly doubles each dimension.
     return nn.ConvTranspose3d(in_channels, out_channels, kernel_size=3, stride=2, padding=1, output_padding=1, bias=False)
 
 

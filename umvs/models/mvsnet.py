@@ -1,55 +1,16 @@
 """MVSNet with Monte-Carlo Dropout, the default backbone of U-MVS (Sec. 3.1).
 
-``forward`` reads top-down as the paper's backbone paragraph:
+``forward`` follows the paper's backbone: :class:`FeatureNet` (¼-resolution
+features), the variance cost volume, :class:`~umvs.models.modules.CostRegNet` with
+MC-Dropout, softmax + soft-argmin depth and photometric confidence, optionally
+:class:`RefineNet`. ``forward == head ∘ trunk``, split at the first dropout layer so
+the MC sampler (:mod:`umvs.models.mc_dropout`) runs the trunk once.
 
-1. :class:`FeatureNet` -- 8 convolutions, 32-channel features at ¼ resolution;
-2. the variance cost volume over the ``V`` views, built by plane-sweeping the source
-   features into the reference view (:func:`umvs.geometry.homography_warp`);
-3. :class:`~umvs.models.modules.CostRegNet` -- the 3D U-Net of the paper's table
-   "modified 3D U-Net in MVSNet", with MC-Dropout at Drop_6 and Drop_7 (rate 0.5) and,
-   if ``extra_dropout_quarter``, the authors' extra dropout after the ¼-scale encoder;
-4. softmax over depth, soft-argmin depth regression, MVSNet's photometric confidence;
-5. optionally :class:`RefineNet`.
-
-The network is split at its first dropout layer (:meth:`MVSNet.trunk` /
-:meth:`MVSNet.head`, ``forward == head ∘ trunk``) so that the MC sampler computes
-steps 1-3a once and only the rest ``T`` times (:mod:`umvs.models.mc_dropout`).
-
-Checkpoint compatibility with MVSNet_pytorch (xy-guo, ``models/mvsnet.py``)
----------------------------------------------------------------------------
-Our parameter names are theirs, so ``{'model': state_dict}`` checkpoints load with
-``strict=True`` (:func:`umvs.models.load_backbone_checkpoint`). ``+bn`` stands for
-``bn.weight, bn.bias, bn.running_mean, bn.running_var, bn.num_batches_tracked``;
-weight shapes are ``(out, in, k, k[, k])``, ``(in, out, k, k, k)`` for transposed
-convolutions::
-
-    their key (= ours)                          block                         weight shape
-    feature.conv0.conv.weight +bn               ConvBnReLU 3->8, k3           (8, 3, 3, 3)
-    feature.conv1.conv.weight +bn               ConvBnReLU 8->8, k3           (8, 8, 3, 3)
-    feature.conv2.conv.weight +bn               ConvBnReLU 8->16, k5 s2       (16, 8, 5, 5)
-    feature.conv3 / conv4 .conv.weight +bn      ConvBnReLU 16->16, k3         (16, 16, 3, 3)
-    feature.conv5.conv.weight +bn               ConvBnReLU 16->32, k5 s2      (32, 16, 5, 5)
-    feature.conv6.conv.weight +bn               ConvBnReLU 32->32, k3         (32, 32, 3, 3)
-    feature.feature.weight, .bias               Conv2d 32->32, k3, bias       (32, 32, 3, 3)
-    cost_regularization.conv0.conv.weight +bn   Conv_0 32->8                  (8, 32, 3, 3, 3)
-    cost_regularization.conv1 / conv2           Conv_1 8->16 s2, Conv_2       (16, 8 | 16, 3, 3, 3)
-    cost_regularization.conv3 / conv4           Conv_3 16->32 s2, Conv_4      (32, 16 | 32, 3, 3, 3)
-    cost_regularization.conv5 / conv6           Conv_5 32->64 s2, Conv_6      (64, 32 | 64, 3, 3, 3)
-    cost_regularization.conv7.0.weight, conv7.1.*   Deconv_7 64->32 (Sequential: deconv, BN)  (64, 32, 3, 3, 3)
-    cost_regularization.conv9.0.weight, conv9.1.*   Deconv_9 32->16           (32, 16, 3, 3, 3)
-    cost_regularization.conv11.0.weight, conv11.1.* Deconv_11 16->8           (16, 8, 3, 3, 3)
-    cost_regularization.prob.weight, .bias      Conv_13 8->1, bias            (1, 8, 3, 3, 3)
-    refine_network.conv1.conv.weight +bn        only with refine: 4->32       (32, 4, 3, 3)
-    refine_network.conv2 / conv3 +bn            32->32                        (32, 32, 3, 3)
-    refine_network.res.conv.weight +bn          32->1                         (1, 32, 3, 3)
-
-The dropout layers (``drop4``, ``drop6``, ``drop7``) hold no parameters, so they add
-no keys. Behavioural differences from MVSNet_pytorch, none of which changes a key:
-features of all views are extracted in one batch; the reference image fed to
-RefineNet is resized to the depth resolution and the depth normalised by the
-hypothesis range (as in the original TF MVSNet; MVSNet_pytorch's RefineNet calls a
-non-existent ``F.cat`` and never ran); its last block has no ReLU, so residuals can be
-negative (``res`` still holds ``conv`` + ``bn``).
+Parameter names are MVSNet_pytorch's (xy-guo), so its ``{'model': state_dict}``
+checkpoints load with ``strict=True``. Unlike MVSNet_pytorch, RefineNet gets the
+reference image resized to the depth resolution and depth normalised by the
+hypothesis range (as in TF MVSNet), and its last block has no ReLU so residuals can
+be negative.
 """
 
 from __future__ import annotations
@@ -78,9 +39,7 @@ from umvs.models.modules import (
 )
 
 #: Floats per full-resolution cost-volume voxel that :meth:`MVSNet.head` holds at its
-#: peak for one sample (Deconv_11's 8 channels, Shortcut_12's sum, the 1-channel cost,
-#: softmax, confidence temporaries): measured 47 MB per extra stacked sample at
-#: 320x256, 96 planes (491k voxels) on the CPU, i.e. 24.
+#: peak for one sample (see bench/RESULTS.md, "Memory").
 HEAD_FLOATS_PER_VOXEL = 24
 
 
@@ -210,12 +169,9 @@ class MVSNet(nn.Module):
         validate_depth_values(depth_values)
 
     def trunk(self, images, K, world_to_cam, depth_values) -> MVSNetTrunk:
-        """Steps 1-3a, everything above the first dropout layer (computed once per
-        input in MC sampling)."""
+        """Steps 1-3a, everything above the first dropout layer."""
         batch, views = check_mvs_inputs(images, K, world_to_cam, depth_values, stride=self.stride, depth_multiple=UNET_STRIDE)[:2]
-        # Step 1: features of all views in one batch, (B, V, C, H/4, W/4).
         features = self.feature(images.flatten(0, 1)).unflatten(0, (batch, views))
-        # Step 2: variance cost volume; K scaled to the feature resolution.
         K_feature = scale_intrinsics(K, 1.0 / FEATURE_STRIDE)
         ref_to_src = reference_to_source(world_to_cam)  # (B, V-1, 4, 4)
         volume = variance_volume(
@@ -227,7 +183,6 @@ class MVSNet(nn.Module):
             depth_values,
         )
         del features
-        # Step 3a: the U-Net down to its first dropout layer.
         return MVSNetTrunk(self.cost_regularization.trunk(volume), depth_values, images[:, 0])
 
     def head(self, trunk: MVSNetTrunk, num_samples: int = 1, *, return_prob_volume: bool = False) -> dict[str, torch.Tensor]:

@@ -1,13 +1,9 @@
 """The resolution contract of the depth networks.
 
-Every backbone declares its ``stage_scales`` (:data:`umvs.models.config.STAGE_SCALES`,
-torch-free; its class carries them as ``stage_scales``): the resolution of each of its
-depth outputs relative to the input image, coarse to fine -- MVSNet ``(0.25,)`` (its
-``depth``), CasMVSNet ``(0.25, 0.5, 1.0)`` (its ``stage1`` .. ``stage3``; the top-level
-``depth`` is the last). A map at scale ``s`` of ``(H, W)`` images is ``(H·s, W·s)`` and, in the
-project's pixel convention, equals the full-resolution map subsampled ``[::1/s, ::1/s]``;
-K scales row-wise with it. Losses, the flow cache, label sets, post-training and
-evaluation read their scales from here (by backbone name, so no model is needed).
+Every backbone declares its ``stage_scales``: the resolution of each depth output
+relative to the input image, coarse to fine -- MVSNet ``(0.25,)``, CasMVSNet
+``(0.25, 0.5, 1.0)``. A map at scale ``s`` of ``(H, W)`` images is ``(H·s, W·s)`` and
+equals the full-resolution map subsampled ``[::1/s, ::1/s]``; K scales row-wise with it.
 
 Example:
     >>> stage_scales("casmvsnet"), depth_scale("mvsnet"), flow_scale("casmvsnet")

@@ -1,43 +1,23 @@
 """RGB2Flow: PWC-Net in ARFlow's "PWC-Lite" design (forward and backward optical flow).
 
-U-MVS trains this network without labels on the (reference, source) pairs of the MVS
-dataset (stage 0, loss in :mod:`umvs.losses.flow_unsup`) and then uses its flows in the
-flow-depth consistency loss (Eq. 4-6).
+U-MVS trains it without labels on the MVS dataset's (reference, source) pairs
+(stage 0, :mod:`umvs.losses.flow_unsup`) and uses its flows in the flow-depth
+consistency loss (Eq. 4-6). Coarse to fine from 1/64 to ``output_level`` (1/4): upsample
+the flow, normalise both features (UFlow; ``normalize_features=False`` is ARFlow's
+PWC-Lite), warp image 2's, correlate ``(2·4+1)² = 81`` displacements, and add the
+residuals of the shared :class:`FlowEstimator` and :class:`ContextNetwork`.
 
-The network, coarse to fine (PWC-Net: Pyramid, Warping, Cost volume):
+Conventions:
 
-* :class:`FeaturePyramid` -- 6 levels of two 3×3 convs each (the first with stride 2),
-  16/32/64/96/128/192 channels, shared by both images.
-* At each decoded level, from the coarsest (1/64) down to ``output_level`` (1/4): the
-  flow of the coarser level is upsampled, the two images' features are normalised
-  together (:func:`normalize_features`, UFlow's; ``normalize_features=False`` is
-  ARFlow's plain PWC-Lite), image 2's are warped by the flow
-  (:func:`umvs.geometry.flow_warp`; zero outside, ARFlow pads with the border),
-  :class:`Correlation` builds a cost volume of ``(2·4+1)² = 81`` displacements, and
-  the *shared* :class:`FlowEstimator` and :class:`ContextNetwork` (dilations 1, 2, 4,
-  8, 16, 1) add two residuals to the flow.
-* The 1/4-resolution flows are upsampled ×4 (``upsample=True``).
-
-Conventions (read before using the outputs):
-
-* Images are ``(B, 3, H, W)`` in [0, 1], fed as they are (ARFlow and U-MVS divide by
-  255 and do not subtract a mean).
+* Images are ``(B, 3, H, W)`` in [0, 1], no mean subtracted.
 * A flow ``(B, 2, h, w)`` holds ``(u, v)`` = (column, row) displacements **in pixels of
-  its own resolution**: a 1/4-resolution flow is in 1/4-resolution pixels. Pixel ``p``
-  of image 1 matches image 2 at ``p + flow_fw(p)``; ``flow_bw`` maps image 2 to image 1.
-* Any ``H, W`` works, no padding: level ``l`` has ``ceil(H / 2^l)`` rows, and its pixel
-  ``i`` sits on full-resolution pixel ``2^l · i`` (stride-2 convs with padding 1), the
-  project's convention that 1/4-resolution maps are full-resolution ones sampled at
-  ``[::4, ::4]``. Flows are upsampled in that convention (:func:`upsample_flow`:
-  fine pixel ``x`` reads the coarse flow at ``x / factor``); ARFlow's
-  ``interpolate(align_corners=True)`` is off it by up to ``factor - 1`` fine pixels at
-  the far border.
-* Parameter names and shapes follow ARFlow's ``pwclite.py`` (``feature_pyramid_extractor``,
-  ``flow_estimators``, ``context_networks``, ``conv_1x1``), so a state dict of its
-  PWC-Lite should load with ``strict=True`` (checked against its source, not against a
-  released checkpoint; strip DataParallel's ``module.`` prefix first). Such weights
-  were trained on unnormalised features: load them with ``normalize_features=False``.
-
+  its own resolution**. Pixel ``p`` of image 1 matches image 2 at ``p + flow_fw(p)``;
+  ``flow_bw`` maps image 2 to image 1.
+* Any ``H, W`` works: level ``l`` has ``ceil(H / 2^l)`` rows and its pixel ``i`` sits on
+  full-resolution pixel ``2^l · i`` (:func:`upsample_flow` keeps that convention).
+* Parameter names follow ARFlow's ``pwclite.py``, so its PWC-Lite state dicts should
+  load with ``strict=True`` (strip ``module.``); load them with
+  ``normalize_features=False``.
 Example:
     >>> model = PWCLite(PWCLiteConfig())
     >>> out = model(torch.rand(1, 3, 64, 64), torch.rand(1, 3, 64, 64))
@@ -73,9 +53,7 @@ FEATURE_NORM_EPS = 1e-8
 class PWCLite(nn.Module):
     """RGB2Flow network: forward (and backward) flow of an image pair.
 
-    Both directions come from one batched pass: the pyramid runs once on
-    ``[image1; image2]`` and the decoder once on the pairs ``(1→2)`` and ``(2→1)``
-    stacked along the batch.
+    Both directions come from one batched pass over ``[image1; image2]``.
     """
 
     def __init__(self, config: PWCLiteConfig | None = None):
@@ -96,10 +74,8 @@ class PWCLite(nn.Module):
     def reset_parameters(self) -> None:
         """ARFlow's initialisation: He-normal weights (fan-in), zero biases.
 
-        PyTorch's default conv init shrinks the signal by about half per layer; with no
-        normalisation layer, the 1/64 features then differ between two images by ~1e-5
-        (biases dominate), the cost volumes carry nothing and both directions learn the
-        same bias-driven flow. He init keeps every level's features image-dependent.
+        Without normalisation layers, PyTorch's default init shrinks the signal per
+        layer until coarse features no longer depend on the image.
         """
         for module in self.modules():
             if isinstance(module, nn.Conv2d):

@@ -5,15 +5,9 @@ plain dict (YAML, MLflow params, Ray's ``train_loop_config``) and is rebuilt wit
 :func:`umvs.config.from_dict`, which rejects unknown keys and wrong types naming the
 key — in the driver, before any worker starts.
 
-Presets (:func:`preset`, the one registry of training recipes: a pipeline YAML names
-one): ``mvsnet_dtu`` and ``casmvsnet_dtu`` follow the paper and the authors' code (Adam
-1e-3 halved every 2 epochs; MVSNet 10+10 epochs, CasMVSNet 16+16; 640×512 input, 7
-views, 192 planes / 48-32-8; MVSNet's DTU split); ``tiny_cpu`` is the same recipe shrunk
-for a laptop CPU. A preset holds its datasets too (without ``root``: the pipeline sets
-it).
-
-The stage names (:data:`STAGES`) and the subsets the jobs need (:data:`DEPTH_STAGES`,
-:data:`FLOW_DEPTH_STAGES`) are defined here. Nothing here imports torch.
+Presets (:func:`preset`; a pipeline YAML names one): ``mvsnet_dtu`` and
+``casmvsnet_dtu`` follow the paper and the authors' code, ``tiny_cpu`` is the same
+recipe shrunk for a laptop CPU. Nothing here imports torch.
 
 Example:
     >>> cfg = preset("tiny_cpu", "pretrain")
@@ -57,9 +51,8 @@ class DataSection:
     """What a stage reads.
 
     Attributes:
-        train: the training dataset.
-        val: held-out scenes for validation (GT depth error where GT exists, only to
-            measure); ``None`` skips validation.
+        val: held-out scenes for validation (GT depth error where GT exists);
+            ``None`` skips validation.
         test: the evaluation set (test layout) that ``jobs.evaluate`` scores.
         flow_cache: a flow cache folder (stage 1); ``None`` computes flows on the fly
             with the RGB2Flow model of ``TrainConfig.flow_checkpoint``.
@@ -75,18 +68,12 @@ class DataSection:
     loader_workers: int = 0
 
 
-#: Adam's learning rate for stage 0 (ARFlow: 2e-4 on KITTI, 4e-4 on Sintel). The depth
-#: networks' 1e-3 was no faster here (1.25× against 1.26× at 300 steps) and is the rate
-#: at which supervised PWC-Lite training had not started to learn.
+#: Adam's learning rate for stage 0 (ARFlow: 2e-4 on KITTI, 4e-4 on Sintel).
 FLOW_LR = 3e-4
 
-#: RGB2Flow's outputs during stage 0. ARFlow upsamples every decoded flow ×4 and scores
-#: the 1/64..1/4 flows against images at strides 16..1; scoring each at its own
-#: resolution (PWC-Net's and UnFlow's multi-scale loss; ``upsample=False``) gives the
-#: coarse flows the wide basin of coarse images. From scratch on the default synthetic
-#: set, after 400 steps, flows beyond 6 quarter-pixels were at 2.4 px EPE (3.41× below
-#: zero flow overall); with ARFlow's scoring their error had barely moved (7.0 px) after
-#: 200-300. ``estimate_flow`` returns full-resolution flows either way.
+#: RGB2Flow's outputs during stage 0: each decoded flow scored at its own resolution
+#: (PWC-Net's multi-scale loss) rather than ARFlow's ×4-upsampled flows, which gives the
+#: coarse flows the wide basin of coarse images (bench/RESULTS.md, "Flow training").
 TRAIN_FLOW_UPSAMPLED = False
 
 
@@ -259,9 +246,8 @@ def preset(name: str, stage: str = "pretrain", **changes) -> TrainConfig:
         raise ConfigError("stage", "one of " + ", ".join(STAGES), repr(stage))
     config = dataclasses.replace(_PRESETS[name](stage), stage=stage)
     if stage == "flow":
-        # ARFlow trains PWC-Lite at a constant learning rate; the paper's halving every
-        # 2 epochs is the depth networks' schedule (and at the tiny preset's 36-item
-        # epochs it would cut the rate 16x within 300 steps).
+        # ARFlow trains PWC-Lite at a constant learning rate (the halving is the depth
+        # networks' schedule).
         config = dataclasses.replace(config, optim=dataclasses.replace(config.optim, lr=FLOW_LR, lr_decay=1.0))
     return replace(config, **changes) if changes else config
 
@@ -320,8 +306,6 @@ _TINY_MAX_SIZE = (160, 128)
 
 
 def _tiny_cpu(stage: str) -> TrainConfig:
-    # 3 views and 32 planes; the training layout's lights drawn at random, validation
-    # (and evaluation) on the test layout with every scan it holds.
     tiny_train = DatasetConfig(layout="dtu_train", light="random", num_views=3, num_depths=32, interval_scale=1.0, max_size=_TINY_MAX_SIZE)
     tiny_val = DatasetConfig(layout="test", num_views=3, num_depths=32, interval_scale=1.0, max_size=_TINY_MAX_SIZE)
     return TrainConfig(
@@ -331,9 +315,8 @@ def _tiny_cpu(stage: str) -> TrainConfig:
             mvsnet=MVSNetConfig(num_depths=32),
             flow=PWCLiteConfig(pyramid_channels=(8, 16, 24, 32, 48, 64), upsample=TRAIN_FLOW_UPSAMPLED),
         ),
-        # Census and the occlusion mask are ARFlow's late-training switches; a run of a
-        # few hundred steps never reaches them (and an occlusion mask switched on while
-        # both directions still agree marks every pixel occluded).
+        # ARFlow's late-training switches, never reached by a run of a few hundred
+        # steps (and an early occlusion mask marks every pixel occluded).
         loss=LossSection(flow=FlowLossConfig(census_from_step=None, occlusion=False)),
         schedule=ScheduleSection(epochs=2, batch_size=1, log_every=5, val_max_batches=4),
         runtime=RuntimeSection(workers=1, amp=False, threads_per_worker=1),

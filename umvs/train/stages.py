@@ -13,8 +13,7 @@ process or under Ray Train.
 * ``supervised`` -- smooth-L1 to ground truth (reference).
 * ``semisupervised`` -- ground truth on a fraction of the scenes, L'_ssp elsewhere.
 
-No stage that is self-supervised reads ground truth: their datasets are built with
-``load_gt=False`` (validation alone reads it, to measure).
+Self-supervised stages never read ground truth (only validation does).
 """
 
 from __future__ import annotations
@@ -215,12 +214,11 @@ class PosttrainTask(PretrainTask):
     def step(self, model, batch, global_step):
         seeds = (batch["index"] + global_step * 1_000_003).tolist() if "index" in batch else global_step
         images, K = augment_views(batch["images"], batch["K"], self.config.loss.augment, seeds)
-        # Depth from the augmented views; log Σ² from the clean reference, whose
-        # photometric error Eq. 8 weighs: read off a masked (black) rectangle, the head
-        # predicts the near-zero variance it learned on black background, and
-        # exp(-log Σ²) times the clean image's real error there blew the loss up to ~1e8.
+        # Depth from the augmented views; log Σ² from the clean reference, whose error
+        # Eq. 8 weighs (off a masked black rectangle the head would predict the
+        # near-zero variance of black background).
         outputs = self.predict(model, {**batch, "images": images, "K": K}, log_var_images=batch["images"])
-        stage1 = self.loss(outputs, self.with_flows(batch))  # photometric terms on the clean images
+        stage1 = self.loss(outputs, self.with_flows(batch))
         terms = self.label_loss(outputs, batch, stage1["total"])
         return {**terms, **{f"ssp/{k}": v for k, v in stage1.items()}}
 
@@ -315,7 +313,6 @@ class OnlyLabeledScenesHaveGT(Dataset):
         return len(self.dataset)
 
     def __getattr__(self, name: str):
-        # scans, items, config, provides_gt, ...: those of the wrapped dataset.
         if name == "dataset":
             raise AttributeError(name)
         return getattr(self.dataset, name)

@@ -92,11 +92,9 @@ class SyntheticConfig:
         ground_half_size_mm: the ground is the square ``|x|, |y| <= this``.
         object_spread_mm: object centres lie within this radius of the origin.
         texture_wavelength_mm: range of the texture's sinusoid wavelengths, drawn
-            log-uniformly with equal amplitudes (equal energy per octave, as in natural
-            images). The default reaches 160 mm, half the ground: with textures of 6-40 mm
-            the images at 1/4-1/8 resolution were nearly uniform, the photometric loss
-            had no basin for flows beyond ~6 quarter-pixels, and RGB2Flow learned them
-            much later (1.71× against 3.41× below the zero-flow EPE after 400 steps).
+            log-uniformly (equal energy per octave, as in natural images); up to half
+            the ground so coarse images keep texture for the flow loss
+            (bench/RESULTS.md, "Flow training").
         covisibility_rel_tol: depths agree (co-visibility) within this fraction.
         covisibility_stride: pixel stride of the 1/4-resolution depth used for pair.txt.
         eval_point_spacing_mm: about one stl point per spacing^2 of surface.

@@ -275,14 +275,13 @@ def write_test_scene(
     Args:
         views: the V views, in view-id order.
         depth_ranges: V ``(depth_min, depth_max)`` in source world units.
-        pairs: view selection over ids ``0..V-1``.
+        num_depths: ``depth_num`` of the cam files; ``depth_interval = (max - min) / (num - 1)``.
         num_depths: ``depth_num`` of the cam files; ``depth_interval = (max - min) / (num - 1)``.
         world_scale: world units are multiplied by this (translations and depths;
             ``K`` is unchanged), e.g. ``1000`` for metres -> the project's millimetres.
         image_format: ``None`` keeps PNG as ``.png`` and JPEG as ``.jpg`` byte for
             byte (anything else is decoded and written as ``.png``); ``".png"`` or
             ``".jpg"`` re-encodes images of the other kind.
-        metadata: importer-specific entries for import.json.
         overwrite: replace an existing scene folder instead of raising.
 
     Returns:
