@@ -218,5 +218,5 @@ def test_overfits_one_synthetic_sample():
 #: cascade-stereo's dlossw.
 STAGE_LOSS_WEIGHTS = {"stage1": 0.5, "stage2": 1.0, "stage3": 2.0}
 
-#: Steps of the overfit test (error falls ~10x by 50 steps, ~40x by 75).
-OVERFIT_STEPS = 80
+#: Steps of the overfit test: some margin over the ~50 it needs.
+OVERFIT_STEPS = 60
