@@ -1,18 +1,8 @@
-"""Connection helpers: turn what a user typed into the Jobs API's address, find the
-cluster's auth token, and check quickly that something Ray-like answers there.
+"""Connection helpers: resolve the Jobs API address, find the auth token, and check
+quickly (seconds, not a hang) that a Ray dashboard answers there.
 
-The Jobs API lives on the head node's dashboard HTTP port (8265 unless changed). A user
-may type it as ``http://127.0.0.1:8265``, ``127.0.0.1:8265``, ``https://head:8265``, or
-a Ray Client address ``ray://head:10001`` (then the dashboard's default port on the same
-host is meant). :func:`resolve_address` turns each into one ``http(s)://host:port`` URL;
-:func:`check_address` then connects with a short timeout and asks ``/api/version``, so an
-address that does not answer fails in seconds with a :class:`ClusterUnreachableError`
-naming the address and what was expected, instead of hanging.
-
-Token authentication (on by default in Ray 2.52+) needs the cluster's token on every
-request. :func:`resolve_token` looks where Ray itself looks (``RAY_AUTH_TOKEN``, the
-file named by ``RAY_AUTH_TOKEN_PATH``, ``~/.ray/auth_token``) after an explicit token or
-token file; :func:`auth_headers` makes the HTTP header of it.
+Token authentication is on by default in Ray 2.52+; :func:`resolve_token` looks where Ray
+itself looks, after an explicit token or token file.
 
 Example:
     >>> resolve_address("127.0.0.1:8265")
@@ -54,13 +44,7 @@ _SCHEMES = ("http", "https", "ray")
 
 
 class ClusterUnreachableError(UMVSError, ConnectionError):
-    """Nothing answers at a cluster address, or what answers is not a Ray Jobs API.
-
-    Args:
-        address: the address as resolved (``http://host:port``).
-        expected: what should have answered there, in words.
-        reason: what happened instead.
-    """
+    """Nothing answers at a cluster address, or what answers is not a Ray Jobs API."""
 
     def __init__(self, address: str, expected: str, reason: str):
         self.address = address
@@ -73,12 +57,7 @@ class ClusterUnreachableError(UMVSError, ConnectionError):
 
 
 class ClusterAuthError(UMVSError, PermissionError):
-    """The cluster answers but refuses this client's token (missing or wrong).
-
-    Args:
-        address: the address as resolved.
-        reason: what the cluster said, and how to get the right token.
-    """
+    """The cluster answers but refuses this client's token (missing or wrong)."""
 
     def __init__(self, address: str, reason: str):
         self.address = address
@@ -162,15 +141,9 @@ def auth_headers(token: str | None) -> dict[str, str]:
 def check_address(address: str | None, timeout_s: float = DEFAULT_TIMEOUT_S, *, token: str | None = None, probe_http: bool = True) -> dict:
     """Check that a Ray Jobs API answers at ``address``, within about ``timeout_s``.
 
-    First a TCP connect (refused or silent addresses fail here), then, with
-    ``probe_http``, ``GET /api/version`` sending ``token``: a Ray dashboard answers with
-    its version; a refused token, another server, or no answer raise.
+    A TCP connect, then (with ``probe_http``) ``GET /api/version`` sending ``token``.
+    ``timeout_s`` bounds the connect and the answer, each.
 
-    Args:
-        address: any form :func:`resolve_address` accepts.
-        timeout_s: limit for the connect and for the answer, each.
-        token: the cluster's auth token (see :func:`resolve_token`).
-        probe_http: ask ``/api/version`` after connecting.
 
     Returns:
         ``{"url": resolved URL, "ray_version": str or None, "seconds": float}``.

@@ -2,21 +2,9 @@
 
     python -m cluster.submit --address http://127.0.0.1:8265 -- python -m jobs.pipeline --config mvsnet_dtu
 
-The working folder (default: the current one) is uploaded to the cluster: Ray packs
-it honouring ``.gitignore`` and ``.rayignore`` (limit 512 MiB), so the virtualenv and
-outputs stay home. The address is checked first (:func:`cluster.address.check_address`):
-an address that does not answer fails within seconds. While the job runs its log is
-printed as it grows; the call returns when the job ends, and raises
-:class:`JobFailedError` (with the job's last log lines) unless it succeeded.
-
-Logs are followed by polling ``get_job_logs`` (every :data:`POLL_MIN_S` to
-:data:`POLL_MAX_S` seconds): one plain HTTP request at a time, no websocket, so a
-client behind a proxy sees the same thing and an interrupted follow can be resumed by
-the job id.
-
-Token authentication: the token is the one :func:`cluster.address.resolve_token` finds
-(``--token-file``, ``RAY_AUTH_TOKEN``, ``RAY_AUTH_TOKEN_PATH``, ``~/.ray/auth_token``)
-and is sent on every request.
+The working folder is uploaded honouring ``.gitignore`` and ``.rayignore`` (Ray's limit:
+512 MiB). Logs are followed by polling ``get_job_logs``, one plain HTTP request at a time
+(no websocket), so it works behind a proxy and an interrupted follow resumes by job id.
 """
 
 from __future__ import annotations
@@ -53,14 +41,7 @@ class JobSubmissionError(UMVSError, RuntimeError):
 
 
 class JobFailedError(JobSubmissionError):
-    """A submitted job ended in FAILED or STOPPED.
-
-    Args:
-        job_id: the submission id.
-        status: the final status.
-        message: Ray's message about the end (may be empty).
-        logs_tail: the job's last log lines.
-    """
+    """A submitted job ended in FAILED or STOPPED; carries the log's last lines."""
 
     def __init__(self, job_id: str, status: str, message: str, logs_tail: str):
         self.job_id = job_id
@@ -103,33 +84,22 @@ def submit(
     as it grows and wait for its end.
 
     Args:
-        address: the Jobs API (dashboard) address, any form of
-            :func:`cluster.address.resolve_address`.
-        entrypoint: the shell command, as one string or as a list of arguments
-            (quoted for the shell here).
-        working_dir: folder uploaded as the job's working folder (``.gitignore`` and
-            ``.rayignore`` respected); ``None``: nothing uploaded.
-        runtime_env: more of Ray's runtime environment (``env_vars``, ``pip``, …);
-            ``working_dir`` here wins over the argument.
-        follow: wait for the end, printing the log; otherwise return after submitting.
+        entrypoint: a shell command string, or a list of arguments (quoted here).
+        working_dir: uploaded as the job's working folder; ``None``: nothing uploaded.
+        runtime_env: more of Ray's runtime environment; its ``working_dir`` wins.
         timeout_s: with ``follow``, stop the job and raise after this many seconds.
-        job_id: the submission id to use (must be new on the cluster).
-        token, token_file: the cluster's auth token (default: Ray's own lookup).
-        connect_timeout_s: limit of the reachability check.
+        job_id: must be new on the cluster.
         entrypoint_num_cpus, entrypoint_num_gpus, entrypoint_resources: what the
-            driver process itself reserves (default: nothing, so it runs anywhere).
-        out: where the log goes (default: standard output).
+            driver itself reserves (default: nothing, so it runs anywhere).
 
     Returns:
         ``{"job_id", "status", "message", "logs_tail", "address"}``.
 
     Raises:
         ConfigError: empty entrypoint, bad working folder or runtime environment.
-        ClusterUnreachableError: nothing (or no Jobs API) answers at ``address``.
-        ClusterAuthError: the cluster refuses the token.
+        ClusterUnreachableError, ClusterAuthError: see :mod:`cluster.address`.
         JobSubmissionError: the Jobs API failed a request.
-        JobFailedError: the followed job ended FAILED or STOPPED.
-        JobTimeoutError: the followed job ran longer than ``timeout_s``.
+        JobFailedError, JobTimeoutError: the followed job failed, or outlived ``timeout_s``.
     """
     command = _entrypoint_text(entrypoint)
     env = _runtime_env(runtime_env, working_dir)
@@ -162,12 +132,7 @@ def submit(
 def follow_job(client, job_id: str, url: str, *, timeout_s: float | None = None, out: IO[str] | None = None) -> dict:
     """Print the job's log as it grows until it ends; return as :func:`submit` does.
 
-    Args:
-        client: a ``JobSubmissionClient`` of the cluster.
-        job_id: the submission id.
-        url: the cluster's address (for messages).
-        timeout_s: stop the job and raise :class:`JobTimeoutError` after this long.
-        out: where the log goes (default: standard output).
+    Raises :class:`JobTimeoutError` (after stopping the job) past ``timeout_s``.
     """
     out = sys.stdout if out is None else out
     deadline = None if timeout_s is None else time.monotonic() + timeout_s

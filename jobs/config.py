@@ -1,14 +1,11 @@
 """The pipeline config of ``jobs/``: one YAML file drives every stage of U-MVS.
 
-A :class:`PipelineConfig` names a training preset (``tiny_cpu``, ``mvsnet_dtu``,
-``casmvsnet_dtu``), the data folder, the output folder shared by all nodes, the MLflow
-store, the cluster resources, and per-stage overrides of the preset's
-:class:`~umvs.train.config.TrainConfig` (checked strictly, naming the key).
+Per-stage overrides of the preset's :class:`~umvs.train.config.TrainConfig` are checked
+strictly, naming the key.
 
-Data folder: a synthetic or DTU-like folder with ``dtu_train/`` (training layout),
-``test/`` (test layout, evaluated) and optionally ``eval/`` (DTU evaluation files); or a
-single test-layout folder (e.g. an import of your own images), which is then trained
-on (self-supervised: no ground truth needed) and evaluated.
+Data folder: one with ``dtu_train/``, ``test/`` and optionally ``eval/`` (DTU evaluation
+files); or a single test-layout folder, which is then trained on (self-supervised) and
+evaluated.
 
 Example:
     >>> cfg = from_dict(PipelineConfig, {"preset": "tiny_cpu", "stages": {"flow": {"schedule": {"epochs": 1}}}})
@@ -62,9 +59,7 @@ class EvaluateSection:
     """Evaluation of every trained depth model on the test layout.
 
     Attributes:
-        num_views: views per reference for prediction (5 as on DTU).
         mc_samples: MC-Dropout samples for the uncertainty U scored by AUSE (0: skip).
-        fusion: filtering and fusion.
         dtu: the DTU point-cloud metric (run where ``eval/`` files exist).
         scans: test scans to evaluate; ``None``: all.
     """
@@ -81,13 +76,9 @@ class PipelineConfig:
     """Everything ``jobs/`` needs.
 
     Attributes:
-        preset: the training preset.
-        data: the data folder (see the module docstring).
-        out: shared output folder: runs/ (checkpoints), flow_cache/, labels/,
-            predictions/, and the local MLflow store. On a cluster, a path every node
-            sees (NFS) or an object-store URI for ``runs/``.
+        out: shared output folder (runs/, flow_cache/, labels/, predictions/, the local
+            MLflow store): on a cluster, a path every node sees (NFS).
         mlflow_uri: tracking URI; ``None``: ``sqlite:///<out>/mlflow.db``.
-        experiment: MLflow experiment.
         name: prefix of run names (``<name>-flow``, ``<name>-pretrain``, ...).
         workers, gpus_per_worker, cpus_per_worker: Ray Train workers of every stage.
         train_list, val_list, test_list: scan lists (one scan a line) of the training,
@@ -97,7 +88,6 @@ class PipelineConfig:
             ``None``: the preset's. ``0`` trains without L_fc and so without RGB2Flow.
         steps: which steps the chain runs; a step needs the steps it reads from
             (:data:`STEP_NEEDS`), and L_fc needs ``flow``.
-        stages, label, evaluate: the steps' own settings.
     """
 
     preset: str = "tiny_cpu"

@@ -1,16 +1,11 @@
 """The work of one labelling worker: MC-Dropout over reference views, rows out.
 
-:class:`MCLabeler` is the callable class that Ray Data's ``map_batches`` runs in each
-actor of the pool: the constructor loads the model once (CPU or GPU) and opens the
-dataset; each call labels a batch of ``(scene, ref_view)`` items with
-:func:`label_sample` and returns them as plain columns. Nothing here imports Ray, so
-the single-process loop of the benchmark and the tests run the same code.
+:class:`MCLabeler` is the callable class Ray Data's ``map_batches`` runs in each actor.
+Nothing here imports Ray, so the benchmark's single-process loop runs the same code.
 
-Determinism: an item's dropout masks come from :func:`view_seed` of the label set's
-seed, the scene and the reference view -- not from batch composition or from which
-actor runs it -- and each item is sampled on its own (``B = 1``; the T samples are
-still stacked along the batch dimension by :func:`umvs.models.mc_sample`), with a fixed
-number of torch threads. A resumed job therefore writes the same bytes.
+Determinism: an item's dropout masks come from :func:`view_seed`, not from batch
+composition or actor, and each item is sampled on its own (``B = 1``) with a fixed
+number of torch threads, so a resumed job writes the same bytes.
 
 Example:
     >>> view_seed(0, "scan1", 3) == view_seed(0, "scan1", 3), view_seed(0, "scan1", 3) == view_seed(0, "scan1", 4)
@@ -51,8 +46,7 @@ class LabelConfig:
         T: MC-Dropout samples per view (the paper's 20).
         seed: the label set's seed; view seeds derive from it (:func:`view_seed`).
         xi: ``ξ`` of the certain mask ``exp(-U) > ξ`` (Eq. 11).
-        memory_budget_bytes: memory of one chunk of stacked MC samples (chunking does
-            not change results).
+        memory_budget_bytes: one chunk of stacked MC samples (does not change results).
         cascade: CasMVSNet's sampling, ``"full"`` (exact, every stage per sample) or
             ``"stage1"`` (approximate and several times cheaper: stage-1 samples,
             stages 2-3 once; :func:`umvs.models.mc_sample`).
@@ -92,8 +86,6 @@ def label_sample(
     Args:
         model: an :class:`~umvs.models.UncertaintyMVS` in eval mode on ``device``.
         sample: an :class:`~umvs.data.datasets.MVSDataset` sample (unbatched).
-        config: T, ξ and the memory budget.
-        seed: the view's seed (:func:`view_seed`).
 
     Returns:
         ``depth``, ``uncertainty``, ``aleatoric_var`` ``(h, w)`` float32 and
@@ -123,20 +115,14 @@ def label_sample(
 class MCLabeler:
     """One labelling worker (a Ray Data actor, or a plain object in one process).
 
-    Args:
-        model_name: ``"mvsnet"`` / ``"casmvsnet"``.
-        backbone_config: the backbone config as a dict.
-        state_dict: the whole :class:`~umvs.models.UncertaintyMVS` state (loads strictly).
-        dataset_config: the :class:`~umvs.data.datasets.DatasetConfig` as a dict.
-        label_config: the :class:`LabelConfig` as a dict.
-        use_gpu: run on ``cuda`` (Ray sets ``CUDA_VISIBLE_DEVICES`` per actor).
-        threads: torch CPU threads (fixed, for reproducible CPU arithmetic).
+    Configs come as plain dicts; ``state_dict`` is the whole
+    :class:`~umvs.models.UncertaintyMVS` state (loads strictly); ``threads`` is fixed
+    for reproducible CPU arithmetic.
 
-    ``__call__(batch)`` takes columns ``index`` (into the dataset's items), ``scene``,
-    ``ref_view``, ``view_seed`` and returns one row per item: those, plus
-    ``src_views (N, S)``, ``height``, ``width``, ``depth_min``, ``depth_max``, the
-    maps as bytes, ``seconds`` (compute time), ``worker`` (host:pid) and ``ready_at``
-    (the wall-clock time the worker finished loading).
+    ``__call__(batch)`` takes columns ``index``, ``scene``, ``ref_view``, ``view_seed``
+    and returns one row per item: those, plus ``src_views (N, S)``, ``height``,
+    ``width``, ``depth_min``, ``depth_max``, the maps as bytes, ``seconds``, ``worker``
+    (host:pid) and ``ready_at`` (when the worker finished loading).
     """
 
     def __init__(

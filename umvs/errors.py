@@ -21,14 +21,7 @@ class UMVSError(Exception):
 
 
 class DatasetFormatError(UMVSError, ValueError):
-    """A file or folder does not hold what its format says.
-
-    Args:
-        path: the offending file or folder.
-        expected: what should have been there, in words.
-        line: 1-based line number, where one applies.
-        found: what was there instead, in words (optional).
-    """
+    """A file or folder does not hold what its format says (``line``: 1-based)."""
 
     def __init__(self, path: str | os.PathLike, expected: str, line: int | None = None, found: str | None = None):
         self.path = str(path)

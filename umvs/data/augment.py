@@ -1,16 +1,8 @@
 """Augmentations for pseudo-label post-training (the ``τ_1, τ_j`` of Eq. 12).
 
-Photometric ops (:func:`augment_views`): brightness, contrast and saturation jitter,
-gamma, Gaussian noise and masking a random rectangle — per view, each view with its
-own ``torch.Generator`` seeded from ``(config.seed, sample seed, view)``, so a
-re-run gives identical images. None of them moves a pixel, so ``K`` stays as it is
-and the pseudo label needs no change.
-
-Geometric ops move pixels and therefore move ``K`` with them: :func:`crop_views`
-shifts ``cx, cy``; :func:`resize_views` scales rows 0, 1 of ``K`` under the project's
-convention (output pixel ``i`` is input coordinate ``i / scale``). The pseudo label
-and its uncertainty, which live at the depth's resolution, follow with
-:func:`crop_map` and :func:`resize_map`.
+Photometric ops (:func:`augment_views`) are seeded per view and move no pixel, so ``K``
+and the pseudo label stay as they are. Geometric ops move ``K`` with the pixels; the
+pseudo label and its uncertainty follow with :func:`crop_map` and :func:`resize_map`.
 
 Example:
     >>> images, K = torch.rand(3, 3, 16, 20), torch.eye(3).expand(3, 3, 3)
@@ -57,16 +49,12 @@ def augment_views(
     Args:
         images: ``(V, 3, H, W)`` or ``(B, V, 3, H, W)`` in [0, 1].
         K: ``(V, 3, 3)`` or ``(B, V, 3, 3)``; returned unchanged (no op moves pixels).
-        config: ranges.
-        seed: the sample's seed (e.g. its index in the epoch); for a batch either one
-            int (sample ``b`` then uses ``seed + b``) or one per sample. View ``v`` of a
-            sample with seed ``s`` draws from a generator seeded by
-            ``(config.seed, s, v)``: the same sample gives the same images whatever
-            batch it is in.
+        seed: the sample's seed; for a batch one int (sample ``b`` uses ``seed + b``)
+            or one per sample. View ``v`` draws from ``(config.seed, seed, v)``, so a
+            sample gives the same images whatever batch it is in.
 
     Returns:
-        ``(images, K)``: augmented images of the input's shape, dtype and device, in
-        [0, 1]; ``K`` itself.
+        ``(images, K)``: augmented images in [0, 1] of the input's shape; ``K`` itself.
     """
     batched = images.dim() == 5
     if (not batched and images.dim() != 4) or images.shape[-3] != 3:
@@ -206,7 +194,7 @@ def _augment_view(image: torch.Tensor, config: AugmentConfig, generator: torch.G
     low, high = config.gamma_range
     gamma = low + (high - low) * draws[3]
 
-    # a zero range skips its op, so that disabled ops leave the image bit-exact
+    # a zero range skips its op so disabled ops leave the image bit-exact
     if config.brightness > 0:
         image = (image * brightness).clamp(0, 1)
     if config.contrast > 0:

@@ -1,8 +1,5 @@
-"""The configs of the data pipeline: what a dataset reads (:class:`DatasetConfig`,
-for :mod:`umvs.data.datasets`) and how post-training augments it
-(:class:`AugmentConfig`, for :mod:`umvs.data.augment`). Plain dataclasses, no torch
-or OpenCV, so that reading a training or pipeline config does not import them; the
-data modules import them from here.
+"""The configs of the data pipeline: :class:`DatasetConfig` and :class:`AugmentConfig`.
+Plain dataclasses with no torch or OpenCV import, so reading a config stays light.
 
 Example:
     >>> from umvs.config import replace
@@ -55,25 +52,21 @@ class DatasetConfig:
     """What a :class:`~umvs.data.datasets.MVSDataset` reads and how.
 
     Attributes:
-        root: the dataset folder.
         layout: ``"dtu_train"`` (MVSNet's DTU training set) or ``"test"``.
         scans: scan (scene) names to use; ``None``: every scan found (or ``scan_list``).
         scan_list: a text file with one scan name a line (``#`` starts a comment),
             e.g. MVSNet's ``lists/dtu/train.txt``; exclusive with ``scans``.
         num_views: the reference plus ``num_views - 1`` source views (7 for training
             as in the paper, 5 for testing).
-        num_depths: depth hypotheses ``D`` (192 for MVSNet).
         interval_scale: multiplies the cam file's depth interval (1.06 is MVSNet's DTU
             training value; 1.0 uses the cam files as they are).
         light: ``"random"`` -- a light drawn per item and epoch from those on disk
             (training); ``"all"`` -- every light is its own item (MVSNet's enumeration);
             an int -- that light for every item (3 is DTU's standard light). The test
             layout has one image per view and ignores this field.
-        load_gt: load ground truth depth and mask where the files exist.
         num_stages: 1 (MVSNet) or more (cascade, 3 for CasMVSNet).
         stage_scales: image fractions of the stages, coarse to fine; ``None``: (0.25,)
             for one stage, (0.25, 0.5, 1.0) for three.
-        resize_to: ``(width, height)`` every image is resized to (K with it).
         max_size: ``(max_width, max_height)``: larger images are shrunk to fit, keeping
             their aspect ratio (exclusive with ``resize_to``).
         divisible_by: without ``resize_to``, both sides are then reduced to a multiple

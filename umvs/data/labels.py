@@ -39,14 +39,12 @@ class WithPseudoLabels(Dataset):
     * ``"certain_mask"`` ``(h, w)`` bool -- ``exp(-U) > ξ`` (Eq. 11) at the label set's ξ;
     * ``"index"`` int64 scalar tensor -- the sample's index in the dataset.
 
-    ``(h, w)`` is the depth resolution of the sample: its image size times the
-    finest stage scale of the dataset config (1/4 for MVSNet, full size for a
-    three-stage CasMVSNet config). Scenes are decoded on first use and kept in an
-    LRU of ``max_cached_scenes`` (per DataLoader worker).
+    ``(h, w)`` is the sample's depth resolution (image size times the finest stage
+    scale). Scenes are decoded on first use and kept in an LRU of ``max_cached_scenes``
+    per DataLoader worker.
 
-    Raises (at construction): :class:`MissingFileError` when some ``(scene,
-    ref_view)`` of ``dataset`` has no label (the message counts and names them).
-    Raises (per sample): :class:`ShapeError` when the label's ``(h, w)`` is not the
+    Raises :class:`MissingFileError` at construction when some ``(scene, ref_view)``
+    has no label, :class:`ShapeError` per sample when a label's size is not the
     sample's depth resolution.
     """
 
@@ -57,7 +55,9 @@ class WithPseudoLabels(Dataset):
         self._check_scale()
         missing = sorted({(item.scene, item.ref_view) for item in dataset.items if not self.labels.has(item.scene, item.ref_view)})
         if missing:
-            shown = ", ".join(f"{scene} view {view}" for scene, view in missing[:5]) + (f" (+{len(missing) - 5} more)" if len(missing) > 5 else "")
+            shown = ", ".join(f"{scene} view {view}" for scene, view in missing[:5]) + (
+                f" (+{len(missing) - 5} more)" if len(missing) > 5 else ""
+            )
             raise MissingFileError(
                 self.labels.root / MANIFEST_FILE,
                 f"a pseudo label for every (scene, reference view) of the dataset at {dataset.config.root}",

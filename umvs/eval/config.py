@@ -1,6 +1,5 @@
-"""Settings of the evaluation that a YAML config names: plain dataclasses, no torch or
-open3d, so that loading a job config does not import them. :class:`FusionConfig` is
-for :mod:`umvs.eval.fusion`, :class:`DTUMetricConfig` for :mod:`umvs.eval.pointcloud`.
+"""Evaluation settings: plain dataclasses with no torch or open3d import, so loading a
+job config stays light.
 
 Example:
     >>> FusionConfig(min_consistent_views=2).num_sources
@@ -32,7 +31,6 @@ class FusionConfig:
             test (and no confidence maps are needed).
         min_certainty: keep pixels with ``exp(-U)`` above this; 0 disables (no
             uncertainty maps needed).
-        progress: show a tqdm bar over the views (a log line per view is always written at INFO).
     """
 
     num_sources: int = 10
@@ -72,11 +70,8 @@ class DTUMetricConfig:
 
     Attributes:
         downsample_density: thinning spacing of the estimated cloud (scene units).
-        downsample: ``"radius"`` (DTU's), ``"voxel"`` (open3d) or ``"none"``.
         max_dist: distances below this count in the means.
         bbox_margin: margin around ``BB`` of the estimated points matched for completeness.
-        stl_in_obs_mask: also restrict the stl points to the observation mask.
-        seed: seeds the visiting order of radius thinning.
     """
 
     downsample_density: float = DTU_DOWNSAMPLE_DENSITY

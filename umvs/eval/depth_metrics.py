@@ -1,14 +1,7 @@
 """Depth-map errors against ground truth, in scene units and in depth-plane intervals.
 
-The valid pixels are those with ground truth (``gt > 0`` and finite) inside the
-optional ``mask``. Over them :func:`depth_errors` reports the mean / median absolute
-error, the RMSE and the percentage of pixels whose absolute error is below each
-threshold -- in scene units (DTU practice: 2, 4 and 8 mm) and, when the depth-plane
-``interval`` is given, in intervals (1, 2 and 3 planes), the two ways MVS papers
-report depth accuracy.
-
-A batch ``(B, H, W)`` is pooled: every valid pixel of every map counts once (the
-figures are per pixel, not a mean of per-map means).
+Valid pixels have ground truth (``gt > 0``, finite) inside the optional ``mask``. A batch
+``(B, H, W)`` is pooled: every valid pixel counts once (not a mean of per-map means).
 
 Example:
     >>> import numpy as np
@@ -57,7 +50,6 @@ def depth_errors(
     Args:
         pred: ``(H, W)`` or ``(B, H, W)`` predicted depth (numpy or torch).
         gt: same shape; ``<= 0`` or non-finite means "no ground truth".
-        mask: optional bool, same shape: only these pixels count.
         interval: the depth-plane spacing: a number, ``(B,)`` one per map, or an array
             of ``pred``'s shape; ``None`` leaves out the interval figures.
         thresholds: scene-unit thresholds, keys ``pct_within_{t:g}``.

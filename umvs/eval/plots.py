@@ -1,10 +1,8 @@
 """PNG renderings for reports: colour-mapped depth, error and uncertainty maps, a
 side-by-side panel per view, and the sparsification plot.
 
-Images are returned as ``uint8 (H, W, 3)`` RGB arrays; :func:`save_png` and
-:func:`plot_sparsification` write files through a temp name and a rename. Plots use
-matplotlib's Agg canvas directly (no pyplot, so no global backend is switched and
-nothing needs a display).
+Images are ``uint8 (H, W, 3)`` RGB arrays; files are written atomically. Plots use
+matplotlib's Agg canvas directly: no pyplot, so no global backend is switched.
 
 Example:
     >>> import numpy as np
@@ -124,7 +122,6 @@ def depth_panel(
             fusion filter); the others are :data:`INVALID_RGB`.
         depth_range: colour range of both depth tiles; default from the ground truth
             (or the prediction without it).
-        error_max: top of the error colour range (scene units).
 
     Returns:
         ``uint8 (h, k*w + (k-1)*PANEL_GAP_PX, 3)``.
@@ -175,8 +172,6 @@ def plot_sparsification(
             ``label -> result`` to compare several uncertainties. Each is drawn solid
             with its oracle dashed in the same colour and the random curve dotted; the
             legend gives AUSE.
-        path: the ``.png`` to write (atomically).
-        title: optional title.
     """
     named = {"uncertainty": results} if "curve" in results else dict(results)
     if not named:

@@ -1,13 +1,10 @@
 """DTU-style point-cloud metrics: accuracy, completeness and overall.
 
-What DTU's evaluation (the official MATLAB code and the Python ports used by MVS
-papers) computes, here step by step:
+What DTU's evaluation (the official MATLAB code and its Python ports) computes:
 
 1. The estimated cloud is thinned to a spacing of ``downsample_density`` (0.2 mm):
-   with ``downsample="radius"`` (the default, DTU's own ``reducePts``) points are
-   visited in a seeded random order and each kept point removes every other point
-   within that radius; ``"voxel"`` uses open3d's ``voxel_down_sample`` (faster, a
-   centroid per voxel, slightly different numbers); ``"none"`` keeps every point.
+   ``"radius"`` is DTU's own ``reducePts``; ``"voxel"`` is open3d's
+   ``voxel_down_sample`` (faster, slightly different numbers); ``"none"`` keeps all.
 2. **Accuracy**: the thinned points inside DTU's observation mask
    (:meth:`umvs.io.dtu_eval.ObsMask.contains`, voxels of ``ObsMask{N}_10.mat`` over
    its ``BB``) are matched to their nearest structured-light (stl) point; the mean of
@@ -21,9 +18,8 @@ papers) computes, here step by step:
    does filter them).
 4. **Overall** = (accuracy + completeness) / 2.
 
-Nearest neighbours come from scipy's ``cKDTree`` (exact, multi-threaded, and it stops
-searching at ``max_dist``), which gives the same distances as open3d's KD-tree in
-less time; open3d reads nothing here, the files are read with :mod:`umvs.io`.
+Nearest neighbours come from scipy's ``cKDTree``: exact, and it stops searching at
+``max_dist``.
 
 Example:
     >>> import numpy as np
@@ -84,10 +80,7 @@ def dtu_metrics(
     Args:
         points: ``(N, 3)`` estimated points in DTU's world frame.
         scan: the scan number (24) or name (``"scan24"``).
-        eval_root: DTU's evaluation folder (:class:`umvs.io.dtu_eval.DTUEvalLayout`):
-            ``ObsMask/ObsMask{N}_10.mat``, ``ObsMask/Plane{N}.mat``,
-            ``Points/stl/stl{N:03d}_total.ply``.
-        config: see :class:`DTUMetricConfig`.
+        eval_root: DTU's evaluation folder (:class:`umvs.io.dtu_eval.DTUEvalLayout`).
         name: how errors name the cloud (e.g. its file).
 
     Returns:
@@ -142,10 +135,9 @@ def cloud_to_cloud(points_a: Any, points_b: Any, max_dist: float = DTU_MAX_DIST)
 
 
 def downsample(points: Any, density: float, method: str = "radius", seed: int = 0) -> np.ndarray:
-    """Thin ``points (N, 3)`` to about one point per ``density`` (see the module
-    docstring for the methods). ``radius`` keeps a subset of the input with no two
-    kept points closer than ``density``, and every input point within ``density`` of
-    a kept one. Returns ``(M, 3)`` float64."""
+    """Thin ``points (N, 3)`` to about one point per ``density``; ``(M, 3)`` float64.
+    ``radius`` keeps no two points closer than ``density``, and every input point
+    within ``density`` of a kept one."""
     cloud = _check_points(points, "point cloud")
     if method == "none":
         return cloud

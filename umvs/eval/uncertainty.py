@@ -1,23 +1,15 @@
 """How well an uncertainty map ranks the true error: sparsification curves and AUSE.
 
-Remove the fraction ``f`` of pixels that the uncertainty ``U`` calls most uncertain
-and measure the error of the pixels that remain; plotted over ``f`` this is the
-*sparsification curve*. The *oracle* curve removes pixels by their true error instead
-and is the best any ranking can do. AUSE, the area between the two curves (trapezoid
-rule over ``f``), is 0 for an uncertainty that ranks pixels exactly as their error
-does, whatever its scale (Ilg et al., ECCV 2018; Poggi et al., CVPR 2020). The
-*random* curve is the expectation under a random ranking: constant, the error of all
-pixels; AURG, the area between the random and the uncertainty curve, is positive for
-an uncertainty better than chance.
+The *sparsification curve* is the error of the pixels left after removing the fraction
+``f`` that ``U`` calls most uncertain; the *oracle* curve removes by true error. AUSE,
+the area between them (trapezoid rule), is 0 for a perfect ranking whatever its scale
+(Ilg et al., ECCV 2018; Poggi et al., CVPR 2020). AURG, the area between the (constant)
+random curve and the uncertainty curve, is positive for better than chance.
 
-The error metric is a mean of a per-pixel quantity over the kept pixels: ``"mae"``
-(``|e|``), ``"rmse"`` (the square root of the mean of ``e^2``) or ``"bad"`` (the
-fraction of pixels with ``|e| > threshold``). Ties in ``U`` are handled exactly and
-deterministically: when a cut falls inside a group of equal uncertainty, the group
-contributes its mean, which is the expectation over every order within the group (so a
-constant ``U`` gives the random curve, not an artefact of pixel order). With
-``normalize=True`` both curves are divided by the error of all pixels (the value at
-``f = 0``), as in the literature, so AUSE is comparable across scenes.
+Ties in ``U`` are handled exactly: a cut inside a group of equal uncertainty takes the
+group's mean, the expectation over its orders (a constant ``U`` gives the random curve).
+``normalize=True`` divides the curves by the error of all pixels, so AUSE is comparable
+across scenes.
 
 Example:
     >>> import numpy as np
@@ -63,9 +55,8 @@ def sparsification(
         uncertainty: same size; larger means less certain.
         fractions: removed fractions in ``[0, 1)``, increasing; default
             :data:`DEFAULT_FRACTIONS`. ``round(f * N)`` pixels are removed, at least one kept.
-        metric: ``"mae"``, ``"rmse"`` or ``"bad"`` (needs ``threshold``).
-        threshold: the error above which a pixel is "bad" (scene units).
-        normalize: divide the curves by the error of all pixels.
+        metric: ``"mae"``, ``"rmse"`` or ``"bad"`` (fraction with ``|e| > threshold``,
+            scene units).
 
     Returns:
         ``fractions (F,)``, ``curve (F,)`` (by uncertainty), ``oracle (F,)`` (by true

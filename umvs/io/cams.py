@@ -37,16 +37,9 @@ from umvs.io.atomic import atomic_write_text
 
 @dataclasses.dataclass
 class Camera:
-    """One view's camera.
-
-    Attributes:
-        world_to_cam: ``(4, 4)`` extrinsic.
-        K: ``(3, 3)`` intrinsic at the resolution the file is meant for.
-        depth_min: the first depth hypothesis.
-        depth_interval: the spacing of hypotheses.
-        depth_num: number of hypotheses, when the file gives it.
-        depth_max_given: the last hypothesis, when the file gives it.
-    """
+    """One view's camera: ``world_to_cam (4, 4)``, ``K (3, 3)`` at the resolution the
+    file is meant for, and the depth hypotheses (``depth_num``, ``depth_max_given``:
+    ``None`` where the file omits them)."""
 
     world_to_cam: np.ndarray
     K: np.ndarray

@@ -19,8 +19,7 @@
   plus, where ground truth exists (our synthetic scenes), the project's extension
   ``{scan}/depth_gt/{vid:08d}.pfm`` and ``{scan}/depth_gt/{vid:08d}_mask.png``.
 
-:func:`detect_layout` tells the two apart. Only paths and discovery here; the readers
-are in their format modules.
+:func:`detect_layout` tells the two apart; the readers are in their format modules.
 
 Example:
     >>> TestLayout("/data").cam("scan1", 3).as_posix()
@@ -87,7 +86,7 @@ class DTUTrainLayout:
         return sorted(names, key=natural_key)
 
     def lights(self, scan: str, view: int) -> list[int]:
-        """Lighting indices present on disk for one view."""
+        """Lighting indices present on disk."""
         return [light for light in range(DTU_NUM_LIGHTS) if self.image(scan, view, light).is_file()]
 
     def standard_light(self) -> int:
@@ -158,7 +157,7 @@ class TestLayout:
         return scenes
 
     def views(self, scan: str) -> list[int]:
-        """View ids that have a cam file, sorted."""
+        """Sorted view ids that have a cam file."""
         cams = self.root / scan / "cams"
         if not cams.is_dir():
             raise DatasetFormatError(self.root / scan, "a cams/ folder (test layout)", found="no cams/ folder")

@@ -76,7 +76,7 @@ class PredictionLayout:
             return self.root / f"{scan}.ply"
 
     def views(self, scan: str) -> list[int]:
-        """View ids with a depth map on disk, sorted."""
+        """Sorted view ids with a depth map on disk."""
         folder = self.root / scan / "depth_est"
         if not folder.is_dir():
             raise MissingFileError(folder, "a folder of predicted depth maps {vid:08d}.pfm")

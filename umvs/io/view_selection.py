@@ -42,17 +42,8 @@ def angle_weight(theta_deg: np.ndarray) -> np.ndarray:
 
 
 def scores_from_points(points: np.ndarray, visible: np.ndarray, centers: np.ndarray, chunk: int | None = None) -> np.ndarray:
-    """Pairwise scores from sparse points.
-
-    Args:
-        points: ``(N, 3)`` world points.
-        visible: ``(V, N)`` bool, which views see which points.
-        centers: ``(V, 3)`` camera centres.
-        chunk: points per step (default: sized so the angle table stays small).
-
-    Returns:
-        ``(V, V)`` symmetric scores, zero on the diagonal.
-    """
+    """Pairwise scores ``(V, V)`` (symmetric, zero diagonal) from sparse points
+    ``(N, 3)``, their visibility ``(V, N)`` and the camera centres ``(V, 3)``."""
     points = np.asarray(points, dtype=np.float64)
     visible = np.asarray(visible, dtype=bool)
     num_views = len(centers)

@@ -30,9 +30,8 @@ def self_supervised_loss(
             ``"world_to_cam" (B, V, 4, 4)``; optionally ``"flow_fw"`` and ``"flow_bw"``
             ``(B, V-1, 2, h, w)`` at the depth's resolution (RGB2Flow). Without flows
             the loss is the photometric term alone.
-        photometric_cfg, flow_cfg: weights (λ is ``flow_cfg.weight``).
-        scale: resolution of the depth relative to the images: the stage's scale in
-            the model's resolution contract (:mod:`umvs.models.outputs`).
+        flow_cfg: λ is ``flow_cfg.weight``.
+        scale: resolution of the depth relative to the images (:mod:`umvs.models.outputs`).
         sample_mask: ``(B,)`` bool; samples where False contribute nothing.
 
     Returns:

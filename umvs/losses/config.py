@@ -1,13 +1,6 @@
-"""The configs of the losses, and the constants their defaults read: plain
-dataclasses, no torch, so that reading a training or pipeline config does not import
-it. The loss modules import them from here.
-
-* :class:`PhotometricConfig` -- L_pc / L'_pc (:mod:`umvs.losses.photometric`);
-* :class:`FlowDepthConfig` -- L_fc and λ (:mod:`umvs.losses.flow_depth`);
-* :class:`SelfTrainingConfig` -- L_uc (:mod:`umvs.losses.self_training`);
-* :class:`SupervisedConfig`, :class:`SemiSupervisedConfig` -- the references
-  (:mod:`umvs.losses.supervised`);
-* :class:`FlowLossConfig` -- RGB2Flow's unsupervised loss (:mod:`umvs.losses.flow_unsup`).
+"""The configs of the losses: plain dataclasses with no torch import, so reading a
+config stays light. :class:`PhotometricConfig` is L_pc / L'_pc, :class:`FlowDepthConfig`
+L_fc and λ, :class:`SelfTrainingConfig` L_uc, :class:`FlowLossConfig` RGB2Flow's loss.
 
 Example:
     >>> FlowDepthConfig().weight, SemiSupervisedConfig().supervised
@@ -64,11 +57,9 @@ class PhotometricConfig:
     ssim_c1: float = SSIM_C1
     ssim_c2: float = SSIM_C2
     smooth_edge_constant: float = 1.0  # weight = exp(-c · mean_c |∇I|)
-    # Divide depth by its mean before the smoothness term (Monodepth2). The authors'
-    # code uses raw depth; at 0.18 on millimetre depths that term outweighs the image
-    # terms on slanted surfaces and stalls training: 150 stage-1 steps on the default
-    # synthetic set left the depth error at 87.9 mm (from 88.1) with raw depth and
-    # brought it to 17.3 mm normalised (bench notes of issue 4). False: the authors' loss.
+    # Divide depth by its mean before the smoothness term (Monodepth2). On raw millimetre
+    # depth (the authors' loss, False) the term outweighs the image terms on slanted
+    # surfaces and stalls training (bench/RESULTS.md).
     smooth_normalise_depth: bool = True
     use_aleatoric: bool = True  # apply Eq. 8 whenever log_var is given
     aleatoric_log_var_weight: float = 1.0  # Eq. 8: ½ log Σ² (authors' code: 0.1)
@@ -167,15 +158,10 @@ class FlowLossConfig:
     """Weights of the unsupervised flow loss; the defaults are ARFlow's (KITTI raw).
 
     Attributes:
-        w_l1, w_ssim: photometric weights before ``census_from_step``.
         w_census: photometric weight of the census loss from ``census_from_step`` on
-            (L1 and SSIM are then off, as in ARFlow's stage 1).
-        census_from_step: step of the switch from L1+SSIM to census; None = never.
-        smoothness_order: 1 or 2 (ARFlow: 2).
-        w_smooth: weight of the smoothness term.
+            (L1 and SSIM are then off, as in ARFlow's stage 1); None = never.
         edge_constant: ``α`` of the edge-aware weights ``exp(-α·|∇I|)``.
         occlusion: mask occluded pixels (forward-backward check) out of the photometric term.
-        occlusion_from_step: step from which the occlusion mask is used.
         occlusion_alpha1, occlusion_alpha2: the check's relative and absolute thresholds.
         level_weights: photometric weight per output level, finest first (a level
             under 3 pixels high or wide has none: :data:`~umvs.losses.flow_unsup.PHOTOMETRIC_MIN_SIZE`).

@@ -44,7 +44,6 @@ def flow_depth_loss(
         flow_fw: ``(B, V-1, 2, h, w)`` RGB2Flow flow reference → source ``j`` (``F_1j``),
             in pixels of the depth's resolution.
         flow_bw: ``(B, V-1, 2, h, w)`` flow source ``j`` → reference (``F_j1``).
-        config: thresholds.
         sample_mask: ``(B,)`` bool; samples where False contribute nothing.
 
     Returns:
@@ -79,7 +78,7 @@ def flow_depth_loss(
         nonoccluded = ~occluded[:, 0]
         fw = torch.nan_to_num(fw, nan=0.0, posinf=0.0, neginf=0.0)
         ref_to_src = geometry.relative_transform(world_to_cam[:, 0], world_to_cam[:, view])
-        # Eq. 4 (as geometry.depth_to_flow, keeping z for the in-front test).
+        # Eq. 4, keeping z for the in-front test
         pixels, z = geometry.project_to_source(depth, K[:, 0], K[:, view], ref_to_src)
         virtual_flow = pixels - grid
         valid = nonoccluded & ref_ok & (z > geometry.MIN_DEPTH)

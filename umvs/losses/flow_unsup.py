@@ -68,7 +68,6 @@ def unsupervised_flow_loss(
             resolution; one per entry of ``config.level_weights``. ``flow_bw`` may be
             absent only with ``with_backward=False`` while the occlusion mask is off.
         image1, image2: ``(B, 3, H, W)`` in [0, 1].
-        config: the weights.
         step: the training step (a Python int): selects census and occlusion.
 
     Returns:
@@ -117,11 +116,7 @@ def edge_aware_smoothness(flow: torch.Tensor, image: torch.Tensor, edge_constant
     """Edge-aware smoothness of ``flow (B, 2, H, W)`` guided by ``image (B, 3, H, W)``.
 
     The mean of ``exp(-edge_constant · |∂I|) · |∂^order flow|`` along x and along y
-    (``|∂I|`` averaged over colour channels), halved per axis as ARFlow does.
-    A linear flow has zero second-order smoothness; a constant one zero first-order.
-
-    Returns:
-        scalar tensor.
+    (``|∂I|`` averaged over colour channels), halved per axis as ARFlow does; a scalar.
     """
     image_dx, image_dy = _gradients(image)
     weight_x = torch.exp(-edge_constant * image_dx.abs().mean(dim=1, keepdim=True))

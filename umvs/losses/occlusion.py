@@ -4,9 +4,7 @@ L_fc (:mod:`umvs.losses.flow_depth`) and RGB2Flow's loss (:mod:`umvs.losses.flow
 Pixel ``p`` is occluded where
 ``|F_fw(p) + F_bw(p + F_fw(p))|² > alpha1 · (|F_fw(p)|² + |F_bw(p + F_fw(p))|²) + alpha2``:
 going forward then back does not return to ``p``. ``F_bw(p + F_fw(p))`` is sampled
-bilinearly (:func:`umvs.geometry.flow_warp`, zero outside image 2). What the callers do
-differently around that test is a parameter: whether a match outside image 2 is
-occluded, and whether non-finite flows are cleaned and their pixels occluded.
+bilinearly (zero outside image 2).
 
 Example:
     >>> fw = torch.zeros(1, 2, 4, 4); fw[:, 0] = 1.0  # everything moves one pixel right
@@ -37,19 +35,14 @@ def forward_backward_occlusion(
     Args:
         flow_fw: ``(..., 2, H, W)`` from image 1 to image 2, in pixels, e.g.
             ``(B, 2, H, W)`` or ``(B, V-1, 2, H, W)``.
-        flow_bw: the same shape, from image 2 to image 1.
         alpha1: relative tolerance, times ``|F_fw|² + |F_bw|²`` (UnFlow's 0.01).
         alpha2: absolute tolerance in pixels² (UnFlow's 0.5).
         outside_is_occluded: also occlude pixels whose match ``p + F_fw(p)`` lies
-            outside image 2 (pixel centres ``0..W-1``, ``0..H-1``): nothing there to
-            check against.
-        require_finite: replace non-finite flow values by 0 before the test, and
-            occlude the pixels whose forward flow is non-finite or whose backward-flow
-            sample takes part of its bilinear weight from a non-finite pixel or from
-            outside image 2 (a sampled finiteness indicator below
-            :data:`~umvs.losses.photometric.FINITE_SAMPLE_THRESHOLD`). False: the
-            flows are used as they are, and a NaN in the test leaves the pixel
-            unoccluded (only ``outside_is_occluded`` can then catch it).
+            outside image 2: nothing there to check against.
+        require_finite: zero non-finite flow values before the test, and occlude
+            pixels whose forward flow is non-finite or whose backward-flow sample
+            draws weight from a non-finite pixel or from outside image 2. False: a NaN
+            in the test leaves the pixel unoccluded.
 
     Returns:
         bool ``(..., 1, H, W)``, True = occluded. Not differentiable (a comparison).

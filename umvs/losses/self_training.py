@@ -1,11 +1,9 @@
 """Uncertainty-aware self-training consistency for pseudo-label post-training
 (Eq. 11-12).
 
-The pseudo label ``D̄_1`` is the mean of T MC-Dropout passes and ``U_1`` their
-uncertainty (Eq. 10). Only the certain pixels, ``exp(−U_1) > ξ`` (Eq. 11), supervise
-the prediction ``D_1,τ`` made on augmented inputs, with a smooth-L1 error normalised
-by the mask (Eq. 12; smooth-L1 as in the authors' code); the stage-1 loss is added at
-a small weight (0.1 in the authors' code).
+The certain pixels of the pseudo label, ``exp(−U_1) > ξ`` (Eq. 11), supervise the
+prediction ``D_1,τ`` on augmented inputs with a smooth-L1 error normalised by the mask
+(Eq. 12; smooth-L1 as in the authors' code).
 """
 
 from __future__ import annotations
@@ -41,7 +39,6 @@ def uncertainty_loss(
         pseudo_depth: ``(B, h, w)`` pseudo label (``D̄_1``); ``<= 0`` or non-finite
             means no label there.
         U: ``(B, h, w)`` uncertainty of the pseudo label (Eq. 10).
-        config: ξ and weights.
         stage1_loss: scalar stage-1 loss (e.g. ``self_supervised_loss(...)["total"]``)
             or None. A non-finite value is replaced by 0 in ``"total"`` and shows in
             ``"stage1"``.

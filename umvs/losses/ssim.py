@@ -2,9 +2,7 @@
 
 Per window: ``SSIM = (2 μ_x μ_y + C1)(2 σ_xy + C2) / ((μ_x² + μ_y² + C1)(σ_x² + σ_y² + C2))``
 (Wang et al.), with the means and (co)variances of a ``window × window`` box, and the
-dissimilarity ``clamp((1 − SSIM) / 2, 0, 1)``. What the callers do differently is a
-parameter: the window, the padding (none, or reflect so the map keeps the image's
-size) and the constants. Masking and reduction are the callers' business.
+dissimilarity ``clamp((1 − SSIM) / 2, 0, 1)``. Masking and reduction are the callers'.
 
 Example:
     >>> x = torch.rand(1, 3, 8, 10)
@@ -42,10 +40,6 @@ def ssim_dissimilarity(
         padding: ``"valid"``: no padding, the output is ``(B, C, H − window + 1,
             W − window + 1)``; ``"reflect"``: ``window // 2`` pixels of reflect padding,
             the output is ``(B, C, H, W)`` (needs ``H, W > window // 2``).
-        c1, c2: the stabilising constants.
-
-    Returns:
-        the dissimilarity map in [0, 1], differentiable.
     """
     if window < 1 or window % 2 == 0:
         raise ConfigError("window", "an odd integer >= 1", window)

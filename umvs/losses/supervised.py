@@ -1,10 +1,6 @@
-"""Reference losses: the supervised baseline (smooth-L1 to ground-truth depth on its
-mask, as MVSNet trains) and a semi-supervised mix — ground truth on a fraction of the
-scenes, self-supervision (Eq. 7/9) on the rest — which addresses the paper's second
-limitation.
-
-Within a batch, ``batch["has_gt"] (B,)`` says which samples come from labelled scenes;
-:func:`select_labeled_scenes` decides, deterministically, which scenes those are.
+"""Reference losses: the supervised baseline (smooth-L1 as MVSNet trains) and a
+semi-supervised mix — ground truth on a fraction of the scenes (``batch["has_gt"]``),
+self-supervision (Eq. 7/9) on the rest — for the paper's second limitation.
 """
 
 from __future__ import annotations
@@ -114,10 +110,8 @@ def semi_supervised_loss(
 def select_labeled_scenes(scenes: Sequence[str], fraction: float, seed: int = 0) -> list[str]:
     """The scenes that keep their ground truth: ``fraction · N`` of them, rounded half up (at
     least one when ``fraction > 0``), chosen by a seeded hash of each name — the
-    same on every machine and process, and independent of the input order.
-
-    Returns:
-        the chosen scenes, in the order of ``scenes``.
+    same on every machine and process, and independent of the input order; returned
+    in the order of ``scenes``.
 
     Example:
         >>> chosen = select_labeled_scenes([f"scan{i}" for i in range(1, 11)], 0.3, seed=0)

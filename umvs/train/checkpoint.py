@@ -2,10 +2,8 @@
 scheduler, epoch, step and config, loadable with ``torch.load(weights_only=True)``.
 
 The model entry uses the public MVSNet / CasMVSNet convention ``{'model': state_dict,
-...}`` so a backbone checkpoint of ours loads where theirs does and vice versa.
-
-torch is imported when a checkpoint is written or read, not with this module, so that
-a job that only needs :data:`CHECKPOINT_FILE` (reading its config) does not load it.
+...}`` so a backbone checkpoint of ours loads where theirs does and vice versa. torch
+is imported lazily, so a job that only needs :data:`CHECKPOINT_FILE` does not load it.
 
 Example:
     >>> import tempfile, torch

@@ -21,15 +21,9 @@ log = logging.getLogger(__name__)
 
 
 def flows_for_views(flow_model: PWCLite, images: torch.Tensor, scale: float) -> tuple[torch.Tensor, torch.Tensor]:
-    """Reference-to-source flows of every source view, and back.
-
-    Args:
-        images: ``(B, V, 3, H, W)``, view 0 the reference.
-        scale: resolution of the returned flows relative to the images (e.g. 0.25).
-
-    Returns:
-        ``flow_fw, flow_bw``: ``(B, V-1, 2, h, w)`` in pixels of ``(h, w)``.
-    """
+    """Reference-to-source flows of every source view of ``images (B, V, 3, H, W)``
+    (view 0 the reference), and back: ``flow_fw, flow_bw (B, V-1, 2, h, w)`` at
+    ``scale`` of the images, in pixels of ``(h, w)``."""
     batch, views = images.shape[:2]
     reference = images[:, :1].expand(-1, views - 1, -1, -1, -1).reshape(batch * (views - 1), *images.shape[2:])
     sources = images[:, 1:].reshape(batch * (views - 1), *images.shape[2:])

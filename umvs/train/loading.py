@@ -1,16 +1,12 @@
 """One loader for every trained network: :func:`load_model`.
 
-A checkpoint of ours describes its network (``checkpoint["network"]``: ``{"name",
-"config"}``, written by :mod:`umvs.train.loop`), so whoever consumes it -- the next
-training stage, the flow cache, labelling, evaluation -- builds exactly the network
-that was trained, never one from its own config. Older checkpoints of ours are read
-through their training config (``config.model``); a public MVSNet_pytorch /
-cascade-stereo checkpoint (``{'model': state_dict}``, no config) needs the backbone's
-name from the caller (``expect``) and uses the caller's backbone config.
+A checkpoint of ours describes its network (``checkpoint["network"]``), so every
+consumer builds exactly the network that was trained, never one from its own config. A
+public MVSNet_pytorch / cascade-stereo checkpoint has no config: the caller names the
+backbone (``expect``) and gives its config.
 
-Specs: a ``checkpoint.pt`` file, a folder holding one (a Ray Train checkpoint),
-``runs:/<run_id>[/<artifact path>]``, or a bare MLflow run id (the training stages log
-their checkpoint to ``checkpoint/checkpoint.pt``).
+Specs: a ``checkpoint.pt`` file, a folder holding one, ``runs:/<run_id>[/<artifact
+path>]``, or a bare MLflow run id.
 
 Example:
     >>> parse_run_spec("runs:/0123456789abcdef0123456789abcdef")
@@ -62,14 +58,8 @@ BACKBONE_PREFIX, ALEATORIC_PREFIX, DDP_PREFIX = "backbone.", "aleatoric.", "modu
 
 @dataclasses.dataclass
 class ResolvedCheckpoint:
-    """A checkpoint file on this machine and where it came from.
-
-    Attributes:
-        path: the local ``checkpoint.pt``.
-        spec: what the user gave (path, ``runs:/<id>`` or a run id).
-        run_id: the MLflow run that logged it (``None`` for a plain path).
-        temporary: ``path`` was downloaded into a temp folder (:meth:`cleanup` removes it).
-    """
+    """A checkpoint file on this machine; ``temporary``: downloaded into a temp folder
+    that :meth:`cleanup` removes."""
 
     path: Path
     spec: str
@@ -86,12 +76,6 @@ class LoadedModel:
     """A network rebuilt from a checkpoint, in eval mode on the CPU.
 
     Attributes:
-        model: :class:`~umvs.models.aleatoric.UncertaintyMVS` or :class:`PWCLite`.
-        name: ``"mvsnet"``, ``"casmvsnet"`` or ``"pwclite"``.
-        config: the network's config dataclass.
-        path: the local checkpoint file.
-        run_id: the MLflow run it came from, if any.
-        checkpoint_hash: SHA-256 of its weights (:func:`checkpoint_hash`).
         train_config: the checkpoint's training config (``{}`` for a public one).
         aleatoric_trained: a depth checkpoint held the aleatoric head (a public one
             does not: σ² is then the untrained head's 1 everywhere).
@@ -124,14 +108,9 @@ def load_model(
     """The network a checkpoint describes, with its weights loaded strictly.
 
     Args:
-        spec: see the module docstring.
         kind: ``"depth"`` (MVSNet / CasMVSNet with the aleatoric head) or ``"flow"``.
-        expect: the backbone the caller needs (``"mvsnet"``/``"casmvsnet"``); a
-            checkpoint of another backbone is refused. Required for a public
-            checkpoint without config.
-        tracking_uri: the MLflow store of a run id.
-        backbone_config: the backbone config for a public checkpoint (default: the
-            backbone's defaults); ignored when the checkpoint describes its network.
+        expect: the backbone the caller needs; required for a public checkpoint.
+        backbone_config: for a public checkpoint only (default: the backbone's defaults).
         backbone_overrides: fields that do not change weight shapes (``num_depths``).
 
     Raises:

@@ -1,11 +1,7 @@
 """Where a training loop runs: one plain process, or a Ray Train worker.
 
-:func:`umvs.train.loop.run_training` asks its runtime for the rank, the device, the
-last checkpoint, a (distributed) data loader, a DDP-wrapped model, and to report an
-epoch's metrics and checkpoint. :class:`LocalRuntime` does all of it in one process
-with checkpoints in ``storage/name/``; :class:`RayRuntime` maps it onto Ray Train's
-context (``get_checkpoint``, ``report``, ``prepare_model``), and is the only place of
-the loop that knows Ray.
+:class:`RayRuntime` maps the loop's needs (rank, device, last checkpoint, loaders, DDP,
+reporting) onto Ray Train's context and is the only place of the loop that knows Ray.
 """
 
 from __future__ import annotations
@@ -97,9 +93,8 @@ class RayRuntime(LocalRuntime):
     def prepare_model(self, model: torch.nn.Module, find_unused_parameters: bool = False) -> torch.nn.Module:
         import ray.train.torch
 
-        # DDP over gloo (CPU) or NCCL (GPU). Stages whose loss leaves a head unused
-        # (the supervised reference ignores the aleatoric head) ask for the extra
-        # autograd traversal that DDP then needs.
+        # Stages whose loss leaves a head unused (the supervised reference ignores the
+        # aleatoric head) need DDP's extra autograd traversal.
         return ray.train.torch.prepare_model(model, parallel_strategy_kwargs={"find_unused_parameters": find_unused_parameters})
 
     def loader(self, dataset: Dataset, batch_size: int, shuffle: bool, seed: int, workers: int = 0) -> DataLoader:

@@ -1,11 +1,9 @@
 """The driver side of a training stage: check the config, open the MLflow run, and run
 the loop on Ray Train (``TorchTrainer`` over N workers) or in this process.
 
-Everything that can be wrong with the input is found here, before a worker starts:
-an unknown config key or a wrong type (:func:`umvs.config.from_dict`), a dataset path
-that does not exist, a missing checkpoint. Resume is by run name: the same
-``runtime.name`` and ``runtime.storage`` continue from the last checkpoint, and the
-same MLflow run is reused.
+Bad input (config keys and types, dataset paths, checkpoints) is found here, before a
+worker starts. Resume is by run name: the same ``runtime.name`` and ``runtime.storage``
+continue from the last checkpoint in the same MLflow run.
 """
 
 from __future__ import annotations
@@ -40,10 +38,8 @@ class TrainResult:
 def train(config: TrainConfig | Mapping[str, Any], *, address: str | None = None) -> TrainResult:
     """Run one stage to completion (or resume it) and return its result.
 
-    Args:
-        config: a :class:`TrainConfig` or its dict form (checked strictly).
-        address: a Ray cluster address; ``None`` starts (or joins) a local Ray.
-            Ignored when ``runtime.workers`` is 0 (one process, no Ray).
+    ``config`` may be a dict (checked strictly). ``address``: a Ray cluster; ``None``
+    starts (or joins) a local Ray; ignored when ``runtime.workers`` is 0 (no Ray).
     """
     config = config if isinstance(config, TrainConfig) else from_dict(TrainConfig, config)
     config = absolute_paths(config)

@@ -1,21 +1,11 @@
 """Synthetic DTU-layout scenes with exact ground truth: the embedded default dataset.
 
-Each scene ("scan") is a few textured objects -- boxes, spheres, tori and displaced
-height-field mounds -- on a textured square ground, in front of a dark, textureless
-background (the paper's *invalid supervision in background*). The cameras sit on rings
-of a dome and look at the scene centre; every scan uses the same positions, as DTU's
-robot does. Every view is rendered under several lights like DTU's seven: brightness
-and colour changes, one low light mounted on the camera rig whose cast shadows move
-from view to view, and one with view-dependent Phong highlights -- so photometric
-consistency genuinely fails in places (the paper's *ambiguous supervision in
-foreground*).
-
-Rendering is CPU ray casting with open3d (:mod:`.render`): depth maps are exact up to
-float32 and the tessellation (meshes stay within ``TESSELLATION_TOLERANCE_MM`` of the
-analytic surfaces of :class:`Primitive`). Depth at 1/4 resolution is the
-full-resolution depth subsampled ``[::4, ::4]``, exactly, with ``K`` scaled by 1/4 (the
-project's convention). Textures are functions of the 3-D hit point, so a surface point
-has the same albedo in every view.
+Each scan is a few textured objects on a textured ground before a dark, textureless
+background (the paper's *invalid supervision in background*), seen from DTU-like camera
+rings under several lights, including moving shadows and Phong highlights, so
+photometric consistency genuinely fails in places (*ambiguous supervision in
+foreground*). Depth maps are exact up to float32 and the tessellation; depth at 1/4
+resolution is the full-resolution depth subsampled ``[::4, ::4]``.
 
 :func:`generate` writes, under one output folder (built aside, then renamed)::
 
@@ -25,10 +15,6 @@ has the same albedo in every view.
     synthetic.json   the config and a summary
 
 World frame: z up, the ground at ``z = 0``; lengths in millimetres, like DTU.
-
-The modules: :mod:`.presets` (config, lights, presets), :mod:`.scene` (objects, meshes,
-surface points), :mod:`.cameras`, :mod:`.render` and :mod:`.write` (:func:`generate`);
-everything public is importable from here.
 
 Example:
     >>> scene = make_scene(micro, 0)

@@ -1,10 +1,5 @@
-"""What the synthetic generator builds: :class:`SyntheticConfig` and its validation, the
-lights (:class:`Light`, :data:`LIGHTS`, :data:`DTU_LIGHTS`) and the named presets
-(:data:`PRESETS`, :func:`preset`).
-
-These are *synthetic-data presets*: how to generate a dataset (scenes, views, image
-sizes, lights). How to train on one is a training preset of
-:func:`umvs.train.config.preset` (``tiny_cpu``, ``mvsnet_dtu``, ``casmvsnet_dtu``)."""
+"""What the synthetic generator builds: :class:`SyntheticConfig`, the lights and the
+named synthetic-data presets (how to train on one is :func:`umvs.train.config.preset`)."""
 
 from __future__ import annotations
 
@@ -67,30 +62,18 @@ class SyntheticConfig:
     """What :func:`generate` builds. Lengths in mm, angles in degrees, sizes (width, height).
 
     Attributes:
-        seed: the seed; with the scene index it seeds every random choice.
         num_scenes: training scans ``scan1..`` (in ``dtu_train``, ``test`` and ``eval``).
         num_holdout_scenes: further scans only in ``test`` and ``eval`` (never trained on).
-        scan_prefix: scan names are ``{scan_prefix}{n}``, n from 1.
         objects_per_scene: objects on the ground (with >= 4, one of each kind).
         num_views: camera positions, spread over the rings of ``elevations_deg``.
-        elevations_deg: one ring of cameras per elevation above the ground.
         azimuth_span_deg: the arc each ring covers (360: a full ring).
-        camera_distance_mm: distance of every camera from ``look_at_mm``.
-        look_at_mm: the point every camera looks at.
-        fov_deg: horizontal field of view of train and test images.
         train_size: training images (``Rectified``); depth maps are 1/4 of it.
-        test_size: test-layout images and their ground truth.
         supersample: rays per pixel side for the images (anti-aliasing); depth always
             comes from the ray through the pixel centre.
         lights: names of :data:`LIGHTS`, one training image per light (light index = position).
         test_light: the index in ``lights`` of the test images' light.
-        test_image_ext: ``.jpg`` (DTU's test layout) or ``.png``.
-        jpeg_quality: JPEG quality of the test images.
-        num_depths: depth hypotheses written to the cam files.
         depth_margin: relative margin around the visible depths of all views.
-        num_sources: source views per reference view in ``pair.txt``.
         ground_half_size_mm: the ground is the square ``|x|, |y| <= this``.
-        object_spread_mm: object centres lie within this radius of the origin.
         texture_wavelength_mm: range of the texture's sinusoid wavelengths, drawn
             log-uniformly (equal energy per octave, as in natural images); up to half
             the ground so coarse images keep texture for the flow loss
@@ -98,8 +81,6 @@ class SyntheticConfig:
         covisibility_rel_tol: depths agree (co-visibility) within this fraction.
         covisibility_stride: pixel stride of the 1/4-resolution depth used for pair.txt.
         eval_point_spacing_mm: about one stl point per spacing^2 of surface.
-        obs_mask_resolution_mm: voxel size of ObsMask.
-        obs_mask_dilation: voxels by which the observed voxels are grown.
         plane_height_mm: height of DTU's Plane above the ground (points on the ground
             are below it, so completeness counts the objects, as DTU excludes its table).
     """
@@ -249,8 +230,7 @@ dtu_like = SyntheticConfig(
     obs_mask_resolution_mm=1.0,
 )
 
-#: Synthetic-data presets by name (for the CLI): what :func:`umvs.data.synthetic.generate`
-#: builds, not how to train (:func:`umvs.train.config.preset`).
+#: Synthetic-data presets by name (for the CLI).
 PRESETS: dict[str, SyntheticConfig] = {"micro": micro, "default": default, "dtu_like": dtu_like}
 
 

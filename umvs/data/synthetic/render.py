@@ -38,13 +38,8 @@ SHADOW_RAY_OFFSET_MM = 0.2
 class Hits:
     """What the rays of one image hit; every array ``(H, W, ...)``.
 
-    Attributes:
-        depth: camera-frame z, float32, 0 where nothing is hit.
-        points: world hit points (zeros on the background).
-        normals: outward unit normals of the analytic surfaces (zeros on the background).
-        object_id: int32 index of the primitive hit, -1 on the background.
-        albedo: texture colour at the hit points (zeros on the background, and
-            everywhere when traced without shading).
+    ``depth`` is camera-frame z (float32); the background is 0 in every array, -1 in
+    ``object_id``; ``albedo`` is all zeros when traced without shading.
     """
 
     depth: np.ndarray

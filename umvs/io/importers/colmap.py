@@ -1,27 +1,17 @@
 """Import a COLMAP text sparse model (``cameras.txt``, ``images.txt``, ``points3D.txt``)
 into the test layout.
 
-* ``cameras.txt``: ``CAMERA_ID MODEL WIDTH HEIGHT PARAMS[]``. Pinhole-like models are
-  read: SIMPLE_PINHOLE (f cx cy), PINHOLE (fx fy cx cy), SIMPLE_RADIAL (f cx cy k),
-  RADIAL (f cx cy k1 k2), OPENCV (fx fy cx cy k1 k2 p1 p2), FULL_OPENCV (fx fy cx cy
-  k1 k2 p1 p2 k3 k4 k5 k6). **Distortion is ignored**: the cam files are pinhole, so
-  the images must be undistorted (``colmap image_undistorter``) for the import to be
-  exact; cameras with non-zero distortion are listed in the summary's notes. Other
-  models (fisheye, FOV, ...) are rejected, naming the line.
-* ``images.txt``: two lines per image, ``IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME``
-  (the quaternion and translation are world -> camera) and ``POINTS2D[] as (X, Y,
-  POINT3D_ID)``.
-* ``points3D.txt``: ``POINT3D_ID X Y Z R G B ERROR TRACK[] as (IMAGE_ID, POINT2D_IDX)``.
+Pinhole-like camera models are read (:data:`CAMERA_MODELS`); others are rejected,
+naming the line. **Distortion is ignored**: the cam files are pinhole, so the images
+must be undistorted (``colmap image_undistorter``) for the import to be exact; cameras
+with non-zero distortion are listed in the summary's notes.
 
-COLMAP puts the centre of the top-left pixel at (0.5, 0.5); the project puts it at
-(0, 0), so ``cx, cy`` are shifted by -0.5 (``shift_principal_point=False`` keeps them).
-Where an image on disk has another size than its camera, ``K`` is scaled to it (rows
-0 and 1, the project's convention).
+COLMAP puts the centre of the top-left pixel at (0.5, 0.5), the project at (0, 0), so
+``cx, cy`` are shifted by -0.5 (``shift_principal_point=False`` keeps them).
 
 View ids follow the image names in natural order. Depth ranges come from the sparse
-points each image observes (percentiles with a margin; every point in front of the
-camera when it observes too few), or from ``bbox``; source views from MVSNet's score
-over shared points (from the poses when the model has no points).
+points each image observes (percentiles with a margin), or from ``bbox``; source views
+from MVSNet's score over shared points (from the poses when there are no points).
 """
 
 from __future__ import annotations
@@ -125,15 +115,10 @@ def import_colmap(
 
     Args:
         sparse_dir: folder with cameras.txt, images.txt and (optionally) points3D.txt.
-        images_dir: folder the NAMEs of images.txt are relative to.
-        bbox: ``(2, 3)`` or six numbers in model units; when given, the depth ranges
-            come from it instead of the sparse points.
-        scene: scene name; by default the name of ``images_dir``'s parent folder.
-        percentiles: of the sparse depths per view, dropping outliers.
+        bbox: ``(2, 3)`` or six numbers in model units: depth ranges from it instead.
+        scene: by default the name of ``images_dir``'s parent folder.
         margin: fraction of the range's span added per side (default
             ``POINT_MARGIN`` for points, ``BBOX_MARGIN`` for a box).
-        world_scale: multiplies world units.
-        shift_principal_point: convert COLMAP's (0.5, 0.5) pixel centre to (0, 0).
         image_format, overwrite, progress: see :func:`~umvs.io.importers.common.write_test_scene`.
 
     Returns:

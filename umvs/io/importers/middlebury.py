@@ -4,15 +4,11 @@
 
     imgname.png k11 k12 k13 k21 k22 k23 k31 k32 k33 r11 r12 r13 r21 r22 r23 r31 r32 r33 t1 t2 t3
 
-with the projection ``x ~ K [R | t] X``, ``R, t`` world -> camera, the image origin at
-the top-left pixel (OpenCV's convention, which is the project's: no shift is applied).
-Units are the data set's (metres for the Middlebury sets); ``world_scale=1000`` writes
-the project's millimetres.
+with ``x ~ K [R | t] X``, ``R, t`` world -> camera, in OpenCV's pixel convention (the
+project's: no shift). Units are metres; ``world_scale=1000`` writes millimetres.
 
-The data sets have no sparse points; their ``README.txt`` gives a tight bounding box of
-the object, which :func:`read_middlebury_bbox` reads and :func:`import_middlebury` uses
-for the depth ranges when no ``bbox`` is passed. Source views are chosen by MVSNet's
-score from the poses alone (angles at the box centre).
+Without sparse points, depth ranges come from the bounding box in ``README.txt``
+(:func:`read_middlebury_bbox`) and source views from the poses alone.
 """
 
 from __future__ import annotations
@@ -64,11 +60,8 @@ def import_middlebury(
         par_file_or_folder: the ``*_par.txt`` file, or the folder holding exactly one.
         bbox: ``(2, 3)`` or six numbers ``xmin ymin zmin xmax ymax zmax`` in the data
             set's units; by default read from ``README.txt`` beside the par file.
-        scene: scene name; by default the par file's folder name.
-        num_sources: source views per reference in pair.txt.
-        num_depths: ``depth_num`` of the cam files.
+        scene: by default the par file's folder name.
         margin: the box's depth range is widened by this fraction of its span per side.
-        world_scale: multiplies world units (1000: metres -> millimetres).
         image_format, overwrite, progress: see :func:`~umvs.io.importers.common.write_test_scene`.
 
     Returns:

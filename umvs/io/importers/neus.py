@@ -7,17 +7,12 @@
 * ``scale_mat_i`` ``(4, 4)``: maps the unit sphere of the normalised frame, which
   encloses the object, to world coordinates (the same for every view).
 
-Images are the files of ``image/`` in sorted order, image ``i`` going with camera
-``i`` (as NeuS loads them); pixel centres are at integer coordinates there, as here.
+Image ``i`` of ``image/`` in sorted order goes with camera ``i``, as NeuS loads them.
 
-**Frame.** ``frame="world"`` (the default) writes cameras in the world frame of
-``world_mat`` (millimetres for NeuS's DTU cases, the project's units);
-``frame="normalized"`` writes them in the normalised frame of ``world_mat @
-scale_mat``, where the object lies in the unit sphere. Either way the depth range of
-each view is that of the bounding sphere (the unit sphere through ``scale_mat`` in the
-world frame, an ellipsoid if ``scale_mat`` scales axes unequally), or of ``bbox`` when
-one is given in the exported frame. Source views: MVSNet's score from the poses, angles
-taken at the sphere's centre. Masks (``mask/``) are not imported.
+``frame="world"`` writes cameras in the frame of ``world_mat`` (mm for NeuS's DTU
+cases); ``"normalized"`` in that of ``world_mat @ scale_mat`` (object in the unit
+sphere). Depth ranges come from the bounding sphere, or from ``bbox`` in the exported
+frame; source views from the poses. Masks (``mask/``) are not imported.
 """
 
 from __future__ import annotations
@@ -74,14 +69,11 @@ def import_neus(
 
     Args:
         case_dir: folder with ``cameras_sphere.npz`` (or ``cameras.npz``) and ``image/``.
-        frame: ``"world"`` or ``"normalized"`` (see the module docstring).
         bbox: ``(2, 3)`` or six numbers in the exported frame; replaces the sphere.
-        scene: scene name; by default the case folder's name.
-        cameras_file: the npz's name inside ``case_dir`` when not a standard one.
+        scene: by default the case folder's name.
         margin: fraction of the span added per side of the depth range; by default
             0 for the sphere (it already encloses the object loosely) and
             ``BBOX_MARGIN`` for a box.
-        world_scale: multiplies the exported frame's units.
         image_format, overwrite, progress: see :func:`~umvs.io.importers.common.write_test_scene`.
 
     Returns:
