@@ -17,8 +17,9 @@ when first used, so ``import labeling.config`` loads neither torch nor Ray.
 
 from __future__ import annotations
 
-import importlib
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
+
+from umvs.lazy import lazy_exports
 
 if TYPE_CHECKING:
     from labeling.compute import LabelConfig, MCLabeler, label_sample, view_seed
@@ -26,23 +27,23 @@ if TYPE_CHECKING:
     from labeling.job import CRASH_EXIT_CODE, LabelJobResult, label_dataset_config, label_identity, run_label_job
     from labeling.model import LabelModel, ResolvedCheckpoint, load_label_model, resolve_checkpoint
 
-#: Exported name -> the module that defines it.
+#: Exported name -> the submodule that defines it.
 _EXPORTS = {
-    "CRASH_EXIT_CODE": "labeling.job",
-    "LabelConfig": "labeling.compute",
-    "LabelJobConfig": "labeling.config",
-    "LabelJobResult": "labeling.job",
-    "LabelModel": "labeling.model",
-    "LabelTracking": "labeling.config",
-    "MCLabeler": "labeling.compute",
-    "ResolvedCheckpoint": "labeling.model",
-    "label_dataset_config": "labeling.job",
-    "label_identity": "labeling.job",
-    "label_sample": "labeling.compute",
-    "load_label_model": "labeling.model",
-    "resolve_checkpoint": "labeling.model",
-    "run_label_job": "labeling.job",
-    "view_seed": "labeling.compute",
+    "CRASH_EXIT_CODE": "job",
+    "LabelConfig": "compute",
+    "LabelJobConfig": "config",
+    "LabelJobResult": "job",
+    "LabelModel": "model",
+    "LabelTracking": "config",
+    "MCLabeler": "compute",
+    "ResolvedCheckpoint": "model",
+    "label_dataset_config": "job",
+    "label_identity": "job",
+    "label_sample": "compute",
+    "load_label_model": "model",
+    "resolve_checkpoint": "model",
+    "run_label_job": "job",
+    "view_seed": "compute",
 }
 
 __all__ = [
@@ -64,13 +65,4 @@ __all__ = [
 ]
 
 
-def __getattr__(name: str) -> Any:
-    if name not in _EXPORTS:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    value = getattr(importlib.import_module(_EXPORTS[name]), name)
-    globals()[name] = value
-    return value
-
-
-def __dir__() -> list[str]:
-    return sorted({*globals(), *__all__})
+__getattr__, __dir__ = lazy_exports(__name__, _EXPORTS, globals())
