@@ -4,9 +4,14 @@ cameras), and their errors for bad input."""
 
 from __future__ import annotations
 
+import io
 import json
 import logging
+import pickle
+import re
 import shutil
+import struct
+import zipfile
 from pathlib import Path
 
 import cv2
@@ -26,8 +31,10 @@ from umvs.io.importers import (
     import_neus,
     read_colmap_cameras,
     read_colmap_images,
+    read_colmap_points,
     read_middlebury_bbox,
     read_middlebury_par,
+    read_neus_cameras,
 )
 from umvs.io.importers.colmap import quaternion_to_rotation
 from umvs.io.importers.common import POINT_PERCENTILES
@@ -302,6 +309,55 @@ def test_folder_with_two_par_files_is_an_error(tmp_path):
         import_middlebury(tmp_path, tmp_path / "out")
 
 
+@pytest.mark.parametrize(
+    "name, problem",
+    [("../outside.png", "without '..'"), ("/etc/hostname", "not an absolute path"), ("sub\\x.png", "without backslashes")],
+)
+def test_middlebury_image_names_stay_in_the_folder(tmp_path, name, problem):
+    """An image name with '..' or an absolute path used to be followed out of the
+    data set's folder (and the file copied into the scene)."""
+    par = _toy_middlebury(tmp_path / "src")
+    _write_png(tmp_path / "outside.png", 48, 64)
+    lines = par.read_text().splitlines()
+    lines[2] = name + " " + lines[2].split(" ", 1)[1]
+    par.write_text("\n".join(lines) + "\n")
+    with pytest.raises(DatasetFormatError, match=rf"toy_par.txt, line 3: expected an image name .*{re.escape(problem)}"):
+        import_middlebury(par, tmp_path / "out")
+    assert _nothing_left(tmp_path / "out")
+
+
+def test_middlebury_hostile_text(tmp_path):
+    """Non-UTF-8 bytes and a unicode digit used to raise UnicodeDecodeError and
+    ValueError, a malformed README corner a bare ValueError."""
+    par = _toy_middlebury(tmp_path)
+    lines = par.read_text().splitlines()
+    par.write_bytes("\n".join(lines[:3]).encode() + b"\n\xff\xfe\n")
+    with pytest.raises(DatasetFormatError, match=r"toy_par.txt, line 4: expected UTF-8 text"):
+        read_middlebury_par(par)
+    par.write_text("\n".join(["\u00b2"] + lines[1:]) + "\n")
+    with pytest.raises(DatasetFormatError, match=r"toy_par.txt, line 1: expected the number of images"):
+        read_middlebury_par(par)
+    par.write_text("\n".join(lines[:2] + lines[1:2] + lines[3:]) + "\n")
+    with pytest.raises(DatasetFormatError, match=r"toy_par.txt, line 3: expected each image name once"):
+        read_middlebury_par(par)
+    readme = tmp_path / "README.txt"
+    readme.write_text("The bounding box is\n(-1 e 1)\n(1 1 1)\n")
+    with pytest.raises(DatasetFormatError, match=r"README.txt, line 1: expected two corners"):
+        read_middlebury_bbox(readme)
+    readme.write_text("The bounding box is\n(-1 -1 -1)\n(1 1 1e999)\n")
+    with pytest.raises(DatasetFormatError, match=r"README.txt, line 1: expected two corners '\(x y z\)' of finite numbers"):
+        read_middlebury_bbox(readme)
+
+
+def test_scene_names_stay_in_the_output_folder(tmp_path):
+    """scene='../x' used to write the scene beside the output folder."""
+    par = _toy_middlebury(tmp_path / "src")
+    for scene in ("../evil", "/tmp/evil", "a/b"):
+        with pytest.raises(DatasetFormatError, match="a scan name"):
+            import_middlebury(par, tmp_path / "out", scene=scene, num_sources=2)
+    assert not (tmp_path / "evil").exists() and _nothing_left(tmp_path / "out")
+
+
 # ------------------------------------------------------------------- COLMAP
 
 COLMAP_CAMERAS = [  # (model, params in COLMAP's pixel convention) for a 64x48 image
@@ -494,6 +550,110 @@ def test_colmap_missing_image_and_binary_model(colmap_model, tmp_path):
         import_colmap(sparse, images_dir, tmp_path / "out")
 
 
+def _replace_line(path: Path, index: int, text: str) -> None:
+    lines = path.read_text().splitlines()
+    lines[index] = text
+    path.write_text("\n".join(lines) + "\n")
+
+
+@pytest.mark.parametrize(
+    "camera_line, expected",
+    [
+        ("1 PINHOLE 0 48 60 62 32 24", "WIDTH and HEIGHT in 1 .. "),
+        ("1 PINHOLE 64 -48 60 62 32 24", "WIDTH and HEIGHT in 1 .. "),
+        ("1 PINHOLE 64 48.5 60 62 32 24", "WIDTH and HEIGHT"),
+        ("1 PINHOLE 64 48 0 62 32 24", "positive focal lengths"),
+        ("1 SIMPLE_RADIAL 64 48 -59 32 24 0.01", "positive focal lengths"),
+        ("1 PINHOLE 64 48 60 nan 32 24", "finite numbers"),
+        ("-1 PINHOLE 64 48 60 62 32 24", "CAMERA_ID"),
+        ("99999999999999999999 PINHOLE 64 48 60 62 32 24", "CAMERA_ID"),
+    ],
+)
+def test_colmap_bad_camera_fields_name_line(colmap_model, tmp_path, camera_line, expected):
+    """WIDTH 0 used to pass the reader and end in a ZeroDivisionError in the import."""
+    sparse, images_dir, _, _ = colmap_model
+    _replace_line(sparse / "cameras.txt", 2, camera_line)
+    with pytest.raises(DatasetFormatError, match=rf"cameras.txt, line 3: expected .*{re.escape(expected)}"):
+        read_colmap_cameras(sparse / "cameras.txt")
+    with pytest.raises(DatasetFormatError, match=r"cameras.txt, line 3"):
+        import_colmap(sparse, images_dir, tmp_path / "out")
+    assert _nothing_left(tmp_path / "out")
+
+
+@pytest.mark.parametrize(
+    "name, problem",
+    [("../secret.png", "without '..'"), ("images/../../secret.png", "without '..'"), ("/abs/secret.png", "not an absolute path")],
+)
+def test_colmap_image_names_stay_in_the_images_folder(colmap_model, tmp_path, name, problem):
+    """A NAME with '..' or an absolute path used to be followed, and the file outside
+    the images folder copied into the scene."""
+    sparse, images_dir, _, _ = colmap_model
+    _write_png(images_dir.parent / "secret.png", HEIGHT, WIDTH)
+    lines = (sparse / "images.txt").read_text().splitlines()
+    tokens = lines[2].split()
+    _replace_line(sparse / "images.txt", 2, " ".join(tokens[:9] + [name]))
+    with pytest.raises(DatasetFormatError, match=rf"images.txt, line 3: expected an image NAME .*{re.escape(problem)}"):
+        import_colmap(sparse, images_dir, tmp_path / "out")
+    assert _nothing_left(tmp_path / "out")
+
+
+def test_colmap_nested_image_names_are_read(colmap_model, tmp_path):
+    sparse, images_dir, _, _ = colmap_model
+    (images_dir / "cam0").mkdir()
+    (images_dir / "img1.png").rename(images_dir / "cam0" / "img1.png")
+    text = (sparse / "images.txt").read_text().replace(" img1.png", " cam0/img1.png")
+    (sparse / "images.txt").write_text(text)
+    summary = import_colmap(sparse, images_dir, tmp_path / "out", num_sources=2)
+    assert summary["num_views"] == 8
+
+
+@pytest.mark.parametrize(
+    "line_index, text, expected",
+    [
+        (2, "100 1e300 1e300 1e300 1e300 0 0 400 1 img1.png", "finite norm"),
+        (2, "100 0 0 0 0 0 0 400 1 img1.png", "a non-zero quaternion"),
+        (4, "99 1 0 0 0 0 0 400 2 img1.png", "each image NAME once"),
+        (3, "1.5 2.5 -2", "POINT3D_IDs"),
+        (3, "1.5 nan 3", "POINTS2D coordinates"),
+    ],
+)
+def test_colmap_bad_image_fields_name_line(colmap_model, line_index, text, expected):
+    """A quaternion of 1e300 entries used to overflow to an identity rotation."""
+    sparse, _, _, _ = colmap_model
+    _replace_line(sparse / "images.txt", line_index, text)
+    with pytest.raises(DatasetFormatError, match=rf"images.txt, line {line_index + 1}: expected .*{re.escape(expected)}"):
+        read_colmap_images(sparse / "images.txt")
+
+
+@pytest.mark.parametrize(
+    "text, line, expected",
+    [
+        ("99999999999999999999999 0 0 0 1 2 3 0.5", 2, "POINT3D_ID"),
+        ("1 0 0 0 300 2 3 0.5", 2, "R G B in 0 .. 255"),
+        ("1 0 0 0 1 2 3 inf", 2, "ERROR"),
+        ("1 0 0 0 1 2 3 0.5 100 -1", 2, "POINT2D_IDX"),
+        ("2 0 0 0 1 2 3 0.5", 3, "each POINT3D_ID once, found point 2, also on line 2"),
+    ],
+)
+def test_colmap_bad_point_fields_name_line(colmap_model, text, line, expected):
+    """A 23-digit POINT3D_ID used to raise a bare OverflowError."""
+    sparse, _, _, _ = colmap_model
+    _replace_line(sparse / "points3D.txt", 1, text)
+    with pytest.raises(DatasetFormatError, match=rf"points3D.txt, line {line}: expected .*{re.escape(expected)}"):
+        read_colmap_points(sparse / "points3D.txt")
+
+
+def test_colmap_non_utf8_names_line(colmap_model):
+    """Fails while colmap.py reads with read_text() (a bare UnicodeDecodeError)."""
+    sparse, _, _, _ = colmap_model
+    for name, reader in (("cameras.txt", read_colmap_cameras), ("images.txt", read_colmap_images), ("points3D.txt", read_colmap_points)):
+        data = (sparse / name).read_bytes().split(b"\n")
+        data[2] += b" \xc3\x28"
+        (sparse / name).write_bytes(b"\n".join(data))
+        with pytest.raises(DatasetFormatError, match=rf"{name}, line 3: expected UTF-8 text"):
+            reader(sparse / name)
+
+
 def test_quaternion_matches_scipy():
     rotations = Rotation.random(5, random_state=1)
     for quat, matrix in zip(rotations.as_quat(), rotations.as_matrix()):
@@ -592,6 +752,78 @@ def test_neus_bad_inputs(neus_case, tmp_path):
     with pytest.raises(ConfigError, match="frame"):
         import_neus(case, tmp_path / "out", frame="camera")
     assert _nothing_left(tmp_path / "out")
+
+
+def _neus_content(case: Path) -> dict:
+    with np.load(case / "cameras_sphere.npz") as archive:
+        return dict(archive)
+
+
+@pytest.mark.parametrize(
+    "change, expected",
+    [
+        ({"world_mat_00": np.eye(4)}, None),  # not a world_mat_i key: ignored
+        ({"names": np.array(["a", "b"])}, None),  # other keys are not loaded
+        ({"world_mat_2": np.eye(4)[:, :3]}, "world_mat_2 to be a real (4, 4) or (3, 4) matrix"),
+        ({"world_mat_2": np.eye(4) * 1j}, "world_mat_2 to be a real"),
+        ({"scale_mat_1": np.full((4, 4), np.inf)}, "scale_mat_1 to hold finite numbers"),
+        ({"world_mat_2": np.array([None, 1], dtype=object)}, "world_mat_2 to be a real"),
+        ({"world_mat_9": np.eye(4), "scale_mat_9": np.eye(4)}, "world_mat_0 .. world_mat_6 without gaps, found no world_mat_6"),
+    ],
+)
+def test_neus_npz_keys_shapes_and_values(neus_case, change, expected):
+    """Fails while neus.py converts every key to float64 (a string array in an
+    unrelated key rejected a good file)."""
+    case, _ = neus_case
+    content = {**_neus_content(case), **change}
+    np.savez(case / "cameras_sphere.npz", **content)
+    if expected is None:
+        assert len(read_neus_cameras(case / "cameras_sphere.npz")[0]) == 6
+        return
+    with pytest.raises(DatasetFormatError, match=r"cameras_sphere.npz: expected " + re.escape(expected)):
+        read_neus_cameras(case / "cameras_sphere.npz")
+
+
+def test_neus_npz_that_is_not_an_archive_of_matrices(neus_case, tmp_path):
+    """Pickles are never loaded; a .npy, bytes that are no archive, a truncated
+    archive and a header claiming a huge array raise the project's error."""
+    case, _ = neus_case
+    path = case / "cameras_sphere.npz"
+    good, content = path.read_bytes(), _neus_content(case)
+    marker = tmp_path / "unpickled"
+    path.write_bytes(pickle.dumps({"world_mat_0": _Unpickled(str(marker))}))
+    with pytest.raises(DatasetFormatError, match=r"expected a numpy .npz archive"):
+        read_neus_cameras(path)
+    assert not marker.exists()
+    np.save(tmp_path / "one.npy", np.eye(4))
+    for data in ((tmp_path / "one.npy").read_bytes(), b"", b"PK\x03\x04garbage", good[: len(good) // 2]):
+        path.write_bytes(data)
+        with pytest.raises(DatasetFormatError, match=r"cameras_sphere.npz: expected a numpy .npz archive"):
+            read_neus_cameras(path)
+    header = b"{'descr': '<f8', 'fortran_order': False, 'shape': (100000, 100000, 100), }"
+    huge = b"\x93NUMPY\x01\x00" + struct.pack("<H", 118) + header.ljust(117) + b"\n"
+    with zipfile.ZipFile(path, "w") as archive:
+        for key, value in content.items():
+            if key == "world_mat_0":
+                archive.writestr("world_mat_0.npy", huge + bytes(128))
+            else:
+                buffer = io.BytesIO()
+                np.save(buffer, value)
+                archive.writestr(key + ".npy", buffer.getvalue())
+    with pytest.raises(
+        DatasetFormatError, match=r"world_mat_0 to be a real \(4, 4\) or \(3, 4\) matrix, found dtype float64, shape \(100000"
+    ):
+        read_neus_cameras(path)
+
+
+class _Unpickled:
+    """Touches ``marker`` when unpickled: a pickle that must never be loaded."""
+
+    def __init__(self, marker: str):
+        self.marker = marker
+
+    def __reduce__(self):
+        return (Path(self.marker).touch, ())
 
 
 @pytest.mark.parametrize("scale", [1.0, -0.01, 250.0])

@@ -6,7 +6,10 @@ the file, the line where one applies, and what was expected."""
 from __future__ import annotations
 
 import os
+import re
 import stat
+import struct
+import zlib
 
 import numpy as np
 import pytest
@@ -27,7 +30,7 @@ from umvs.io.dtu_eval import (
     write_stl,
 )
 from umvs.io.images import read_image, read_mask, write_image, write_mask
-from umvs.io.layouts import DTUTrainLayout, natural_key, scan_number
+from umvs.io.layouts import DTUTrainLayout, check_name, natural_key, scan_number
 from umvs.io.layouts import TestLayout as Layout  # aliased: pytest would try to collect Test*
 from umvs.io.pairs import read_pairs, write_pairs
 from umvs.io.pfm import read_pfm, write_pfm
@@ -107,6 +110,66 @@ def test_cam_non_numeric_and_bad_depth_num(tmp_path):
         read_cam(tmp_path / "nothing_cam.txt")
 
 
+def _cam_lines(tmp_path) -> list[str]:
+    return write_cam(tmp_path / "c_cam.txt", _camera(4)).read_text().splitlines()
+
+
+def test_cam_non_utf8_names_file_and_line(tmp_path):
+    """Fails while cams.py reads with read_text() (a bare UnicodeDecodeError)."""
+    lines = [line.encode() for line in _cam_lines(tmp_path)]
+    lines[2] = b"0.5 \xff\xfe 0.5 1"
+    (tmp_path / "c_cam.txt").write_bytes(b"\n".join(lines))
+    with pytest.raises(DatasetFormatError, match=r"c_cam.txt, line 3: expected UTF-8 text"):
+        read_cam(tmp_path / "c_cam.txt")
+
+
+@pytest.mark.parametrize(
+    "depth_line, expected",
+    [
+        ("nan 2.5 192 902.5", "finite numbers"),
+        ("425 inf", "finite numbers"),
+        ("425 2.5 192 nan", "finite numbers"),
+        ("425 2.5 nan", "finite numbers"),
+        ("0 2.5 192", "depth_min > 0"),
+        ("-425 2.5", "depth_min > 0"),
+        ("425 0", "depth_interval > 0"),
+        ("425 -2.5 192", "depth_interval > 0"),
+        ("425 2.5 192 400", "depth_max > depth_min"),
+        ("425 2.5 1", "depth_num to be a positive integer"),
+        ("1e307 1e307 192", "finite depth_max"),
+    ],
+)
+def test_cam_rejects_bad_depth_range_naming_line(tmp_path, depth_line, expected):
+    """A NaN depth_min used to be read and crash much later inside a Ray worker."""
+    lines = _cam_lines(tmp_path)
+    depth_index = max(i for i, line in enumerate(lines) if line.strip())
+    lines[depth_index] = depth_line
+    (tmp_path / "c_cam.txt").write_text("\n".join(lines) + "\n")
+    with pytest.raises(DatasetFormatError, match=rf"c_cam.txt, line {depth_index + 1}: expected .*{expected}"):
+        read_cam(tmp_path / "c_cam.txt")
+
+
+@pytest.mark.parametrize(
+    "line_index, row, expected",
+    [
+        (1, "nan 0 0 1", "finite numbers"),
+        (4, "0 0 0 2", "last row 0 0 0 1"),
+        (1, "2 0 0 1", "a rotation"),
+        (7, "0 0 82.9", "positive focal length fx"),
+        (8, "0.0 -360.3975 66.383875", "positive focal length fy"),
+        (9, "0 0 2", "last row 0 0 1"),
+        (9, "0 0 inf", "finite numbers"),
+    ],
+)
+def test_cam_rejects_bad_matrices_naming_line(tmp_path, line_index, row, expected):
+    lines = _cam_lines(tmp_path)
+    assert lines[0] == "extrinsic" and lines[6] == "intrinsic"
+    lines[line_index] = row
+    (tmp_path / "c_cam.txt").write_text("\n".join(lines) + "\n")
+    with pytest.raises(DatasetFormatError, match=rf"c_cam.txt, line {line_index + 1}: expected .*{expected}"):
+        read_cam(tmp_path / "c_cam.txt")
+
+
 # ---------------------------------------------------------------------- pair.txt
 
 
@@ -144,6 +207,41 @@ def test_pairs_count_mismatch_names_line(tmp_path):
         read_pairs(path)
     with pytest.raises(MissingFileError):
         read_pairs(tmp_path / "none.txt")
+
+
+@pytest.mark.parametrize(
+    "sources, expected",
+    [
+        ("2 0 0.5 2 0.4", "source views of view 0 other than itself, found 0 as its own source"),
+        ("2 1 0.5 1 0.4", "each source view of view 0 once, found source 1 again"),
+        ("1 -1 0.5", "non-negative view ids, found -1"),
+        ("1 1 nan", "finite scores"),
+        ("1 1 -inf", "finite scores"),
+    ],
+)
+def test_pairs_reject_self_duplicate_and_bad_sources(tmp_path, sources, expected):
+    """A view listed as its own source made fusion 'confirm' every pixel with itself."""
+    path = tmp_path / "pair.txt"
+    path.write_text(f"3\n0\n{sources}\n1\n1 0 0.5\n2\n1 0 0.5\n")
+    with pytest.raises(DatasetFormatError, match=rf"pair.txt, line 3: expected {re.escape(expected)}"):
+        read_pairs(path)
+
+
+def test_pairs_ids_out_of_range_when_the_count_is_known(tmp_path):
+    path = write_pairs(tmp_path / "pair.txt", {0: [(1, 0.9), (7, 0.5)], 1: [(0, 0.9)]})
+    assert read_pairs(path)[0][1] == (7, 0.5)  # without a count of views, any id >= 0
+    with pytest.raises(DatasetFormatError, match=r"pair.txt, line 3: expected view ids in 0 .. 2 \(3 views\), found 7"):
+        read_pairs(path, num_views=3)
+    path = write_pairs(tmp_path / "pair.txt", {0: [(1, 0.9)], 5: [(0, 0.9)]})
+    with pytest.raises(DatasetFormatError, match=r"pair.txt, line 4: expected view ids in 0 .. 2"):
+        read_pairs(path, num_views=3)
+
+
+def test_pairs_non_utf8_names_line(tmp_path):
+    """Fails while pairs.py reads with read_text() (a bare UnicodeDecodeError)."""
+    (tmp_path / "pair.txt").write_bytes(b"2\n0\n1 1 0.5\n1\n1 0 \xe9\n")
+    with pytest.raises(DatasetFormatError, match=r"pair.txt, line 5: expected UTF-8 text"):
+        read_pairs(tmp_path / "pair.txt")
 
 
 # --------------------------------------------------------------------------- PFM
@@ -190,6 +288,39 @@ def test_pfm_wrong_header_and_size(tmp_path):
         read_pfm(tmp_path / "none.pfm")
 
 
+@pytest.mark.parametrize("scale", [b"nan", b"inf", b"-inf", b"0", b"-0.0", b"minus one"])
+def test_pfm_bad_scale_names_line_3(tmp_path, scale):
+    """A NaN scale used to be read as big-endian data."""
+    path = tmp_path / "bad.pfm"
+    path.write_bytes(b"Pf\n4 3\n" + scale + b"\n" + bytes(48))
+    with pytest.raises(DatasetFormatError, match=r"bad.pfm, line 3: expected a"):
+        read_pfm(path)
+
+
+@pytest.mark.parametrize(
+    "size", [b"0 3", b"4 -3", b"1048577 1", b"1000000000 1000000000", b"9" * 3000 + b" " + b"9" * 3000, b"4 3 1", b"4"]
+)
+def test_pfm_absurd_sizes_name_line_2(tmp_path, size):
+    """Huge sizes are refused from the header (a 3000-digit W H used to raise a bare
+    ValueError while the message was formatted)."""
+    path = tmp_path / "bad.pfm"
+    path.write_bytes(b"Pf\n" + size + b"\n-1\n" + bytes(48))
+    with pytest.raises(DatasetFormatError, match=r"bad.pfm, line 2: expected"):
+        read_pfm(path)
+
+
+def test_pfm_truncated_and_headerless_data(tmp_path):
+    path = tmp_path / "bad.pfm"
+    path.write_bytes(b"Pf\n1000 1000\n-1\n" + bytes(100))
+    with pytest.raises(DatasetFormatError, match=r"expected 4000000 bytes of float data for 1000x1000x1, found 100 bytes"):
+        read_pfm(path)
+    path.write_bytes(b"Pf" + b" " * 10_000)
+    with pytest.raises(DatasetFormatError, match=r"bad.pfm, line 1: expected a 3-line PFM header .*no line end in the first 256 bytes"):
+        read_pfm(path)
+    with pytest.raises(MissingFileError):
+        read_pfm(tmp_path)  # a folder
+
+
 # ------------------------------------------------------------------ images, masks
 
 
@@ -225,6 +356,32 @@ def test_missing_and_undecodable_image(tmp_path):
     (tmp_path / "broken.png").write_bytes(b"not an image")
     with pytest.raises(DatasetFormatError, match="broken.png"):
         read_image(tmp_path / "broken.png")
+
+
+def _png_claiming(width: int, height: int) -> bytes:
+    """A PNG whose header claims ``width x height`` pixels, with almost no data."""
+
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
+
+    header = struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0)
+    return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", header) + chunk(b"IDAT", zlib.compress(bytes(64))) + chunk(b"IEND", b"")
+
+
+def test_empty_and_oversized_images_name_the_file(tmp_path):
+    """An image claiming 200000x200000 pixels used to raise a bare cv2.error."""
+    (tmp_path / "empty.png").write_bytes(b"")
+    with pytest.raises(DatasetFormatError, match=r"empty.png: expected an image that OpenCV can decode .*, found an empty file"):
+        read_image(tmp_path / "empty.png")
+    (tmp_path / "huge.png").write_bytes(_png_claiming(200_000, 200_000))
+    with pytest.raises(DatasetFormatError, match=r"huge.png: expected an image that OpenCV can decode"):
+        read_image(tmp_path / "huge.png")
+    (tmp_path / "short.png").write_bytes(_png_claiming(64, 48))  # too little pixel data
+    with pytest.raises(DatasetFormatError, match=r"short.png: expected an image"):
+        read_mask(tmp_path / "short.png")
+    (tmp_path / "folder.png").mkdir()
+    with pytest.raises(MissingFileError, match="folder.png"):
+        read_image(tmp_path / "folder.png")
 
 
 # --------------------------------------------------------------------------- PLY
@@ -298,6 +455,30 @@ def test_ply_non_numeric_element_count(tmp_path):
     path = tmp_path / "bad.ply"
     path.write_bytes(b"ply\nformat ascii 1.0\nelement vertex many\nproperty float x\nend_header\n")
     with pytest.raises(DatasetFormatError, match=r"bad.ply, line 3"):
+        read_ply(path)
+
+
+_PLY_XYZ = b"ply\nformat ascii 1.0\nelement vertex 2\nproperty float x\nproperty float y\nproperty float z\n"
+
+
+@pytest.mark.parametrize(
+    "header, body, expected",
+    [
+        (b"ply\nformat ascii 1.0\nelement vertex \xc2\xb2\nproperty float x\n", b"", r"line 3: expected 'element NAME COUNT'"),
+        (b"ply\nformat ascii 1.0\nelement vertex 99999999999999999999\n", b"", r"line 3: expected 'element NAME COUNT'"),
+        (_PLY_XYZ + b"property float x\n", b"0 0 0 0\n1 1 1 1\n", r"line 7: expected each property of element 'vertex' once"),
+        (_PLY_XYZ, b"0 0 0\n1 nan 1\n", r"expected finite vertex coordinates"),
+        (_PLY_XYZ, b"0 0 0\n1 1e39 1\n", r"expected finite vertex coordinates"),
+        (_PLY_XYZ + b"property uchar red\nproperty uchar green\nproperty uchar blue\n", b"0 0 0 0 0 0\n1 1 1 300 0 0\n", r"0 .. 255"),
+    ],
+    ids=["unicode-digit-count", "huge-count", "repeated-property", "nan-point", "float32-overflow", "colour-300"],
+)
+def test_ply_hostile_headers_and_values(tmp_path, header, body, expected):
+    """A repeated property used to be read (the last one winning; a bare ValueError
+    in binary files), a NaN point or a colour of 300 silently (300 as 44)."""
+    path = tmp_path / "bad.ply"
+    path.write_bytes(header + b"end_header\n" + body)
+    with pytest.raises(DatasetFormatError, match=r"bad.ply.*" + expected):
         read_ply(path)
 
 
@@ -397,6 +578,49 @@ def test_scene_folder_without_cams(tmp_path):
         Layout(tmp_path / "nowhere").scenes()
     with pytest.raises(DatasetFormatError, match="at least one scene"):
         Layout(tmp_path / "scan4" / "images").scenes()
+
+
+@pytest.mark.parametrize(
+    "name, nested, problem",
+    [
+        ("", False, "non-empty"),
+        ("..", False, "without '..'"),
+        ("../scan1", False, "without '..'"),
+        ("scan1/../../etc", True, "without '..'"),
+        ("/etc/passwd", True, "not an absolute path"),
+        ("C:secret", True, "not an absolute path"),
+        ("scan1/images", False, "without '/'"),
+        ("a\\b.png", True, "without backslashes"),
+        ("img\x00.png", True, "without NUL bytes"),
+        ("cam0//x.png", True, "empty or '.' path components"),
+        ("./x.png", True, "empty or '.' path components"),
+        (".", False, "empty or '.' path components"),
+    ],
+)
+def test_check_name_refuses_names_that_leave_their_folder(name, nested, problem):
+    with pytest.raises(DatasetFormatError, match=r"images.txt, line 7: expected an image name .*" + re.escape(problem)):
+        check_name(name, "an image name", "images.txt", line=7, nested=nested)
+
+
+def test_check_name_passes_plain_and_nested_names():
+    assert check_name("scan1", "a scan name") == "scan1"
+    assert check_name("cam0/rect_001.png", "an image name", nested=True) == "cam0/rect_001.png"
+    assert check_name("..hidden.png", "an image name") == "..hidden.png"
+
+
+def test_layouts_refuse_scan_names_that_leave_the_root(tmp_path):
+    """A scan name such as '../x' (from a CLI flag or a dataset file) used to be joined
+    to the root as it was."""
+    for path_of in (
+        lambda scan: Layout(tmp_path).cam(scan, 0),
+        lambda scan: Layout(tmp_path).pair_file(scan),
+        lambda scan: Layout(tmp_path).image(scan, 0),
+        lambda scan: DTUTrainLayout(tmp_path).depth(scan, 0),
+        lambda scan: DTUTrainLayout(tmp_path).mask_raw(scan, 0),
+    ):
+        for scan in ("../outside", "/abs", "a/b", ""):
+            with pytest.raises(DatasetFormatError, match="a scan name"):
+                path_of(scan)
 
 
 # ------------------------------------------------------------------------- atomic

@@ -26,13 +26,19 @@ Example:
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 from pathlib import Path
 
 import numpy as np
 
-from umvs.errors import DatasetFormatError, MissingFileError
+from umvs.errors import DatasetFormatError
 from umvs.io.atomic import atomic_write_text
+from umvs.io.layouts import read_text_lines
+
+#: How far ``R Rᵀ`` of a cam file's extrinsic may be from the identity (the MVSNet
+#: files give 6-7 significant digits, about 1e-6 off).
+ROTATION_TOLERANCE = 1e-3
 
 
 @dataclasses.dataclass
@@ -79,27 +85,22 @@ class Camera:
 
 
 def read_cam(path: str | os.PathLike) -> Camera:
-    """Read a cam file; raises :class:`DatasetFormatError` naming the line."""
+    """Read a cam file; raises :class:`DatasetFormatError` naming the line.
+
+    Checked: UTF-8 text of finite numbers; a rigid extrinsic with last row
+    ``0 0 0 1``; ``K`` with positive focal lengths and last row ``0 0 1``;
+    ``depth_min > 0``, ``depth_interval > 0``, ``depth_num`` an integer >= 2 and a
+    finite :attr:`Camera.depth_max` beyond ``depth_min``."""
     path = Path(path)
-    try:
-        lines = path.read_text().splitlines()
-    except FileNotFoundError:
-        raise MissingFileError(path, "a cam file") from None
-    cursor = _Cursor(path, lines)
+    cursor = _Cursor(path, read_text_lines(path, "a cam file"))
     cursor.expect_word("extrinsic")
-    world_to_cam = np.array([cursor.numbers(4, f"row {i + 1} of the 4x4 extrinsic") for i in range(4)])
+    world_to_cam, extrinsic_lines = cursor.matrix(4, 4, "extrinsic")
+    _check_extrinsic(path, world_to_cam, extrinsic_lines)
     cursor.expect_word("intrinsic")
-    K = np.array([cursor.numbers(3, f"row {i + 1} of the 3x3 intrinsic") for i in range(3)])
+    K, intrinsic_lines = cursor.matrix(3, 3, "intrinsic")
+    _check_intrinsic(path, K, intrinsic_lines)
     depth = cursor.numbers((2, 3, 4), "depth_min depth_interval [depth_num [depth_max]]")
-    depth_num = None
-    if len(depth) >= 3:
-        if depth[2] != int(depth[2]) or depth[2] < 1:
-            raise DatasetFormatError(path, "depth_num to be a positive integer", line=cursor.line_no, found=str(depth[2]))
-        depth_num = int(depth[2])
-    depth_max = float(depth[3]) if len(depth) == 4 else None
-    if not np.all(np.isfinite(world_to_cam)) or not np.all(np.isfinite(K)):
-        raise DatasetFormatError(path, "finite numbers in the matrices", found="nan or inf")
-    return Camera(world_to_cam, K, float(depth[0]), float(depth[1]), depth_num, depth_max)
+    return Camera(world_to_cam, K, *_depth_range(path, depth, cursor.line_no))
 
 
 def write_cam(path: str | os.PathLike, camera: Camera) -> Path:
@@ -119,6 +120,47 @@ def write_cam(path: str | os.PathLike, camera: Camera) -> Path:
             depth.append(_fmt(camera.depth_max_given))
     rows += ["", " ".join(depth), ""]
     return atomic_write_text(path, "\n".join(rows))
+
+
+def _depth_range(path: Path, depth: list[float], line: int) -> tuple[float, float, int | None, float | None]:
+    depth_min, depth_interval = depth[0], depth[1]
+    if not (depth_min > 0 and depth_interval > 0):
+        raise DatasetFormatError(path, "depth_min > 0 and depth_interval > 0", line=line, found=f"{depth_min!r} {depth_interval!r}")
+    depth_num = None
+    if len(depth) >= 3:
+        if not depth[2] >= 2 or depth[2] != int(depth[2]):
+            raise DatasetFormatError(path, "depth_num to be a positive integer (at least 2 planes)", line=line, found=str(depth[2]))
+        depth_num = int(depth[2])
+    depth_max = depth[3] if len(depth) == 4 else None
+    far = Camera(np.eye(4), np.eye(3), depth_min, depth_interval, depth_num, depth_max).depth_max
+    if not (math.isfinite(far) and far > depth_min):
+        raise DatasetFormatError(path, "a finite depth_max > depth_min", line=line, found=f"depth_max {far!r}, depth_min {depth_min!r}")
+    return depth_min, depth_interval, depth_num, depth_max
+
+
+def _check_extrinsic(path: Path, world_to_cam: np.ndarray, lines: list[int]) -> None:
+    if not np.array_equal(world_to_cam[3], [0.0, 0.0, 0.0, 1.0]):
+        raise DatasetFormatError(path, "the extrinsic's last row 0 0 0 1", line=lines[3], found=str(world_to_cam[3].tolist()))
+    rotation = world_to_cam[:3, :3]
+    if not is_rotation(rotation):
+        raise DatasetFormatError(
+            path, "a rotation (orthonormal, det +1) in the extrinsic's first 3 columns", line=lines[0], found=str(rotation.tolist())
+        )
+
+
+def is_rotation(matrix: np.ndarray, tolerance: float = ROTATION_TOLERANCE) -> bool:
+    """Whether ``matrix (3, 3)`` is orthonormal with determinant +1, to ``tolerance``."""
+    if not np.abs(matrix).max() <= 1.0 + tolerance:  # entries of a rotation are in [-1, 1]; huge ones would overflow below
+        return False
+    return bool(np.abs(matrix @ matrix.T - np.eye(3)).max() <= tolerance and np.linalg.det(matrix) > 0)
+
+
+def _check_intrinsic(path: Path, K: np.ndarray, lines: list[int]) -> None:
+    for row, name in ((0, "fx"), (1, "fy")):
+        if not K[row, row] > 0:
+            raise DatasetFormatError(path, f"a positive focal length {name} in the intrinsic", line=lines[row], found=repr(K[row, row]))
+    if not np.array_equal(K[2], [0.0, 0.0, 1.0]):
+        raise DatasetFormatError(path, "the intrinsic's last row 0 0 1", line=lines[2], found=str(K[2].tolist()))
 
 
 def _fmt(value: float) -> str:
@@ -148,6 +190,14 @@ class _Cursor:
         if tokens[0].lower() != word:
             raise DatasetFormatError(self.path, f"the word '{word}'", line=self.line_no, found=repr(" ".join(tokens)))
 
+    def matrix(self, rows: int, cols: int, name: str) -> tuple[np.ndarray, list[int]]:
+        """A ``rows x cols`` matrix, one row per line, and the line of each row."""
+        values, lines = [], []
+        for i in range(rows):
+            values.append(self.numbers(cols, f"row {i + 1} of the {rows}x{cols} {name}"))
+            lines.append(self.line_no)
+        return np.array(values), lines
+
     def numbers(self, count: int | tuple[int, ...], expected: str) -> list[float]:
         counts = (count,) if isinstance(count, int) else count
         tokens = self.next_tokens(expected)
@@ -155,6 +205,8 @@ class _Cursor:
             values = [float(t) for t in tokens]
         except ValueError:
             raise DatasetFormatError(self.path, f"{expected} (numbers)", line=self.line_no, found=repr(" ".join(tokens))) from None
+        if not all(math.isfinite(v) for v in values):
+            raise DatasetFormatError(self.path, f"{expected} (finite numbers)", line=self.line_no, found=repr(" ".join(tokens)))
         if len(values) not in counts:
             wanted = " or ".join(str(c) for c in counts)
             raise DatasetFormatError(self.path, f"{wanted} numbers: {expected}", line=self.line_no, found=f"{len(values)} numbers")

@@ -9,24 +9,59 @@ import cv2
 import numpy as np
 
 from umvs.errors import DatasetFormatError, MissingFileError
-from umvs.io.atomic import atomic_path
+from umvs.io.atomic import atomic_write_bytes
+
+_DECODABLE = "an image that OpenCV can decode (png, jpg, ...)"
 
 
 def read_image(path: str | os.PathLike) -> np.ndarray:
     """Read an image file as float32 RGB ``(H, W, 3)`` in ``[0, 1]``."""
+    image = load_image(path, cv2.IMREAD_COLOR)
+    return cv2.cvtColor(image, cv2.COLOR_BGR2RGB).astype(np.float32) / 255.0
+
+
+def load_image(path: str | os.PathLike, flags: int = cv2.IMREAD_UNCHANGED, what: str = "an image file") -> np.ndarray:
+    """OpenCV's array of an image file (``cv2.imread`` with ``flags``): a missing file
+    raises :class:`MissingFileError` expecting ``what``; an empty, undecodable or
+    oversized one :class:`DatasetFormatError` naming it."""
     path = Path(path)
     if not path.is_file():
-        raise MissingFileError(path, "an image file")
-    image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+        raise MissingFileError(path, what)
+    if path.stat().st_size == 0:
+        raise DatasetFormatError(path, _DECODABLE, found="an empty file")
+    try:
+        image = cv2.imread(str(path), flags)
+    except cv2.error as exc:  # e.g. a header claiming more than CV_IO_MAX_IMAGE_PIXELS
+        raise DatasetFormatError(path, _DECODABLE, found=f"OpenCV error: {exc.err}") from None
     if image is None:
-        raise DatasetFormatError(path, "an image that OpenCV can decode (png, jpg, ...)", found="undecodable data")
-    return cv2.cvtColor(image, cv2.COLOR_BGR2RGB).astype(np.float32) / 255.0
+        raise DatasetFormatError(path, _DECODABLE, found="undecodable data")
+    return image
 
 
 def image_size(path: str | os.PathLike) -> tuple[int, int]:
     """``(height, width)`` of an image file."""
     height, width = read_image(path).shape[:2]
     return height, width
+
+
+def header_size(path: str | os.PathLike) -> tuple[int, int]:
+    """``(height, width)`` from the file's header alone (Pillow), for checking a whole
+    dataset before training; a format Pillow cannot identify is decoded instead. An
+    empty or unidentifiable file raises like :func:`load_image`."""
+    from PIL import Image, UnidentifiedImageError
+
+    path = Path(path)
+    if not path.is_file():
+        raise MissingFileError(path, "an image file")
+    if path.stat().st_size == 0:
+        raise DatasetFormatError(path, _DECODABLE, found="an empty file")
+    try:
+        with Image.open(path) as image:
+            width, height = image.size
+        return height, width
+    except (UnidentifiedImageError, OSError, ValueError, Image.DecompressionBombError):
+        height, width = load_image(path).shape[:2]
+        return height, width
 
 
 def write_image(path: str | os.PathLike, image: np.ndarray) -> Path:
@@ -38,10 +73,13 @@ def write_image(path: str | os.PathLike, image: np.ndarray) -> Path:
         image = (np.clip(np.nan_to_num(image), 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
     if image.ndim == 3:
         image = cv2.cvtColor(image, cv2.COLOR_RGB2BGR)
-    with atomic_path(path) as tmp:
-        if not cv2.imwrite(str(tmp), image):
-            raise DatasetFormatError(path, "an image extension OpenCV can write (.png, .jpg)")
-    return Path(path)
+    try:
+        encoded, data = cv2.imencode(Path(path).suffix, image)
+    except cv2.error:
+        encoded = False
+    if not encoded:
+        raise DatasetFormatError(path, "an image extension OpenCV can write (.png, .jpg)")
+    return atomic_write_bytes(path, data.tobytes())  # a full disk names the image, not a temp file
 
 
 def write_mask(path: str | os.PathLike, mask: np.ndarray) -> Path:

@@ -19,13 +19,19 @@
   plus, where ground truth exists (our synthetic scenes), the project's extension
   ``{scan}/depth_gt/{vid:08d}.pfm`` and ``{scan}/depth_gt/{vid:08d}_mask.png``.
 
-:func:`detect_layout` tells the two apart; the readers are in their format modules.
+:func:`detect_layout` tells the two apart; the readers are in their format modules,
+which read text through :func:`read_text_lines` and pass every name a dataset file
+gives (scan, image) through :func:`check_name`.
 
 Example:
     >>> TestLayout("/data").cam("scan1", 3).as_posix()
     '/data/scan1/cams/00000003_cam.txt'
     >>> DTUTrainLayout("/dtu").image("scan1", 0, 3).as_posix()
     '/dtu/Rectified/scan1_train/rect_001_3_r5000.png'
+    >>> TestLayout("/data").cam("../etc", 3)
+    Traceback (most recent call last):
+    ...
+    umvs.errors.DatasetFormatError: ../etc: expected a scan name without '..', found '../etc'
 """
 
 from __future__ import annotations
@@ -46,6 +52,8 @@ DTU_STANDARD_LIGHT = 3
 #: Image extensions accepted in the test layout, in the order they are looked for.
 IMAGE_EXTENSIONS = (".jpg", ".png", ".jpeg", ".JPG", ".PNG")
 
+_WINDOWS_DRIVE = re.compile(r"^[A-Za-z]:")
+
 
 @dataclasses.dataclass(frozen=True)
 class DTUTrainLayout:
@@ -63,19 +71,19 @@ class DTUTrainLayout:
         return self.root / "Cameras" / "train" / f"{view:08d}_cam.txt"
 
     def image(self, scan: str, view: int, light: int) -> Path:
-        return self.root / "Rectified" / f"{scan}_train" / f"rect_{view + 1:03d}_{light}_r5000.png"
+        return self.root / "Rectified" / f"{check_name(scan, 'a scan name')}_train" / f"rect_{view + 1:03d}_{light}_r5000.png"
 
     def depth(self, scan: str, view: int) -> Path:
-        return self.root / "Depths" / f"{scan}_train" / f"depth_map_{view:04d}.pfm"
+        return self.root / "Depths" / f"{check_name(scan, 'a scan name')}_train" / f"depth_map_{view:04d}.pfm"
 
     def mask(self, scan: str, view: int) -> Path:
-        return self.root / "Depths" / f"{scan}_train" / f"depth_visual_{view:04d}.png"
+        return self.root / "Depths" / f"{check_name(scan, 'a scan name')}_train" / f"depth_visual_{view:04d}.png"
 
     def depth_raw(self, scan: str, view: int) -> Path:
-        return self.root / "Depths_raw" / scan / f"depth_map_{view:04d}.pfm"
+        return self.root / "Depths_raw" / check_name(scan, "a scan name") / f"depth_map_{view:04d}.pfm"
 
     def mask_raw(self, scan: str, view: int) -> Path:
-        return self.root / "Depths_raw" / scan / f"depth_visual_{view:04d}.png"
+        return self.root / "Depths_raw" / check_name(scan, "a scan name") / f"depth_visual_{view:04d}.png"
 
     def scans(self) -> list[str]:
         """Scan names that have a ``Rectified/{scan}_train`` folder, in natural order."""
@@ -111,18 +119,18 @@ class TestLayout:
         object.__setattr__(self, "root", Path(root))
 
     def scene_dir(self, scan: str) -> Path:
-        return self.root / scan
+        return self.root / check_name(scan, "a scan name")
 
     def pair_file(self, scan: str) -> Path:
-        return self.root / scan / "pair.txt"
+        return self.scene_dir(scan) / "pair.txt"
 
     def cam(self, scan: str, view: int) -> Path:
-        return self.root / scan / "cams" / f"{view:08d}_cam.txt"
+        return self.scene_dir(scan) / "cams" / f"{view:08d}_cam.txt"
 
     def image(self, scan: str, view: int, extension: str | None = None) -> Path:
         """The view's image; with no ``extension``, the first one found on disk
         (``.jpg`` when none is)."""
-        folder = self.root / scan / "images"
+        folder = self.scene_dir(scan) / "images"
         if extension is not None:
             return folder / f"{view:08d}{extension}"
         for ext in IMAGE_EXTENSIONS:
@@ -132,10 +140,10 @@ class TestLayout:
         return folder / f"{view:08d}.jpg"
 
     def gt_depth(self, scan: str, view: int) -> Path:
-        return self.root / scan / "depth_gt" / f"{view:08d}.pfm"
+        return self.scene_dir(scan) / "depth_gt" / f"{view:08d}.pfm"
 
     def gt_mask(self, scan: str, view: int) -> Path:
-        return self.root / scan / "depth_gt" / f"{view:08d}_mask.png"
+        return self.scene_dir(scan) / "depth_gt" / f"{view:08d}_mask.png"
 
     def scenes(self) -> list[str]:
         """Scene folders that hold ``cams/`` (natural order). A folder with images but
@@ -158,9 +166,9 @@ class TestLayout:
 
     def views(self, scan: str) -> list[int]:
         """Sorted view ids that have a cam file."""
-        cams = self.root / scan / "cams"
+        cams = self.scene_dir(scan) / "cams"
         if not cams.is_dir():
-            raise DatasetFormatError(self.root / scan, "a cams/ folder (test layout)", found="no cams/ folder")
+            raise DatasetFormatError(self.scene_dir(scan), "a cams/ folder (test layout)", found="no cams/ folder")
         ids = []
         for path in cams.glob("*_cam.txt"):
             stem = path.name[: -len("_cam.txt")]
@@ -194,6 +202,66 @@ def detect_layout(root: str | os.PathLike) -> Literal["dtu_train", "test"]:
     if (root / "dtu_train").is_dir() and (root / "test").is_dir():
         raise DatasetFormatError(root, "one dataset layout (this folder holds dtu_train/ and test/: pass one of them)")
     return "test"
+
+
+def check_name(name: str, what: str, source: str | os.PathLike | None = None, *, line: int | None = None, nested: bool = False) -> str:
+    """``name`` unchanged if it stays inside the folder it is joined to, else a
+    :class:`DatasetFormatError` naming ``source`` (the file that gave the name; the
+    name itself where there is none) and ``line``.
+
+    Refused: an empty name, a NUL byte, an absolute path or drive (``/x``, ``C:x``), a
+    ``..`` component, a backslash, and with ``nested=False`` any ``/`` (a plain name
+    such as a scan; ``nested=True`` lets an image name such as ``cam0/001.png`` pass).
+
+    Example:
+        >>> check_name("cam0/001.png", "an image name", "images.txt", line=5, nested=True)
+        'cam0/001.png'
+        >>> check_name("../../etc/passwd", "an image name", "images.txt", line=5, nested=True)
+        Traceback (most recent call last):
+        ...
+        umvs.errors.DatasetFormatError: images.txt, line 5: expected an image name without '..', found '../../etc/passwd'
+    """
+    problem = _name_problem(name, nested)
+    if problem is not None:
+        raise DatasetFormatError(name if source is None else source, f"{what} {problem}", line=line, found=repr(name))
+    return name
+
+
+def _name_problem(name: str, nested: bool) -> str | None:
+    if not isinstance(name, str) or not name:
+        return "that is a non-empty string"
+    if "\0" in name:
+        return "without NUL bytes"
+    if "\\" in name:
+        return "without backslashes"
+    if name.startswith("/") or _WINDOWS_DRIVE.match(name):
+        return "relative to its folder (not an absolute path)"
+    parts = name.split("/")
+    if ".." in parts:
+        return "without '..'"
+    if not nested and len(parts) > 1:
+        return "without '/' (a plain name)"
+    if any(part in ("", ".") for part in parts):
+        return "without empty or '.' path components"
+    return None
+
+
+def read_text_lines(path: str | os.PathLike, what: str) -> list[str]:
+    """The lines of the UTF-8 text file ``path`` (``str.splitlines``), for readers
+    whose errors name 1-based lines: bytes that are not UTF-8 raise
+    :class:`DatasetFormatError` naming their line, a missing file
+    :class:`MissingFileError` expecting ``what``."""
+    path = Path(path)
+    try:
+        data = path.read_bytes()
+    except (FileNotFoundError, IsADirectoryError, NotADirectoryError):
+        raise MissingFileError(path, what) from None
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        line = data.count(b"\n", 0, exc.start) + 1
+        raise DatasetFormatError(path, f"UTF-8 text ({what})", line=line, found=f"byte {data[exc.start]:#04x}") from None
+    return text.splitlines()
 
 
 def natural_key(name: str) -> list:

@@ -13,24 +13,24 @@ Example:
 
 from __future__ import annotations
 
+import math
 import os
 from pathlib import Path
 
-from umvs.errors import DatasetFormatError, MissingFileError
+from umvs.errors import DatasetFormatError
 from umvs.io.atomic import atomic_write_text
+from umvs.io.layouts import read_text_lines
 
 #: ref view id -> [(source view id, score), ...] best first, as stored.
 ViewPairs = dict[int, list[tuple[int, float]]]
 
 
-def read_pairs(path: str | os.PathLike) -> ViewPairs:
-    """Read ``pair.txt``; counts that don't match raise :class:`DatasetFormatError`
-    naming the line."""
+def read_pairs(path: str | os.PathLike, num_views: int | None = None) -> ViewPairs:
+    """Read ``pair.txt``; raises :class:`DatasetFormatError` naming the line for
+    counts that don't match, a view listed as its own source, a source listed twice,
+    non-finite scores, and (with ``num_views``) ids outside ``0 .. num_views - 1``."""
     path = Path(path)
-    try:
-        lines = [line for line in path.read_text().splitlines()]
-    except FileNotFoundError:
-        raise MissingFileError(path, "a pair.txt view-selection file") from None
+    lines = read_text_lines(path, "a pair.txt view-selection file")
     numbered = [(i + 1, line.split()) for i, line in enumerate(lines) if line.strip()]
     if not numbered:
         raise DatasetFormatError(path, "the number of views on the first line", line=1, found="an empty file")
@@ -42,19 +42,10 @@ def read_pairs(path: str | os.PathLike) -> ViewPairs:
     pairs: ViewPairs = {}
     for i in range(count):
         ref_line, ref_tokens = body[2 * i]
-        ref = _int(path, ref_line, ref_tokens, "a reference view id")
+        ref = _view_id(path, ref_line, _int(path, ref_line, ref_tokens, "a reference view id"), num_views)
         if ref in pairs:
             raise DatasetFormatError(path, "each reference view once", line=ref_line, found=f"view {ref} again")
-        src_line, src_tokens = body[2 * i + 1]
-        k = _int(path, src_line, src_tokens[:1], "the number of source views")
-        if len(src_tokens) != 1 + 2 * k:
-            raise DatasetFormatError(
-                path, f"{k} (id, score) pairs after the count {k}", line=src_line, found=f"{len(src_tokens) - 1} numbers"
-            )
-        try:
-            pairs[ref] = [(int(src_tokens[1 + 2 * j]), float(src_tokens[2 + 2 * j])) for j in range(k)]
-        except ValueError:
-            raise DatasetFormatError(path, "integer ids and numeric scores", line=src_line, found=" ".join(src_tokens)) from None
+        pairs[ref] = _sources(path, *body[2 * i + 1], ref, num_views)
     return pairs
 
 
@@ -66,6 +57,34 @@ def write_pairs(path: str | os.PathLike, pairs: ViewPairs) -> Path:
         sources = pairs[ref]
         rows.append(" ".join([str(len(sources))] + [f"{src} {float(score)!r}" for src, score in sources]))
     return atomic_write_text(path, "\n".join(rows) + "\n")
+
+
+def _sources(path: Path, line_no: int, tokens: list[str], ref: int, num_views: int | None) -> list[tuple[int, float]]:
+    k = _int(path, line_no, tokens[:1], "the number of source views")
+    if len(tokens) != 1 + 2 * k:
+        raise DatasetFormatError(path, f"{k} (id, score) pairs after the count {k}", line=line_no, found=f"{len(tokens) - 1} numbers")
+    try:
+        sources = [(int(tokens[1 + 2 * j]), float(tokens[2 + 2 * j])) for j in range(k)]
+    except ValueError:
+        raise DatasetFormatError(path, "integer ids and numeric scores", line=line_no, found=" ".join(tokens)) from None
+    seen = set()
+    for src, score in sources:
+        _view_id(path, line_no, src, num_views)
+        if src == ref:
+            raise DatasetFormatError(path, f"source views of view {ref} other than itself", line=line_no, found=f"{ref} as its own source")
+        if src in seen:
+            raise DatasetFormatError(path, f"each source view of view {ref} once", line=line_no, found=f"source {src} again")
+        if not math.isfinite(score):
+            raise DatasetFormatError(path, "finite scores", line=line_no, found=f"{score} for source {src}")
+        seen.add(src)
+    return sources
+
+
+def _view_id(path: Path, line_no: int, view: int, num_views: int | None) -> int:
+    if view < 0 or (num_views is not None and view >= num_views):
+        expected = "non-negative view ids" if num_views is None else f"view ids in 0 .. {num_views - 1} ({num_views} views)"
+        raise DatasetFormatError(path, expected, line=line_no, found=str(view))
+    return view
 
 
 def _int(path: Path, line_no: int, tokens: list[str], expected: str) -> int:

@@ -13,6 +13,7 @@ Example:
 
 from __future__ import annotations
 
+import math
 import os
 from pathlib import Path
 
@@ -21,36 +22,33 @@ import numpy as np
 from umvs.errors import DatasetFormatError, MissingFileError
 from umvs.io.atomic import atomic_write_bytes
 
+#: The three header lines are looked for in the file's first bytes only.
+MAX_HEADER_BYTES = 256
+#: Largest width or height read (a sanity bound: 2^20 px is far beyond any depth map).
+MAX_SIDE = 1 << 20
+
 
 def read_pfm(path: str | os.PathLike) -> np.ndarray:
-    """Read a PFM as float32 ``(H, W)`` or ``(H, W, 3)``, top row first."""
+    """Read a PFM as float32 ``(H, W)`` or ``(H, W, 3)``, top row first.
+
+    The header is checked against the file's size before the data is read: a header
+    that claims a huge map costs no memory."""
     path = Path(path)
     try:
-        data = path.read_bytes()
-    except FileNotFoundError:
+        stream = path.open("rb")
+    except (FileNotFoundError, IsADirectoryError):
         raise MissingFileError(path, "a PFM depth map") from None
-    header, offset = _header_lines(path, data)
-    kind, size, scale = header
-    if kind not in (b"Pf", b"PF"):
-        raise DatasetFormatError(path, "'Pf' or 'PF' on the first line", line=1, found=repr(kind.decode(errors="replace")))
-    channels = 1 if kind == b"Pf" else 3
-    try:
-        width, height = (int(x) for x in size.split())
-        scale_value = float(scale)
-    except ValueError:
-        raise DatasetFormatError(path, "'W H' on line 2 and a scale on line 3", line=2, found=repr(size + b" / " + scale)) from None
-    if width <= 0 or height <= 0 or scale_value == 0:
-        raise DatasetFormatError(path, "positive W, H and a non-zero scale", line=2, found=f"{width} {height}, scale {scale_value}")
-    dtype = "<f4" if scale_value < 0 else ">f4"
-    expected = width * height * channels * 4
-    payload = data[offset:]
-    if len(payload) != expected:
-        raise DatasetFormatError(path, f"{expected} bytes of float data for {width}x{height}x{channels}", found=f"{len(payload)} bytes")
-    array = (
-        np.frombuffer(payload, dtype=dtype).reshape(height, width, channels)
-        if channels == 3
-        else np.frombuffer(payload, dtype=dtype).reshape(height, width)
-    )
+    with stream:
+        (kind, size, scale), offset = _header_lines(path, stream.read(MAX_HEADER_BYTES))
+        channels, width, height, dtype = _parse_header(path, kind, size, scale)
+        expected = width * height * channels * 4
+        stream.seek(offset)
+        size_left = os.fstat(stream.fileno()).st_size - offset
+        payload = stream.read(expected) if size_left == expected else b""
+        if len(payload) != expected:
+            raise DatasetFormatError(path, f"{expected} bytes of float data for {width}x{height}x{channels}", found=f"{size_left} bytes")
+    shape = (height, width, channels) if channels == 3 else (height, width)
+    array = np.frombuffer(payload, dtype=dtype).reshape(shape)
     return np.ascontiguousarray(np.flipud(array)).astype(np.float32)
 
 
@@ -69,13 +67,33 @@ def write_pfm(path: str | os.PathLike, array: np.ndarray) -> Path:
     return atomic_write_bytes(path, header + body)
 
 
+def _parse_header(path: Path, kind: bytes, size: bytes, scale: bytes) -> tuple[int, int, int, str]:
+    """``(channels, width, height, numpy dtype)`` of the three header lines."""
+    if kind not in (b"Pf", b"PF"):
+        raise DatasetFormatError(path, "'Pf' or 'PF' on the first line", line=1, found=repr(kind.decode(errors="replace")))
+    try:
+        width, height = (int(x) for x in size.split())
+    except ValueError:
+        raise DatasetFormatError(path, "'W H' on line 2", line=2, found=repr(size.decode(errors="replace"))) from None
+    if not (0 < width <= MAX_SIDE and 0 < height <= MAX_SIDE):
+        raise DatasetFormatError(path, f"W and H in 1 .. {MAX_SIDE}", line=2, found=repr(size.decode(errors="replace")))
+    try:
+        scale_value = float(scale)
+    except ValueError:
+        raise DatasetFormatError(path, "a scale on line 3 (its sign gives the byte order)", line=3, found=repr(scale)) from None
+    if not (math.isfinite(scale_value) and scale_value != 0):
+        raise DatasetFormatError(path, "a finite non-zero scale", line=3, found=repr(scale_value))
+    return (1 if kind == b"Pf" else 3), width, height, ("<f4" if scale_value < 0 else ">f4")
+
+
 def _header_lines(path: Path, data: bytes) -> tuple[tuple[bytes, bytes, bytes], int]:
     offset = 0
     lines = []
     for line_no in range(1, 4):
         end = data.find(b"\n", offset)
         if end < 0:
-            raise DatasetFormatError(path, "a 3-line PFM header (type, 'W H', scale)", line=line_no, found="end of file")
+            found = "end of file" if len(data) < MAX_HEADER_BYTES else f"no line end in the first {MAX_HEADER_BYTES} bytes"
+            raise DatasetFormatError(path, "a 3-line PFM header (type, 'W H', scale)", line=line_no, found=found)
         lines.append(data[offset:end].strip())
         offset = end + 1
     return (lines[0], lines[1], lines[2]), offset

@@ -16,12 +16,17 @@ Example:
 from __future__ import annotations
 
 import os
+import re
 from pathlib import Path
 
 import numpy as np
 
 from umvs.errors import DatasetFormatError, MissingFileError
 from umvs.io.atomic import atomic_write_bytes
+
+#: Largest element count read (numpy's index range; a sanity bound on the header).
+MAX_ELEMENTS = 2**62
+_COUNT = re.compile(r"[0-9]{1,19}")
 
 _PLY_TYPES = {
     "char": "i1",
@@ -100,11 +105,16 @@ def read_ply(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray | None]:
             raise DatasetFormatError(path, f"{needed} bytes of vertex data for {count} vertices", found=f"{len(data) - body_offset}")
         vertices = np.frombuffer(data, dtype=dtype, count=count, offset=body_offset)
         column = {name: vertices[name] for name, _ in properties}
-    xyz = np.stack([column["x"], column["y"], column["z"]], axis=1).astype(np.float32)
+    xyz = np.stack([column["x"], column["y"], column["z"]], axis=1).astype(np.float64)
+    if not np.all(np.abs(xyz) <= np.finfo(np.float32).max):  # also false for nan
+        raise DatasetFormatError(path, "finite vertex coordinates x y z (float32 range)", found="nan, inf or a huge value")
     rgb = None
     if all(c in column for c in ("red", "green", "blue")):
-        rgb = np.stack([column["red"], column["green"], column["blue"]], axis=1).astype(np.uint8)
-    return xyz, rgb
+        rgb = np.stack([column["red"], column["green"], column["blue"]], axis=1)
+        if not np.all((rgb >= 0) & (rgb <= 255)):
+            raise DatasetFormatError(path, "vertex colours red green blue in 0 .. 255", found="a value outside (or nan)")
+        rgb = rgb.astype(np.uint8)
+    return xyz.astype(np.float32), rgb
 
 
 def _parse_header(path: Path, data: bytes):
@@ -125,8 +135,8 @@ def _parse_header(path: Path, data: bytes):
             if fmt not in ("ascii", "binary_little_endian", "binary_big_endian"):
                 raise DatasetFormatError(path, "format ascii, binary_little_endian or binary_big_endian", line=line_no, found=fmt)
         elif tokens[0] == "element":
-            if len(tokens) != 3 or not tokens[2].isdigit():
-                raise DatasetFormatError(path, "'element NAME COUNT' with an integer count", line=line_no, found=line)
+            if len(tokens) != 3 or not _COUNT.fullmatch(tokens[2]) or int(tokens[2]) > MAX_ELEMENTS:
+                raise DatasetFormatError(path, f"'element NAME COUNT' with an integer count <= {MAX_ELEMENTS}", line=line_no, found=line)
             elements.append((tokens[1], int(tokens[2]), []))
         elif tokens[0] == "property" and elements:
             if len(tokens) < 3:
@@ -137,6 +147,8 @@ def _parse_header(path: Path, data: bytes):
                 continue
             if tokens[1] not in _PLY_TYPES:
                 raise DatasetFormatError(path, "a known PLY property type", line=line_no, found=tokens[1])
+            if tokens[2] in [name for name, _ in elements[-1][2]]:
+                raise DatasetFormatError(path, f"each property of element '{elements[-1][0]}' once", line=line_no, found=line)
             elements[-1][2].append((tokens[2], _PLY_TYPES[tokens[1]]))
         else:
             raise DatasetFormatError(path, "a PLY header line (format/element/property/comment)", line=line_no, found=line)

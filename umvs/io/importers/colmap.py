@@ -39,7 +39,7 @@ from umvs.io.importers.common import (
     pairs_from_poses,
     write_test_scene,
 )
-from umvs.io.layouts import natural_key
+from umvs.io.layouts import check_name, natural_key, read_text_lines
 
 #: Parameter count and names of the COLMAP camera models read here.
 CAMERA_MODELS = {
@@ -50,6 +50,11 @@ CAMERA_MODELS = {
     "OPENCV": ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2"),
     "FULL_OPENCV": ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3", "k4", "k5", "k6"),
 }
+#: Largest ids read: COLMAP's camera and image ids are 32-bit, its point ids 64-bit.
+MAX_ID = 2**32 - 1
+MAX_POINT_ID = 2**63 - 1
+#: Largest WIDTH or HEIGHT read (a sanity bound).
+MAX_IMAGE_SIDE = 1 << 20
 #: COLMAP's pixel-centre offset: the top-left pixel's centre is at (0.5, 0.5) there.
 COLMAP_PIXEL_CENTER = 0.5
 
@@ -195,10 +200,13 @@ def read_colmap_cameras(path: str | os.PathLike) -> dict[int, ColmapCamera]:
                 path, "a pinhole-like camera model (" + ", ".join(CAMERA_MODELS) + ")", line=line_no, found=repr(model)
             )
         names = CAMERA_MODELS[model]
-        camera_id, width, height = _ints(path, line_no, [tokens[0], tokens[2], tokens[3]], "CAMERA_ID, WIDTH and HEIGHT")
+        (camera_id,) = _ints(path, line_no, tokens[:1], "an integer CAMERA_ID", maximum=MAX_ID)
+        width, height = _ints(path, line_no, tokens[2:4], f"integer WIDTH and HEIGHT in 1 .. {MAX_IMAGE_SIDE}", 1, MAX_IMAGE_SIDE)
         params = _floats(path, line_no, tokens[4:], f"the {model} parameters")
         if len(params) != len(names):
             raise DatasetFormatError(path, f"{len(names)} {model} parameters ({' '.join(names)})", line=line_no, found=f"{len(params)}")
+        if not np.all(params[[i for i, name in enumerate(names) if name in ("f", "fx", "fy")]] > 0):
+            raise DatasetFormatError(path, f"positive focal lengths in the {model} parameters", line=line_no, found=" ".join(tokens[4:]))
         if camera_id in cameras:
             raise DatasetFormatError(path, "each CAMERA_ID once", line=line_no, found=f"camera {camera_id} again")
         cameras[camera_id] = ColmapCamera(camera_id, model, width, height, params, line_no)
@@ -206,52 +214,54 @@ def read_colmap_cameras(path: str | os.PathLike) -> dict[int, ColmapCamera]:
 
 
 def read_colmap_images(path: str | os.PathLike) -> dict[int, ColmapImage]:
-    """``images.txt`` as ``{image_id: ColmapImage}``; errors name the line."""
+    """``images.txt`` as ``{image_id: ColmapImage}``; errors name the line. Image
+    names must stay inside the images folder (:func:`~umvs.io.layouts.check_name`)."""
     path = Path(path)
-    lines = _read_lines(path)
+    lines = read_text_lines(path, "a COLMAP text model file")
     images: dict[int, ColmapImage] = {}
+    names: dict[str, int] = {}
     index = 0
     while index < len(lines):
         header = lines[index].strip()
         index += 1
         if not header or header.startswith("#"):
             continue
-        line_no = index
-        tokens = header.split()
-        if len(tokens) < 10:
-            raise DatasetFormatError(path, "IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME", line=line_no, found=f"{len(tokens)} fields")
-        image_id, camera_id = _ints(path, line_no, [tokens[0], tokens[8]], "integer IMAGE_ID and CAMERA_ID")
-        pose = _floats(path, line_no, tokens[1:8], "QW QX QY QZ TX TY TZ")
-        norm = np.linalg.norm(pose[:4])
-        if not norm > 0:
-            raise DatasetFormatError(path, "a non-zero quaternion QW QX QY QZ", line=line_no, found="0 0 0 0")
-        world_to_cam = np.eye(4)
-        world_to_cam[:3, :3] = quaternion_to_rotation(pose[:4] / norm)
-        world_to_cam[:3, 3] = pose[4:]
-        points_line = lines[index] if index < len(lines) else ""
+        image = _image(path, index, header.split(), lines[index] if index < len(lines) else "")
         index += 1
-        point_tokens = points_line.split()
-        if len(point_tokens) % 3:
-            raise DatasetFormatError(path, "POINTS2D as X Y POINT3D_ID triples", line=line_no + 1, found=f"{len(point_tokens)} numbers")
-        ids = np.array(_ints(path, line_no + 1, point_tokens[2::3], "integer POINT3D_IDs"), dtype=np.int64)
-        if image_id in images:
-            raise DatasetFormatError(path, "each IMAGE_ID once", line=line_no, found=f"image {image_id} again")
-        images[image_id] = ColmapImage(image_id, world_to_cam, camera_id, " ".join(tokens[9:]), ids[ids >= 0], line_no)
+        if image.id in images:
+            raise DatasetFormatError(path, "each IMAGE_ID once", line=image.line, found=f"image {image.id} again")
+        if image.name in names:
+            raise DatasetFormatError(
+                path, "each image NAME once", line=image.line, found=f"{image.name!r}, also on line {names[image.name]}"
+            )
+        images[image.id] = image
+        names[image.name] = image.line
     return images
 
 
 def read_colmap_points(path: str | os.PathLike) -> ColmapPoints:
     """``points3D.txt``: ids, positions and tracks (image ids); errors name the line."""
     path = Path(path)
-    ids, xyz, tracks = [], [], []
+    ids: list[int] = []
+    xyz, tracks = [], []
+    lines_of: dict[int, int] = {}
     for line_no, tokens in _data_lines(path):
         if len(tokens) < 8 or (len(tokens) - 8) % 2:
             raise DatasetFormatError(
                 path, "POINT3D_ID X Y Z R G B ERROR then (IMAGE_ID, POINT2D_IDX) pairs", line=line_no, found=f"{len(tokens)} fields"
             )
-        ids.append(_ints(path, line_no, tokens[:1], "an integer POINT3D_ID")[0])
+        (point_id,) = _ints(path, line_no, tokens[:1], "an integer POINT3D_ID", maximum=MAX_POINT_ID)
+        if point_id in lines_of:
+            raise DatasetFormatError(
+                path, "each POINT3D_ID once", line=line_no, found=f"point {point_id}, also on line {lines_of[point_id]}"
+            )
+        lines_of[point_id] = line_no
+        ids.append(point_id)
         xyz.append(_floats(path, line_no, tokens[1:4], "X Y Z"))
-        tracks.append(np.array(_ints(path, line_no, tokens[8::2], "integer IMAGE_IDs in the track"), dtype=np.int64))
+        _ints(path, line_no, tokens[4:7], "integer colours R G B in 0 .. 255", maximum=255)
+        _floats(path, line_no, tokens[7:8], "ERROR")
+        tracks.append(np.array(_ints(path, line_no, tokens[8::2], "integer IMAGE_IDs in the track", maximum=MAX_ID), dtype=np.int64))
+        _ints(path, line_no, tokens[9::2], "integer POINT2D_IDXs in the track", maximum=MAX_POINT_ID)
     return ColmapPoints(np.array(ids, dtype=np.int64), np.array(xyz, dtype=np.float64).reshape(-1, 3), tracks)
 
 
@@ -270,6 +280,28 @@ def quaternion_to_rotation(q: np.ndarray) -> np.ndarray:
             [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
         ]
     )
+
+
+def _image(path: Path, line_no: int, tokens: list[str], points_line: str) -> ColmapImage:
+    """One image of images.txt: its header line ``line_no`` and the POINTS2D line after it."""
+    if len(tokens) < 10:
+        raise DatasetFormatError(path, "IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME", line=line_no, found=f"{len(tokens)} fields")
+    image_id, camera_id = _ints(path, line_no, [tokens[0], tokens[8]], "integer IMAGE_ID and CAMERA_ID", maximum=MAX_ID)
+    pose = _floats(path, line_no, tokens[1:8], "QW QX QY QZ TX TY TZ")
+    with np.errstate(over="ignore"):  # a norm beyond float range is refused just below
+        norm = np.linalg.norm(pose[:4])
+    if not (0 < norm < np.inf):
+        raise DatasetFormatError(path, "a non-zero quaternion QW QX QY QZ of finite norm", line=line_no, found=" ".join(tokens[1:5]))
+    world_to_cam = np.eye(4)
+    world_to_cam[:3, :3] = quaternion_to_rotation(pose[:4] / norm)
+    world_to_cam[:3, 3] = pose[4:]
+    name = check_name(" ".join(tokens[9:]), "an image NAME inside the images folder", path, line=line_no, nested=True)
+    point_tokens = points_line.split()
+    if len(point_tokens) % 3:
+        raise DatasetFormatError(path, "POINTS2D as X Y POINT3D_ID triples", line=line_no + 1, found=f"{len(point_tokens)} numbers")
+    _floats(path, line_no + 1, point_tokens[0::3] + point_tokens[1::3], "POINTS2D coordinates X Y")
+    ids = np.array(_ints(path, line_no + 1, point_tokens[2::3], "integer POINT3D_IDs (-1: none)", -1, MAX_POINT_ID), dtype=np.int64)
+    return ColmapImage(image_id, world_to_cam, camera_id, name, ids[ids >= 0], line_no)
 
 
 def _view(image: ColmapImage, cameras: dict[int, ColmapCamera], images_dir: Path, sparse_dir: Path, shift: bool, notes: list) -> SourceView:
@@ -338,25 +370,21 @@ def _model_file(sparse_dir: Path, name: str) -> Path:
     return path
 
 
-def _read_lines(path: Path) -> list[str]:
-    try:
-        return path.read_text().splitlines()
-    except FileNotFoundError:
-        raise MissingFileError(path, "a COLMAP text model file") from None
-
-
 def _data_lines(path: Path):
-    for i, line in enumerate(_read_lines(path)):
+    for i, line in enumerate(read_text_lines(path, "a COLMAP text model file")):
         stripped = line.strip()
         if stripped and not stripped.startswith("#"):
             yield i + 1, stripped.split()
 
 
-def _ints(path: Path, line_no: int, tokens: list[str], expected: str) -> list[int]:
+def _ints(path: Path, line_no: int, tokens: list[str], expected: str, minimum: int = 0, maximum: int = MAX_POINT_ID) -> list[int]:
     try:
-        return [int(t) for t in tokens]
+        values = [int(t) for t in tokens]
     except ValueError:
         raise DatasetFormatError(path, expected, line=line_no, found=repr(" ".join(tokens))) from None
+    if any(not minimum <= v <= maximum for v in values):
+        raise DatasetFormatError(path, f"{expected} (in {minimum} .. {maximum})", line=line_no, found=repr(" ".join(tokens)))
+    return values
 
 
 def _floats(path: Path, line_no: int, tokens: list[str], expected: str) -> np.ndarray:

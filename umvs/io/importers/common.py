@@ -32,10 +32,10 @@ from typing import Any, Iterable, Sequence
 import cv2
 import numpy as np
 
-from umvs.errors import ConfigError, DatasetFormatError, MissingFileError
+from umvs.errors import ConfigError, DatasetFormatError
 from umvs.io.atomic import atomic_dir, atomic_write_text
 from umvs.io.cams import Camera, write_cam
-from umvs.io.images import read_image, write_image
+from umvs.io.images import load_image, read_image, write_image
 from umvs.io.layouts import TestLayout
 from umvs.io.pairs import ViewPairs, write_pairs
 from umvs.io.view_selection import scores_from_points, scores_from_poses, select_views
@@ -193,6 +193,8 @@ def _camera_z(world_to_cam: np.ndarray, points: np.ndarray) -> np.ndarray:
 
 
 def _widen(where: str, low: float, high: float, margin: float, expected: str) -> tuple[float, float]:
+    if not (np.isfinite(low) and np.isfinite(high)):
+        raise DatasetFormatError(where, expected, found=f"depths {float(low):.6g} .. {float(high):.6g}")
     if not high > 0:
         raise DatasetFormatError(where, expected, found=f"every depth <= 0 (far end {float(high):.6g})")
     span = high - low
@@ -358,11 +360,7 @@ def write_test_scene(
 def image_size(path: Path) -> tuple[int, int]:
     """``(height, width)`` of an image file; the project's errors when it is missing
     or undecodable."""
-    if not path.is_file():
-        raise MissingFileError(path, "an image file named by the camera file")
-    image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if image is None:
-        raise DatasetFormatError(path, "an image that OpenCV can decode (png, jpg, ...)", found="undecodable data")
+    image = load_image(path, cv2.IMREAD_UNCHANGED, "an image file named by the camera file")
     return int(image.shape[0]), int(image.shape[1])
 
 

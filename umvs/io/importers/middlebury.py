@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from umvs.errors import DatasetFormatError, MissingFileError
+from umvs.io.cams import is_rotation
 from umvs.io.importers.common import (
     BBOX_MARGIN,
     DEFAULT_NUM_DEPTHS,
@@ -30,6 +31,7 @@ from umvs.io.importers.common import (
     pairs_from_poses,
     write_test_scene,
 )
+from umvs.io.layouts import check_name, read_text_lines
 
 #: Tokens on a camera line of ``*_par.txt``: the image name, 9 of K, 9 of R, 3 of t.
 PAR_TOKENS = 22
@@ -37,6 +39,7 @@ PAR_TOKENS = 22
 #: Middlebury files are orthonormal to about 2e-6).
 ROTATION_TOLERANCE = 1e-3
 
+_COUNT = re.compile(r"[0-9]{1,9}")
 _TRIPLE = re.compile(r"\(\s*([-+0-9.eE]+)[\s,]+([-+0-9.eE]+)[\s,]+([-+0-9.eE]+)\s*\)")
 
 
@@ -130,22 +133,25 @@ def read_middlebury_par(path: str | os.PathLike) -> list[SourceView]:
         ('img.png', 32.0, 5.0)
     """
     path = Path(path)
-    try:
-        lines = path.read_text().splitlines()
-    except FileNotFoundError:
-        raise MissingFileError(path, "a Middlebury *_par.txt camera file") from None
+    lines = read_text_lines(path, "a Middlebury *_par.txt camera file")
     numbered = [(i + 1, line.split()) for i, line in enumerate(lines) if line.strip()]
     if not numbered:
         raise DatasetFormatError(path, "the number of images on the first line", line=1, found="an empty file")
     count_line, count_tokens = numbered[0]
-    if len(count_tokens) != 1 or not count_tokens[0].isdigit():
+    if len(count_tokens) != 1 or not _COUNT.fullmatch(count_tokens[0]):
         raise DatasetFormatError(path, "the number of images alone on the first line", line=count_line, found=repr(" ".join(count_tokens)))
     count = int(count_tokens[0])
     body = numbered[1:]
     if len(body) != count:
         where = body[count][0] if len(body) > count else (body[-1][0] + 1 if body else count_line + 1)
         raise DatasetFormatError(path, f"{count} camera lines, as line {count_line} says", line=where, found=f"{len(body)} camera lines")
-    return [_par_view(path, line_no, tokens) for line_no, tokens in body]
+    views = [_par_view(path, line_no, tokens) for line_no, tokens in body]
+    seen: dict[str, int] = {}
+    for (line_no, _), view in zip(body, views):
+        if view.name in seen:
+            raise DatasetFormatError(path, "each image name once", line=line_no, found=f"{view.name!r} again (line {seen[view.name]})")
+        seen[view.name] = line_no
+    return views
 
 
 def read_middlebury_bbox(readme: str | os.PathLike) -> np.ndarray:
@@ -172,7 +178,12 @@ def read_middlebury_bbox(readme: str | os.PathLike) -> np.ndarray:
     triples = _TRIPLE.findall(text, start)[:2]
     if len(triples) < 2:
         raise DatasetFormatError(readme, expected, line=line, found=f"{len(triples)} corners")
-    corners = np.array(triples, dtype=np.float64)
+    try:
+        corners = np.array([[float(x) for x in triple] for triple in triples])
+    except ValueError:
+        raise DatasetFormatError(readme, "two corners '(x y z)' of numbers", line=line, found=str(triples)) from None
+    if not np.all(np.isfinite(corners)):
+        raise DatasetFormatError(readme, "two corners '(x y z)' of finite numbers", line=line, found=str(corners.tolist()))
     box = np.stack([corners.min(axis=0), corners.max(axis=0)])
     if np.any(box[1] <= box[0]):
         raise DatasetFormatError(readme, "two corners of a box with some volume", line=line, found=str(corners.tolist()))
@@ -195,8 +206,9 @@ def _par_view(path: Path, line_no: int, tokens: list[str]) -> SourceView:
         raise DatasetFormatError(
             path, "K with positive focal lengths and a last row 0 0 k33 (k33 > 0)", line=line_no, found=str(K.tolist())
         )
-    if np.abs(rotation.T @ rotation - np.eye(3)).max() > ROTATION_TOLERANCE or np.linalg.det(rotation) <= 0:
-        raise DatasetFormatError(path, "R orthonormal with determinant +1", line=line_no, found=f"det {np.linalg.det(rotation):.6g}")
+    if not is_rotation(rotation, ROTATION_TOLERANCE):
+        raise DatasetFormatError(path, "R orthonormal with determinant +1", line=line_no, found=str(rotation.tolist()))
+    name = check_name(tokens[0], "an image name inside the par file's folder", path, line=line_no, nested=True)
     world_to_cam = np.eye(4)
     world_to_cam[:3, :3], world_to_cam[:3, 3] = rotation, translation
-    return SourceView(tokens[0], path.parent / tokens[0], K / K[2, 2], world_to_cam)
+    return SourceView(name, path.parent / name, K / K[2, 2], world_to_cam)

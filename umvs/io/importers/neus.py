@@ -19,6 +19,8 @@ from __future__ import annotations
 
 import os
 import re
+import zipfile
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -46,7 +48,7 @@ FRAMES = ("world", "normalized")
 #: How far scale_mat_i may differ between views (relative) and still count as one.
 SCALE_MAT_TOLERANCE = 1e-6
 
-_WORLD_MAT = re.compile(r"^world_mat_(\d+)$")
+_WORLD_MAT = re.compile(r"^world_mat_(0|[1-9][0-9]{0,8})$")
 
 
 def import_neus(
@@ -127,27 +129,27 @@ def import_neus(
 
 
 def read_neus_cameras(path: str | os.PathLike) -> tuple[list[np.ndarray], np.ndarray]:
-    """``world_mat_0..N-1`` as ``(4, 4)`` arrays and the common ``scale_mat`` ``(4, 4)``."""
+    """``world_mat_0..N-1`` as ``(4, 4)`` arrays and the common ``scale_mat`` ``(4, 4)``.
+
+    Only those keys are loaded, never with pickle; each must be a finite real
+    ``(4, 4)`` or ``(3, 4)`` matrix."""
     path = Path(path)
     if not path.is_file():
         raise MissingFileError(path, "an IDR/NeuS cameras npz")
     try:
-        with np.load(path) as archive:
-            content = {key: np.asarray(archive[key], dtype=np.float64) for key in archive.files}
-    except Exception as exc:  # numpy raises several unrelated types for bad archives
-        raise DatasetFormatError(path, "a numpy .npz archive", found=type(exc).__name__) from None
-    indices = sorted(int(m.group(1)) for key in content if (m := _WORLD_MAT.match(key)))
-    if not indices:
-        raise DatasetFormatError(path, "keys world_mat_0, world_mat_1, ...", found="keys " + ", ".join(sorted(content)))
-    if indices != list(range(len(indices))):
-        missing = sorted(set(range(max(indices) + 1)) - set(indices))
-        raise DatasetFormatError(path, f"world_mat_0 .. world_mat_{len(indices) - 1} without gaps", found=f"no world_mat_{missing[0]}")
-    world_mats = [_homogeneous(path, f"world_mat_{i}", content[f"world_mat_{i}"]) for i in indices]
-    scale_mats = []
-    for i in indices:
-        if f"scale_mat_{i}" not in content:
-            raise DatasetFormatError(path, f"the key scale_mat_{i} (the bounding sphere)", found="no such key")
-        scale_mats.append(_homogeneous(path, f"scale_mat_{i}", content[f"scale_mat_{i}"]))
+        with path.open("rb") as stream:  # ours to close: np.load leaks its own file when the zip is corrupt
+            archive = np.load(stream, allow_pickle=False)
+            if not isinstance(archive, np.lib.npyio.NpzFile):
+                raise DatasetFormatError(path, "a numpy .npz archive", found="a single .npy array")
+            indices = _world_mat_indices(path, archive.files)
+            world_mats = [_matrix(path, archive, f"world_mat_{i}") for i in indices]
+            scale_mats = [_matrix(path, archive, f"scale_mat_{i}") for i in indices]
+    except DatasetFormatError:
+        raise
+    except (ValueError, OSError, EOFError, KeyError, zipfile.BadZipFile, zlib.error, NotImplementedError) as exc:
+        # np.load and zipfile raise these for archives that are corrupt, truncated,
+        # compressed with an unknown method, hold pickles, or are not archives at all
+        raise DatasetFormatError(path, "a numpy .npz archive of matrices", found=f"{type(exc).__name__}: {exc}") from None
     reference = scale_mats[0]
     for i, other in enumerate(scale_mats):
         if np.abs(other - reference).max() > SCALE_MAT_TOLERANCE * max(1.0, np.abs(reference).max()):
@@ -185,12 +187,47 @@ def decompose_projection(projection: np.ndarray, where: str = "projection") -> t
     return K / K[2, 2], world_to_cam
 
 
-def _homogeneous(path: Path, key: str, matrix: np.ndarray) -> np.ndarray:
+def _world_mat_indices(path: Path, keys: list[str]) -> list[int]:
+    """``0 .. N-1`` for keys ``world_mat_0 .. world_mat_{N-1}``, each with its ``scale_mat_i``."""
+    indices = sorted(int(m.group(1)) for key in keys if (m := _WORLD_MAT.match(key)))
+    if not indices:
+        raise DatasetFormatError(path, "keys world_mat_0, world_mat_1, ...", found="keys " + ", ".join(sorted(keys)[:20]))
+    for expected, index in enumerate(indices):
+        if index != expected:
+            found = f"world_mat_{index} twice" if index < expected else f"no world_mat_{expected}"
+            raise DatasetFormatError(path, f"world_mat_0 .. world_mat_{len(indices) - 1} without gaps", found=found)
+    for i in indices:
+        if f"scale_mat_{i}" not in keys:
+            raise DatasetFormatError(path, f"the key scale_mat_{i} (the bounding sphere)", found="no such key")
+    return indices
+
+
+def _matrix(path: Path, archive, key: str) -> np.ndarray:
+    """``archive[key]`` as a finite ``(4, 4)`` float64 matrix (a ``(3, 4)`` one gets the row ``0 0 0 1``)."""
+    shape, dtype = _npy_header(archive, key)
+    if dtype.kind not in "iuf" or shape not in ((4, 4), (3, 4)):
+        raise DatasetFormatError(path, f"{key} to be a real (4, 4) or (3, 4) matrix", found=f"dtype {dtype}, shape {shape}")
+    matrix = np.asarray(archive[key]).astype(np.float64)
+    if not np.all(np.isfinite(matrix)):
+        raise DatasetFormatError(path, f"{key} to hold finite numbers", found="nan or inf")
     if matrix.shape == (3, 4):
         matrix = np.vstack([matrix, [0.0, 0.0, 0.0, 1.0]])
-    if matrix.shape != (4, 4) or not np.all(np.isfinite(matrix)):
-        raise DatasetFormatError(path, f"{key} a finite (4, 4) or (3, 4) matrix", found=f"shape {matrix.shape}")
     return matrix
+
+
+def _npy_header(archive, key: str) -> tuple[tuple[int, ...], np.dtype]:
+    """Shape and dtype of the .npy member behind ``archive[key]``, read before its data
+    so that a header claiming a huge array allocates nothing."""
+    name = key if key in archive.zip.namelist() else key + ".npy"  # the member NpzFile reads
+    with archive.zip.open(name) as stream:
+        version = np.lib.format.read_magic(stream)
+        if version == (1, 0):
+            shape, _, dtype = np.lib.format.read_array_header_1_0(stream)
+        elif version == (2, 0):
+            shape, _, dtype = np.lib.format.read_array_header_2_0(stream)
+        else:
+            raise ValueError(f"unsupported .npy format version {version} of {key}")
+    return shape, dtype
 
 
 def _camera_file(case_dir: Path, name: str | None) -> Path:
