@@ -37,7 +37,7 @@ TOKEN_PATH_ENV = "RAY_AUTH_TOKEN_PATH"
 AUTH_MODE_ENV = "RAY_AUTH_MODE"
 #: Where ``ray get-auth-token --generate`` keeps the token.
 DEFAULT_TOKEN_FILE = Path("~/.ray/auth_token")
-#: Endpoint every Ray dashboard answers with its version (behind the token).
+#: Endpoint every Ray dashboard answers with its version (behind the token, if any).
 VERSION_ENDPOINT = "/api/version"
 
 _SCHEMES = ("http", "https", "ray")
@@ -141,8 +141,9 @@ def auth_headers(token: str | None) -> dict[str, str]:
 def check_address(address: str | None, timeout_s: float = DEFAULT_TIMEOUT_S, *, token: str | None = None, probe_http: bool = True) -> dict:
     """Check that a Ray Jobs API answers at ``address``, within about ``timeout_s``.
 
-    A TCP connect, then (with ``probe_http``) ``GET /api/version`` sending ``token``.
-    ``timeout_s`` bounds the connect and the answer, each.
+    A TCP connect, then (with ``probe_http``) ``GET /api/version``, with ``token``
+    only once the server has answered as Ray. ``timeout_s`` bounds the connect and
+    each answer.
 
 
     Returns:
@@ -181,16 +182,36 @@ def check_address(address: str | None, timeout_s: float = DEFAULT_TIMEOUT_S, *, 
 
 
 def _probe_version(url: str, expected: str, timeout_s: float, token: str | None) -> str:
+    """Ask without credentials first; the token goes only to a server that answers as
+    a Ray dashboard (its version, or Ray's own refusal of a request without a token)."""
+    status, body = _get_version(url, expected, timeout_s, None)
+    if status == 401 and _RAY_MISSING_TOKEN in body:
+        if token is None:
+            raise ClusterAuthError(url, _auth_hint(401, None))
+        status, body = _get_version(url, expected, timeout_s, token)
+        if status in (401, 403):
+            raise ClusterAuthError(url, _auth_hint(status, token))
+    if status != 200:
+        raise ClusterUnreachableError(url, expected, f"{VERSION_ENDPOINT} answered HTTP {status} (another server on this port?)")
+    try:
+        return str(json.loads(body)["ray_version"])
+    except (ValueError, KeyError, TypeError):
+        raise ClusterUnreachableError(
+            url, expected, f"{VERSION_ENDPOINT} did not answer with a Ray version (another server on this port?)"
+        ) from None
+
+
+#: What a Ray dashboard with token auth answers to a request without a token.
+_RAY_MISSING_TOKEN = b"Missing authentication token"
+
+
+def _get_version(url: str, expected: str, timeout_s: float, token: str | None) -> tuple[int, bytes]:
     request = urllib.request.Request(url + VERSION_ENDPOINT, headers=auth_headers(token))
     try:
         with urllib.request.urlopen(request, timeout=timeout_s) as response:
-            body = response.read(64 * 1024)
+            return response.status, response.read(64 * 1024)
     except urllib.error.HTTPError as exc:
-        if exc.code in (401, 403):
-            raise ClusterAuthError(url, _auth_hint(exc.code, token)) from None
-        raise ClusterUnreachableError(
-            url, expected, f"{VERSION_ENDPOINT} answered HTTP {exc.code} (another server on this port?)"
-        ) from None
+        return exc.code, exc.read(4096)
     except (socket.timeout, TimeoutError):
         raise ClusterUnreachableError(
             url, expected, f"the port accepts connections but gave no HTTP answer within {timeout_s:g} s"
@@ -198,12 +219,6 @@ def _probe_version(url: str, expected: str, timeout_s: float, token: str | None)
     except (urllib.error.URLError, OSError) as exc:
         reason = getattr(exc, "reason", exc)
         raise ClusterUnreachableError(url, expected, f"the HTTP request failed: {reason}") from None
-    try:
-        return str(json.loads(body)["ray_version"])
-    except (ValueError, KeyError, TypeError):
-        raise ClusterUnreachableError(
-            url, expected, f"{VERSION_ENDPOINT} did not answer with a Ray version (another server on this port?)"
-        ) from None
 
 
 def _auth_hint(status: int, token: str | None) -> str:

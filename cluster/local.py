@@ -49,7 +49,7 @@ DEFAULT_WORKER_RESOURCES = {"node_b": 1.0}
 #: Resources that ``ray start`` sets from its own flags, never from ``--resources``.
 BUILTIN_RESOURCES = ("CPU", "GPU", "memory", "object_store_memory")
 #: Environment variables that would point Ray clients at another cluster.
-_FOREIGN_ENV = ("RAY_ADDRESS", "RAY_API_SERVER_ADDRESS", TOKEN_ENV)
+_FOREIGN_ENV = ("RAY_ADDRESS", "RAY_API_SERVER_ADDRESS", "RAY_TMPDIR", TOKEN_ENV)
 #: Per-node ports, each picked free on 127.0.0.1 (Ray's fixed defaults collide when two
 #: nodes or two clusters share a machine).
 _NODE_PORTS = (
@@ -417,7 +417,9 @@ class LocalCluster:
                 stdout=log,
                 stderr=subprocess.STDOUT,
                 stdin=subprocess.DEVNULL,
-                env=self.driver_env(),
+                # RAY_ADDRESS: how the processes of these nodes find their own cluster
+                # (the State API would otherwise read Ray's machine-wide default files).
+                env={**self.driver_env(), "RAY_ADDRESS": self.address},
                 cwd=self.root_dir,
                 start_new_session=True,  # its daemons keep this session id: how stop() finds them
             )

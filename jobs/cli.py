@@ -8,10 +8,14 @@ exit with status 2, so a bad input never shows a traceback.
 from __future__ import annotations
 
 import argparse
+import errno
 import json
 import logging
+import signal
 import sys
+import threading
 from pathlib import Path
+from typing import Any
 
 from umvs.errors import ConfigError, UMVSError
 from umvs.train.config import FLOW_DEPTH_STAGES, STAGES
@@ -27,11 +31,34 @@ def main(argv: list[str] | None = None) -> int:
     if not hasattr(args, "handler"):
         parser.print_help()
         return 1
+    main_thread = threading.current_thread() is threading.main_thread()
+    # SIGTERM unwinds like Ctrl-C: MLflow runs end KILLED, temp files are removed.
+    previous = signal.signal(signal.SIGTERM, _interrupt) if main_thread else None
     try:
         return int(args.handler(args) or 0)
     except UMVSError as exc:
         print(f"umvs {args.command}: error: {exc}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print(f"umvs {args.command}: interrupted", file=sys.stderr)
+        return 130
+    except OSError as exc:  # an output the atomic writers don't cover (a run folder, a log)
+        if exc.errno not in _USER_ERRNOS:
+            raise
+        where = f"{exc.filename}: " if exc.filename else ""
+        print(f"umvs {args.command}: error: {where}{exc.strerror or exc}", file=sys.stderr)
+        return 2
+    finally:
+        if main_thread:
+            signal.signal(signal.SIGTERM, previous)
+
+
+#: OS errors a user causes (and fixes) by the paths they give.
+_USER_ERRNOS = {errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EACCES, errno.EPERM, errno.ENOTDIR, errno.EISDIR, errno.EEXIST, errno.ENOENT}
+
+
+def _interrupt(signum: int, frame: Any) -> None:
+    raise KeyboardInterrupt(signal.Signals(signum).name)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -260,7 +287,12 @@ def _eval(args: argparse.Namespace) -> int:
     from jobs.common import pipeline_from_args
 
     args.workers = args.gpus_per_worker = None
-    models = dict(item.split("=", 1) for item in args.model)
+    models = {}
+    for item in args.model:
+        name, sep, checkpoint = item.partition("=")
+        if not (sep and name and checkpoint):
+            raise ConfigError("--model", "NAME=CHECKPOINT", repr(item))
+        models[name] = checkpoint
     print(json.dumps(evaluate.run(pipeline_from_args(args), models), indent=2, default=str))
     return 0
 

@@ -7,6 +7,7 @@ thread for the model tests."""
 from __future__ import annotations
 
 import os
+import time
 from pathlib import Path
 
 import pytest
@@ -49,8 +50,10 @@ def ray_session():
     # The Ray Train controller polls its workers at this interval (default 2 s); each
     # of the session's short runs would otherwise wait for the next poll to end.
     os.environ.setdefault("RAY_TRAIN_HEALTH_CHECK_INTERVAL_S", "0.25")
-    if not ray.is_initialized():
-        ray.init(num_cpus=2, object_store_memory=RAY_OBJECT_STORE_BYTES, include_dashboard=False, log_to_driver=False)
+    from umvs.train import ray_instance
+
+    if not ray.is_initialized():  # private: its own temp folder and token
+        ray_instance.start_private(num_cpus=2, object_store_memory=RAY_OBJECT_STORE_BYTES, include_dashboard=False, log_to_driver=False)
     yield ray
     ray.shutdown()
 
@@ -74,7 +77,8 @@ def chain(cluster, tmp_path_factory):
     ``checkpoint``, ``run_id``, ``metrics``, the label step's ``label_set``, the flow
     step's ``flow_cache``; ``evaluation``, ``tracking_uri``, ``parent_run_id``), plus
     ``table`` (the final table), ``root`` (the demo's folder), ``printed`` (the job's
-    log) and ``job`` (what :func:`cluster.submit.submit` returned)."""
+    log), ``job`` (what :func:`cluster.submit.submit` returned), ``started_at`` and
+    ``finished_at`` (epoch seconds)."""
     import io
     import json
 
@@ -83,6 +87,7 @@ def chain(cluster, tmp_path_factory):
 
     root = tmp_path_factory.mktemp("chain") / "demo"
     log = io.StringIO()
+    started_at = time.time()
     job = submit(
         cluster.dashboard_url,
         ["python", "-m", "jobs.cli", "demo", "--preset", "micro", "--out", str(root)],
@@ -93,7 +98,8 @@ def chain(cluster, tmp_path_factory):
     )
     assert job["status"] == "SUCCEEDED", job["logs_tail"]
     outcome = json.loads((root / "pipeline" / "pipeline.json").read_text())
-    return {**outcome, "table": final_table(outcome), "root": root, "printed": log.getvalue(), "job": job}
+    times = {"started_at": started_at, "finished_at": time.time()}
+    return {**outcome, **times, "table": final_table(outcome), "root": root, "printed": log.getvalue(), "job": job}
 
 
 @pytest.fixture(scope="session")

@@ -79,10 +79,12 @@ def test_check_address_silent_listener_times_out_instead_of_hanging():
 
 
 class _Server:
-    """A plain HTTP server on 127.0.0.1 standing for "something else on that port":
-    it answers /api/version with 200 only for the bearer token ``good``."""
+    """A plain HTTP server on 127.0.0.1: with ``ray_like``, it answers /api/version as a
+    Ray dashboard with token auth does (200 only for the bearer token ``good``, Ray's
+    refusal text without a token); otherwise it stands for "something else on that
+    port"."""
 
-    def __init__(self, status_without_token: int = 401):
+    def __init__(self, status_without_token: int = 401, ray_like: bool = True):
         outer = self
         self.seen_headers: list[str | None] = []
 
@@ -98,8 +100,16 @@ class _Server:
                     self.send_header("Content-Length", str(len(body)))
                     self.end_headers()
                     self.wfile.write(body)
+                elif self.headers.get("Authorization"):
+                    self.send_error(403)
+                elif ray_like and status_without_token == 401:
+                    body = b"Unauthorized: Missing authentication token"
+                    self.send_response(401)
+                    self.send_header("Content-Length", str(len(body)))
+                    self.end_headers()
+                    self.wfile.write(body)
                 else:
-                    self.send_error(403 if self.headers.get("Authorization") else status_without_token)
+                    self.send_error(status_without_token)
 
             def log_message(self, *args):
                 pass
@@ -125,6 +135,13 @@ def test_check_address_sends_the_token_and_names_auth_failures():
             check_address(server.url, timeout_s=2.0, token=None)
         with pytest.raises(ClusterAuthError, match="refused this client's auth token"):
             check_address(server.url, timeout_s=2.0, token="wrong")
+
+
+def test_check_address_sends_the_token_only_to_a_server_that_answers_as_ray():
+    with _Server(ray_like=False) as server:
+        with pytest.raises(ClusterUnreachableError, match="HTTP 401"):
+            check_address(server.url, timeout_s=2.0, token="good")
+        assert server.seen_headers == [None]  # asked once, without credentials
 
 
 def test_check_address_other_http_server_is_not_a_jobs_api():

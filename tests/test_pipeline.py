@@ -8,13 +8,52 @@ in the shared folder, and a second run, on a local Ray, skips the finished steps
 from __future__ import annotations
 
 import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
 
 import numpy as np
 import pyarrow.parquet as pq
+import pytest
 from mlflow.tracking import MlflowClient
 
 from jobs import demo
 from umvs.io.ply import read_ply
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.mark.cluster  # asks for the session's chain at run time, which the markers can't see
+@pytest.mark.ray
+def test_two_pipelines_on_one_machine_at_once_both_finish(request, tmp_path):
+    """A micro demo on a private local Ray runs while the session's chain runs on the
+    two-node cluster (and the test process holds a third instance): none of them
+    mistakes another for its own (issue #15: the State API used to find "the" cluster
+    through Ray's machine-wide files, and Ray Train then removed a live run's workers)."""
+    env = {name: value for name, value in os.environ.items() if not name.startswith("RAY_")}
+    out = tmp_path / "local-demo"
+    started_at = time.time()
+    local = subprocess.Popen(
+        [sys.executable, "-m", "jobs.cli", "demo", "--preset", "micro", "--out", str(out)],
+        cwd=REPO,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    try:
+        chain = request.getfixturevalue("chain")  # submitted now, unless an earlier test built it
+        printed, _ = local.communicate(timeout=900)
+    finally:
+        local.kill()
+    assert local.returncode == 0, printed[-4000:]
+    finished_at = time.time()
+    outcome = json.loads((out / "pipeline" / "pipeline.json").read_text())
+    assert set(outcome["steps"]) == set(chain["steps"])
+    if chain["started_at"] >= started_at:  # the two really ran side by side
+        assert chain["finished_at"] > started_at and finished_at > chain["started_at"]
 
 
 def test_demo_micro_runs_the_whole_chain_on_two_nodes(chain, ray_session, capsys):

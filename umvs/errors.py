@@ -86,6 +86,22 @@ class ConfigError(UMVSError, ValueError):
         return (type(self), (self.field, self.expected_text, self.got, self.source))
 
 
+class OutputError(UMVSError, OSError):
+    """An output cannot be written (a folder that is a file, no permission, a full disk):
+    names the output, never a temp file of the write."""
+
+    def __init__(self, path: str | os.PathLike, reason: str):
+        self.path = str(path)
+        self.reason = reason
+        super().__init__(f"{self.path}: cannot write: {reason}")
+
+    def __str__(self) -> str:
+        return self.args[0]
+
+    def __reduce__(self):
+        return (type(self), (self.path, self.reason))
+
+
 def check_shape(name: str, tensor: Any, ndim: int, expected: str) -> None:
     """Raise :class:`ShapeError` unless ``tensor`` has ``ndim`` dimensions.
 

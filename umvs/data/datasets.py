@@ -27,7 +27,7 @@ from umvs.errors import ConfigError, DatasetFormatError, MissingFileError
 from umvs.geometry import scale_intrinsics
 from umvs.io import layouts
 from umvs.io.cams import Camera, read_cam
-from umvs.io.images import read_image, read_mask
+from umvs.io.images import header_size, read_image, read_mask
 from umvs.io.layouts import DTU_STANDARD_LIGHT
 from umvs.io.pairs import ViewPairs, read_pairs
 from umvs.io.pfm import read_pfm
@@ -231,6 +231,25 @@ class MVSDataset(Dataset):
         view = next(v for v in views if probe not in self._view_lights(scan, v))
         what = f"the image of view {view}" + (f" under light {probe}" if source.has_lights else "")
         raise MissingFileError(source.image(scan, view, probe), f"{what} (item with reference view {views[0]})")
+
+    def check_images(self) -> int:
+        """Read the header of every image an item may load, so that an empty,
+        unidentifiable or differently sized view fails here, in the driver, rather than
+        in a Ray worker; returns how many images were checked."""
+        sizes: dict[Path, tuple[int, int]] = {}
+        for item in self.items:
+            for light in item.lights:
+                ref_path = self._source.image(item.scene, item.ref_view, light)
+                for view in item.views:
+                    path = self._source.image(item.scene, view, light)
+                    if path not in sizes:
+                        sizes[path] = header_size(path)
+                    if sizes[path] != sizes.setdefault(ref_path, header_size(ref_path)):
+                        (ref_h, ref_w), (h, w) = sizes[ref_path], sizes[path]
+                        raise DatasetFormatError(
+                            path, f"an image of {ref_w}x{ref_h} (W x H) like the reference view's {ref_path.name}", found=f"{w}x{h}"
+                        )
+        return len(sizes)
 
     # ----------------------------------------------------------------- loading
 

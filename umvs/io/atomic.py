@@ -1,13 +1,23 @@
-"""Write files so that nothing half-written is ever left under the final name."""
+"""Write files so that nothing half-written is ever left under the final name.
+
+A write that fails for want of room or rights raises :class:`~umvs.errors.OutputError`
+naming the final path (never the temp name).
+"""
 
 from __future__ import annotations
 
 import contextlib
+import errno
 import os
 import shutil
 import tempfile
 from pathlib import Path
 from typing import Iterator
+
+from umvs.errors import OutputError
+
+#: Errors of the output itself (rather than of an input read inside the ``with``).
+_OUTPUT_ERRNOS = {errno.ENOSPC, errno.EDQUOT, errno.EFBIG, errno.EROFS, errno.EACCES, errno.EPERM, errno.ENOTDIR, errno.EEXIST}
 
 
 @contextlib.contextmanager
@@ -24,14 +34,16 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
         'hello'
     """
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp_name = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=f".tmp{path.suffix}", dir=path.parent)
+    with _as_output_error(path):
+        make_dirs(path.parent)
+        fd, tmp_name = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=f".tmp{path.suffix}", dir=path.parent)
     os.close(fd)
     tmp = Path(tmp_name)
     try:
-        yield tmp
-        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; give what open() would
-        os.replace(tmp, path)
+        with _as_output_error(path, tmp):
+            yield tmp
+            os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; give what open() would
+            os.replace(tmp, path)
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
@@ -55,10 +67,12 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
 def atomic_dir(path: str | os.PathLike) -> Iterator[Path]:
     """Yield a temp folder beside ``path``; on success it replaces ``path`` whole."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent))
+    with _as_output_error(path):
+        make_dirs(path.parent)
+        tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent))
     try:
-        yield tmp
+        with _as_output_error(path, tmp):
+            yield tmp
         os.chmod(tmp, 0o777 & ~_umask())  # mkdtemp makes 0700; give what mkdir() would
         if path.exists():
             # Move the old folder aside first, so a crash leaves one of the two whole.
@@ -73,7 +87,45 @@ def atomic_dir(path: str | os.PathLike) -> Iterator[Path]:
         raise
 
 
+def make_dirs(folder: str | os.PathLike) -> Path:
+    """``mkdir -p`` that raises :class:`OutputError` naming the folder (or the file in
+    its way) instead of a bare ``OSError``."""
+    folder = Path(folder)
+    with _as_output_error(folder):
+        for parent in (folder, *folder.parents):
+            if parent.exists() and not parent.is_dir():
+                raise OutputError(folder, f"{parent} is a file, not a folder")
+            if parent.exists():
+                break
+        folder.mkdir(parents=True, exist_ok=True)
+        if not os.access(folder, os.W_OK | os.X_OK):
+            raise OutputError(folder, "the folder is not writable")
+    return folder
+
+
+@contextlib.contextmanager
+def _as_output_error(path: Path, tmp: Path | None = None) -> Iterator[None]:
+    try:
+        yield
+    except OutputError:
+        raise
+    except OSError as exc:
+        mine = exc.filename is None or tmp is None or Path(exc.filename) == tmp or str(exc.filename).startswith(str(tmp))
+        if exc.errno in _OUTPUT_ERRNOS and mine:
+            raise OutputError(path, exc.strerror or str(exc)) from None
+        raise
+
+
 def _umask() -> int:
-    mask = os.umask(0)
+    """The process umask, read without changing it (``os.umask`` would, for a moment,
+    for every thread)."""
+    try:
+        with open("/proc/self/status") as status:
+            for line in status:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    except (OSError, ValueError):
+        pass
+    mask = os.umask(0o022)  # no /proc: the old way
     os.umask(mask)
     return mask

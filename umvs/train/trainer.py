@@ -15,7 +15,8 @@ from pathlib import Path
 from typing import Any, Mapping
 
 from umvs.config import from_dict, to_dict
-from umvs.errors import MissingFileError
+from umvs.errors import MissingFileError, UMVSError
+from umvs.train import ray_instance
 from umvs.train.config import TrainConfig
 from umvs.train.loop import run_training
 from umvs.train.runtime import LocalRuntime
@@ -44,6 +45,8 @@ def train(config: TrainConfig | Mapping[str, Any], *, address: str | None = None
     config = config if isinstance(config, TrainConfig) else from_dict(TrainConfig, config)
     config = absolute_paths(config)
     check_inputs(config)
+    if config.runtime.workers > 0 and address:
+        ray_instance.probe(address)  # a dead address fails before a run is opened
     run_id = None
     if config.runtime.mlflow_uri:
         run_id = open_run(
@@ -63,6 +66,9 @@ def train(config: TrainConfig | Mapping[str, Any], *, address: str | None = None
             result = _train_ray(config, run_id, address)
         status = "FINISHED"
         return result
+    except KeyboardInterrupt:  # SIGINT, or SIGTERM through the CLI's handler
+        status = "KILLED"
+        raise
     finally:
         if run_id is not None and config.runtime.mlflow_uri:
             close_run(config.runtime.mlflow_uri, run_id, status)
@@ -87,7 +93,12 @@ def absolute_paths(config: TrainConfig) -> TrainConfig:
     uri = config.runtime.mlflow_uri
     if uri and uri.startswith("sqlite:///") and not uri.startswith("sqlite:////"):
         uri = "sqlite:///" + str(Path(uri[len("sqlite:///") :]).resolve())
-    runtime = dataclasses.replace(config.runtime, storage=absolute(config.runtime.storage) or config.runtime.storage, mlflow_uri=uri)
+    runtime = dataclasses.replace(
+        config.runtime,
+        storage=absolute(config.runtime.storage) or config.runtime.storage,
+        mlflow_uri=uri,
+        resume_from=absolute(config.runtime.resume_from),
+    )
     return dataclasses.replace(
         config,
         data=data,
@@ -114,11 +125,15 @@ def check_inputs(config: TrainConfig) -> None:
         if "://" not in path and not os.path.exists(path):
             raise MissingFileError(path, f"the path given as {field}")
     # Building the datasets in the driver checks their layout and files too.
+    from umvs.data.datasets import MVSDataset
     from umvs.train.stages import make_task
 
     task = make_task(config)
-    task.train_dataset()
-    task.val_dataset()
+    for dataset in (task.train_dataset(), task.val_dataset()):
+        while dataset is not None and not isinstance(dataset, MVSDataset):
+            dataset = getattr(dataset, "dataset", None)  # the flow / label wrappers' base
+        if dataset is not None:
+            dataset.check_images()
     if config.init_checkpoint:  # its backbone is the stage's, its weights load strictly
         task.build_model()
 
@@ -127,7 +142,22 @@ def _train_local(config: TrainConfig, run_id: str | None) -> TrainResult:
     runtime = LocalRuntime(config.runtime.storage, config.runtime.name, config.runtime.num_to_keep)
     uri = config.runtime.mlflow_uri
     tracker = MLflowTracker(uri, run_id) if run_id and uri else NullTracker()
-    metrics = run_training(config, runtime, tracker)
+    for attempt in range(config.runtime.max_failures + 1):
+        try:
+            metrics = run_training(config, runtime, tracker)  # resumes from the newest intact checkpoint
+            break
+        except UMVSError:  # bad input: another attempt fails the same way
+            raise
+        except Exception as exc:
+            if attempt == config.runtime.max_failures:
+                raise
+            log.warning(
+                "training failed (%s: %s); retry %d of %d from the last checkpoint",
+                type(exc).__name__,
+                exc,
+                attempt + 1,
+                config.runtime.max_failures,
+            )
     with runtime.latest_checkpoint() as folder:
         checkpoint = folder
     return TrainResult(metrics, checkpoint, run_id, config)
@@ -138,8 +168,7 @@ def _train_ray(config: TrainConfig, run_id: str | None, address: str | None) -> 
     import ray.train
     from ray.train.torch import TorchConfig, TorchTrainer
 
-    if not ray.is_initialized():
-        ray.init(address=address, include_dashboard=False) if address else ray.init(include_dashboard=False)
+    ray_instance.connect(address, include_dashboard=False)
     use_gpu = config.runtime.gpus_per_worker > 0
     resources = {"CPU": config.runtime.cpus_per_worker}
     if use_gpu:
@@ -156,7 +185,13 @@ def _train_ray(config: TrainConfig, run_id: str | None, address: str | None) -> 
             failure_config=ray.train.FailureConfig(max_failures=config.runtime.max_failures),
         ),
     )
-    result = trainer.fit()
+    try:
+        result = trainer.fit()
+    except Exception as exc:  # a worker's bad input reaches the user as the project's error
+        cause = ray_instance.project_error(exc)
+        if cause is None or cause is exc:
+            raise
+        raise cause from None
     checkpoint = Path(result.checkpoint.path) if result.checkpoint is not None else None
     return TrainResult(dict(result.metrics or {}), checkpoint, run_id, config)
 

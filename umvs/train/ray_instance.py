@@ -1,0 +1,176 @@
+"""Connect to a Ray cluster, or start a private local instance, without surprises.
+
+Ray helpers that run inside a cluster (the State API used by Ray Train's placement
+group cleaner, for one) find "the" cluster through ``RAY_ADDRESS``, then through the
+``ray_current_cluster`` file of Ray's default temp folder, which every local instance on
+the machine shares. A local instance started here is therefore private:
+
+- its own temp folder (``RAY_TMPDIR`` in the environment of the processes it starts),
+  whose ``ray_current_cluster`` names this instance and no other;
+- token authentication, with a token file of its own;
+- the dashboard, when asked for, on 127.0.0.1.
+
+Listeners that cannot be confined: ``ray.init`` resolves 127.0.0.1 to the machine's
+address for the node, and the GCS, raylet, object manager and worker gRPC servers listen
+on every interface. The token guards them. A cluster started with ``ray start
+--node-ip-address 127.0.0.1`` (``umvs cluster up``) keeps its node listeners on loopback.
+
+A given address is probed first, so a dead one fails in seconds instead of the minutes
+``ray.init`` retries for.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import os
+import secrets
+import socket
+import tempfile
+from pathlib import Path
+from typing import Any, Iterator
+
+from umvs.errors import UMVSError
+
+log = logging.getLogger(__name__)
+
+#: Seconds to wait for a given address to answer as a gRPC server (Ray's GCS).
+PROBE_TIMEOUT_S = 5.0
+#: Prefix of the temp folders of private instances (kept short: Ray puts Unix sockets
+#: inside, and a socket path has at most 107 bytes).
+TEMP_PREFIX = "umvs-ray-"
+#: Variables that would make Ray attach to or authenticate against another cluster.
+_FOREIGN_ENV = ("RAY_ADDRESS", "RAY_API_SERVER_ADDRESS", "RAY_AUTH_TOKEN", "RAY_AUTH_TOKEN_PATH", "RAY_AUTH_MODE", "RAY_TMPDIR")
+
+
+class RayUnreachableError(UMVSError, ConnectionError):
+    """Nothing that speaks Ray's protocol answers at an address."""
+
+    def __init__(self, address: str, reason: str):
+        self.address = address
+        self.reason = reason
+        super().__init__(f"{address}: expected a running Ray cluster (its GCS address, host:port); {reason}")
+
+    def __reduce__(self):
+        return (type(self), (self.address, self.reason))
+
+
+def connect(address: str | None = None, **init_kwargs: Any) -> bool:
+    """Attach to ``address`` (or ``RAY_ADDRESS``), else start a private local instance.
+
+    ``init_kwargs`` go to ``ray.init``. Returns False when this process was already
+    connected (nothing done), True otherwise.
+
+    Raises:
+        RayUnreachableError: the address does not answer within :data:`PROBE_TIMEOUT_S`.
+    """
+    import ray
+
+    if ray.is_initialized():
+        return False
+    address = address or os.environ.get("RAY_ADDRESS") or None
+    if address and address != "auto":
+        probe(address)
+        ray.init(address=address, **init_kwargs)
+        return True
+    if address == "auto":
+        ray.init(address="auto", **init_kwargs)
+        return True
+    start_private(**init_kwargs)
+    return True
+
+
+def start_private(**init_kwargs: Any) -> str:
+    """``ray.init`` a local instance isolated from every other one on this machine;
+    returns its GCS address. Its logs stay in ``/tmp/umvs-ray-*/ray/session_*``."""
+    import ray
+
+    root = Path(tempfile.mkdtemp(prefix=TEMP_PREFIX, dir="/tmp" if os.path.isdir("/tmp") else None))
+    token_file = root / "auth_token"
+    token_file.write_text(secrets.token_hex(32))
+    token_file.chmod(0o600)
+    temp_dir = root / "ray"
+    private_env = {"RAY_TMPDIR": str(root), "RAY_AUTH_MODE": "token", "RAY_AUTH_TOKEN_PATH": str(token_file)}
+    init_kwargs.setdefault("include_dashboard", False)
+    if init_kwargs["include_dashboard"]:
+        init_kwargs.setdefault("dashboard_host", "127.0.0.1")
+    with _environment(private_env):  # the processes ray.init starts inherit it
+        context = ray.init(_temp_dir=str(temp_dir), **init_kwargs)
+    gcs_address = context.address_info["gcs_address"]  # type: ignore[attr-defined]  # a RayContext
+    # Ray's own "latest cluster" file, read where no address is given (the State API).
+    (temp_dir / "ray_current_cluster").write_text(gcs_address)
+    _PRIVATE.clear()
+    _PRIVATE.update(private_env, RAY_ADDRESS=gcs_address)
+    log.info("private Ray instance %s, temp folder %s", gcs_address, temp_dir)
+    return gcs_address
+
+
+def private_env() -> dict[str, str]:
+    """Environment for another process to join this process's private instance (its
+    address, temp folder and token file); empty when none was started here."""
+    return dict(_PRIVATE)
+
+
+_PRIVATE: dict[str, str] = {}
+
+
+def probe(address: str, timeout_s: float = PROBE_TIMEOUT_S) -> None:
+    """Raise :class:`RayUnreachableError` unless a gRPC server (Ray's GCS or its client
+    server, for ``ray://``) accepts a connection at ``address`` within ``timeout_s``."""
+    import grpc
+
+    target = address.removeprefix("ray://")
+    host, _, port = target.rpartition(":")
+    if not host or not port.isdigit():
+        raise RayUnreachableError(address, "it is not of the form host:port")
+    try:
+        socket.create_connection((host.strip("[]"), int(port)), timeout=timeout_s).close()
+    except OSError as exc:
+        raise RayUnreachableError(address, f"cannot connect ({exc.strerror or exc})") from None
+    channel = grpc.insecure_channel(target)
+    try:
+        grpc.channel_ready_future(channel).result(timeout=timeout_s)
+    except grpc.FutureTimeoutError:
+        raise RayUnreachableError(address, f"something listens there but does not speak gRPC within {timeout_s:g} s") from None
+    finally:
+        channel.close()
+
+
+def project_error(exc: BaseException) -> UMVSError | None:
+    """The project's error inside a Ray-wrapped one (a worker's or an actor's bad input):
+    Ray keeps it as ``cause`` (tasks, actors), in ``worker_failures`` (Ray Train) or as
+    ``controller_failure``; ``None`` if there is none."""
+    seen: set[int] = set()
+    stack: list[Any] = [exc]
+    while stack:
+        current = stack.pop()
+        if current is None or id(current) in seen:
+            continue
+        seen.add(id(current))
+        if isinstance(current, UMVSError):
+            return current
+        if isinstance(current, BaseException):
+            stack += [getattr(current, "cause", None), getattr(current, "controller_failure", None), current.__cause__, current.__context__]
+            stack += list((getattr(current, "worker_failures", None) or {}).values())
+    return None
+
+
+def foreign_env_removed(env: dict[str, str]) -> dict[str, str]:
+    """``env`` without the variables that point Ray at another cluster or token."""
+    return {name: value for name, value in env.items() if name not in _FOREIGN_ENV}
+
+
+@contextlib.contextmanager
+def _environment(values: dict[str, str]) -> Iterator[None]:
+    saved = {name: os.environ.get(name) for name in (*_FOREIGN_ENV, *values)}
+    for name in _FOREIGN_ENV:
+        os.environ.pop(name, None)
+    os.environ.update(values)
+    try:
+        yield
+    finally:
+        for name, value in saved.items():
+            if value is None:
+                os.environ.pop(name, None)
+            else:
+                os.environ[name] = value
