@@ -8,21 +8,18 @@ import argparse
 import dataclasses
 import json
 import logging
-import re
+import sys
 from pathlib import Path
 from typing import Any
 
 from jobs.config import ALL_SCANS, PipelineConfig, load_pipeline_config
 from umvs.config import replace, to_dict
-from umvs.errors import DatasetFormatError, MissingFileError
+from umvs.errors import DatasetFormatError, MissingFileError, UMVSError
 from umvs.io.layouts import DTU_STANDARD_LIGHT, DTUTrainLayout, detect_layout
-from umvs.train.checkpoint import CHECKPOINT_FILE, load_checkpoint
 from umvs.train.config import TrainConfig, preset
 from umvs.train.tracking import local_tracking_uri
 
 log = logging.getLogger(__name__)
-
-_CHECKPOINT_DIR = re.compile(r"^checkpoint_(\d{6})$")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -178,16 +175,6 @@ def flow_cache_changes(pipeline: PipelineConfig, stage: str) -> dict:
     return {}
 
 
-def finished_checkpoint(config: TrainConfig) -> Path | None:
-    """The run's last checkpoint file if the run reached its last epoch, else ``None``."""
-    folder = Path(config.runtime.storage) / config.runtime.name
-    found = sorted(p for p in folder.glob("checkpoint_*") if _CHECKPOINT_DIR.match(p.name) and (p / CHECKPOINT_FILE).is_file())
-    if not found:
-        return None
-    state = load_checkpoint(found[-1])
-    return found[-1] / CHECKPOINT_FILE if state["epoch"] >= config.schedule.epochs - 1 else None
-
-
 def write_json(path: Path, content: dict) -> Path:
     from umvs.io.atomic import atomic_write_text
 
@@ -226,7 +213,11 @@ def run_main(description: str, run, argv=None, *, checkpoint: tuple[str, str] | 
     args = parser.parse_args(argv)
     setup_logging(args.verbose)
     given = (args.checkpoint,) if checkpoint is not None else ()
-    run(pipeline_from_args(args), *given, address=args.address)
+    try:
+        run(pipeline_from_args(args), *given, address=args.address)
+    except UMVSError as exc:  # bad input: one line and status 2, as from `umvs`
+        print(f"{parser.prog}: error: {exc}", file=sys.stderr)
+        return 2
     return 0
 
 

@@ -1,6 +1,7 @@
 """The whole U-MVS chain: flow → pre-train → label → post-train → (supervised
 reference) → evaluate. Each step is an MLflow run under one parent run and is skipped
-when its output already exists, so a stopped pipeline continues where it was.
+when its output already exists, so a stopped pipeline continues where it was (a
+training stage from its newest intact checkpoint).
 
     python -m jobs.pipeline --config tiny_cpu
     ray job submit --working-dir . -- python -m jobs.pipeline --config mvsnet_dtu

@@ -1,12 +1,16 @@
-"""Run one training stage of the pipeline, skipping it when its run already finished."""
+"""Run one training stage of the pipeline: skipped when its run already finished,
+resumed from its newest intact checkpoint when the run stopped part-way."""
 
 from __future__ import annotations
 
 import logging
 import time
+from pathlib import Path
 
-from jobs.common import finished_checkpoint, out_paths, read_json, stage_config, write_json
+from jobs.common import out_paths, read_json, stage_config, write_json
 from jobs.config import PipelineConfig
+from umvs.config import replace
+from umvs.train.checkpoint import CHECKPOINT_FILE, checkpoint_folders, newest_intact
 from umvs.train.trainer import train
 
 log = logging.getLogger(__name__)
@@ -16,12 +20,15 @@ def run_stage(pipeline: PipelineConfig, stage: str, *, parent_run_id: str | None
     """Train ``stage`` (or find it finished) and return ``{checkpoint, run_id, metrics,
     seconds, skipped}``; the result is also kept in ``<out>/results.json``."""
     config = stage_config(pipeline, stage, parent_run_id=parent_run_id, **changes)
-    done = finished_checkpoint(config)
-    results_file = out_paths(pipeline).results
-    if done is not None:
-        previous = read_json(results_file).get(stage, {})
-        log.info("%s: finished run found at %s, skipping", stage, done)
-        return {**previous, "checkpoint": str(done), "skipped": True}
+    found = newest_intact(checkpoint_folders(Path(config.runtime.storage) / config.runtime.name))
+    if found is not None and found[1]["epoch"] >= config.schedule.epochs - 1:
+        previous = read_json(out_paths(pipeline).results).get(stage, {})
+        log.info("%s: finished run found at %s, skipping", stage, found[0])
+        return {**previous, "checkpoint": str(found[0] / CHECKPOINT_FILE), "skipped": True}
+    if found is not None:
+        print(f"[{stage}] resuming from {found[0]} ({found[1]['epoch'] + 1} of {config.schedule.epochs} epochs done)", flush=True)
+        # the loop's fallback where Ray Train's own list of the run's checkpoints is lost
+        config = replace(config, runtime={"resume_from": str(found[0])})
     started = time.perf_counter()
     print(
         f"[{stage}] training {config.model.name if stage != 'flow' else 'PWC-Lite'} on {config.data.train.root} "

@@ -161,3 +161,19 @@ def test_backbone_scales_are_the_classes():
     assert CasMVSNet.stage_scales == stage_scales("casmvsnet") == (0.25, 0.5, 1.0)
     with pytest.raises(ConfigError, match="model.name"):
         stage_scales("resnet")
+
+
+#: Worker-group restarts per stage that each shipped pipeline YAML gets: 1 where it
+#: runs on one machine, 3 on a cluster.
+MAX_FAILURES = {"tiny_cpu": 1, "micro": 1, "mvsnet_dtu": 3, "casmvsnet_dtu": 3}
+
+
+def test_every_stage_of_every_recipe_retries_failed_workers():
+    from jobs.config import CONFIG_DIR, load_pipeline_config
+    from umvs.train.config import _PRESETS, STAGES, preset
+
+    assert {path.stem for path in CONFIG_DIR.glob("*.yaml")} == set(MAX_FAILURES)
+    for name, retries in MAX_FAILURES.items():
+        configs = load_pipeline_config(name).stage_configs()
+        assert {stage: configs[stage].runtime.max_failures for stage in STAGES} == dict.fromkeys(STAGES, retries), name
+    assert {name: preset(name).runtime.max_failures for name in _PRESETS} == {"tiny_cpu": 1, "mvsnet_dtu": 3, "casmvsnet_dtu": 3}

@@ -1,5 +1,7 @@
 # The paper's CasMVSNet recipe on DTU: 4 GPU workers, 16 + 16 epochs, 48/32/8
 # hypotheses with interval ratios 4/2/1, MC-Dropout in stage 1, T = 20.
+# Ray Train restarts a stage's failed worker group up to 3 times (the preset's
+# runtime.max_failures), each time from the stage's last checkpoint.
 preset: casmvsnet_dtu
 data: /data/dtu
 out: /shared/umvs/casmvsnet_dtu

@@ -1,5 +1,7 @@
 # A smoke-test size of the whole chain (tests and `umvs demo --preset micro`):
 # a few steps per stage on the micro synthetic set.
+# A failed worker group restarts once from the stage's last checkpoint (the
+# preset's runtime.max_failures).
 preset: tiny_cpu
 data: outputs/micro/data
 out: outputs/micro/pipeline

@@ -2,6 +2,8 @@
 # <data>/dtu_train, the test layout in <data>/test, DTU's evaluation files in
 # <data>/eval): 4 GPU workers, 10 + 10 epochs, 640x512, 7 views, 192 planes, T = 20.
 # On a cluster, `out` must be storage every node sees (NFS, or an object-store URI).
+# Ray Train restarts a stage's failed worker group up to 3 times (the preset's
+# runtime.max_failures), each time from the stage's last checkpoint.
 preset: mvsnet_dtu
 data: /data/dtu
 out: /shared/umvs/mvsnet_dtu

@@ -1,5 +1,7 @@
 # The embedded default: the U-MVS chain on the synthetic CPU dataset, 2 Ray Train
 # workers, a local MLflow store. `umvs demo` runs this.
+# A failed worker group restarts once from the stage's last checkpoint (the
+# preset's runtime.max_failures).
 preset: tiny_cpu
 data: outputs/demo/data
 out: outputs/demo/pipeline

@@ -17,12 +17,15 @@ Example:
 from __future__ import annotations
 
 import hashlib
+import logging
 import os
+import re
+import shutil
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Iterable
 
-from umvs.errors import DatasetFormatError, MissingFileError
-from umvs.io.atomic import atomic_path
+from umvs.errors import DatasetFormatError, MissingFileError, UMVSError
+from umvs.io.atomic import atomic_dir, atomic_path
 
 if TYPE_CHECKING:
     import torch
@@ -32,6 +35,15 @@ CHECKPOINT_FILE = "checkpoint.pt"
 
 #: Bumped when the checkpoint's content changes incompatibly.
 CHECKPOINT_VERSION = 1
+
+#: A committed checkpoint folder of a run: ``checkpoint_000003`` for epoch 3 (the
+#: name both runtimes give it). Commits in progress are hidden: ``.checkpoint_*``.
+CHECKPOINT_DIR = re.compile(r"^checkpoint_(\d{6})$")
+
+#: What the training loop reads back to resume a run.
+RESUME_KEYS = ("model", "optimizer", "scheduler", "epoch", "step")
+
+log = logging.getLogger(__name__)
 
 
 def save_checkpoint(
@@ -91,6 +103,60 @@ def load_checkpoint(path: str | os.PathLike, map_location: str | torch.device = 
     return content
 
 
+def load_resumable(path: str | os.PathLike, map_location: str | torch.device = "cpu") -> dict:
+    """:func:`load_checkpoint`, and the content has every entry of :data:`RESUME_KEYS`.
+
+    Raises:
+        MissingFileError, DatasetFormatError: naming the file.
+    """
+    content = load_checkpoint(path, map_location)
+    missing = [key for key in RESUME_KEYS if content.get(key) is None]
+    if missing or not all(isinstance(content[key], int) for key in ("epoch", "step")):
+        found = "missing " + ", ".join(missing) if missing else f"epoch {content['epoch']!r}, step {content['step']!r}"
+        raise DatasetFormatError(
+            _file(path), "a training checkpoint with " + ", ".join(RESUME_KEYS) + " (integer epoch and step)", found=found
+        )
+    return content
+
+
+def checkpoint_folders(run_folder: str | os.PathLike) -> list[Path]:
+    """The committed checkpoint folders of a run, oldest first."""
+    folder = Path(run_folder)
+    if not folder.is_dir():
+        return []
+    return sorted(p for p in folder.iterdir() if CHECKPOINT_DIR.match(p.name) and p.is_dir())
+
+
+def newest_intact(folders: Iterable[Path], map_location: str | torch.device = "cpu") -> tuple[Path, dict] | None:
+    """The newest of ``folders`` (oldest first) whose checkpoint loads for resuming,
+    with its content; each newer one is skipped with a warning naming it and why."""
+    for folder in reversed(list(folders)):
+        try:
+            return folder, load_resumable(folder, map_location)
+        except UMVSError as exc:
+            log.warning("skipping the damaged checkpoint %s: %s", _file(folder), exc)
+    return None
+
+
+def commit_checkpoint(source: str | os.PathLike, target: str | os.PathLike) -> Path:
+    """Copy the folder ``source`` to ``target`` in one rename: a hidden temp folder
+    beside ``target`` is filled, then renamed (a crash leaves the old ``target`` or the
+    new one, never a part)."""
+    with atomic_dir(target) as tmp:
+        shutil.copytree(source, tmp, dirs_exist_ok=True)
+    return Path(target)
+
+
+def remove_uncommitted(run_folder: str | os.PathLike) -> None:
+    """Remove what a crash in :func:`commit_checkpoint` left in ``run_folder``; only
+    the run's single writer may call it, before it writes."""
+    folder = Path(run_folder)
+    if folder.is_dir():
+        for leftover in folder.glob(".checkpoint_*"):
+            if leftover.is_dir() and leftover.suffix in (".tmp", ".old"):
+                shutil.rmtree(leftover, ignore_errors=True)
+
+
 def checkpoint_hash(path: str | os.PathLike) -> str:
     """SHA-256 of the model weights in a checkpoint (not of the file: the optimizer
     state and epoch do not change the hash), so label sets can name their model."""
@@ -106,6 +172,11 @@ def checkpoint_hash(path: str | os.PathLike) -> str:
             digest.update(str(tensor.dtype).encode())
             digest.update(tensor.detach().cpu().contiguous().view(-1).view(torch.uint8).numpy().tobytes())
     return digest.hexdigest()
+
+
+def _file(path: str | os.PathLike) -> Path:
+    path = Path(path)
+    return path / CHECKPOINT_FILE if path.is_dir() else path
 
 
 def unwrap(model: torch.nn.Module) -> torch.nn.Module:

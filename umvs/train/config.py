@@ -167,7 +167,8 @@ class RuntimeSection:
             of every run; shared by all nodes.
         workers: Ray Train workers (0: one process, no Ray).
         gpus_per_worker, cpus_per_worker: resources of each worker.
-        max_failures: worker-group restarts from the last checkpoint before giving up.
+        max_failures: worker-group restarts from the last checkpoint before giving up
+            (Ray Train; the presets: 1 on one machine, 3 on a cluster).
         num_to_keep: checkpoints kept per run.
         seed: base seed; each worker adds its rank.
         amp: mixed precision on GPU (ignored on CPU).
@@ -179,6 +180,8 @@ class RuntimeSection:
         tags: extra MLflow tags (e.g. the lineage: flow run → stage-1 run → label set).
         crash_at_step: fault injection for tests: worker rank 1 (rank 0 with one
             worker) exits at this global step, once per ``storage``/``name``.
+        resume_from: a checkpoint folder to resume from when the runtime has none of
+            its own (Ray Train's run state lost, but the run folder intact).
     """
 
     name: str = "umvs"
@@ -196,6 +199,7 @@ class RuntimeSection:
     parent_run_id: str | None = None
     tags: dict = field(default_factory=dict)
     crash_at_step: int | None = None
+    resume_from: str | None = None
 
     def __post_init__(self):
         if self.workers < 0:
@@ -252,6 +256,11 @@ def preset(name: str, stage: str = "pretrain", **changes) -> TrainConfig:
     return replace(config, **changes) if changes else config
 
 
+#: Worker-group restarts of a stage: a cluster loses nodes and networks more often
+#: than one machine loses a process.
+CLUSTER_MAX_FAILURES, LOCAL_MAX_FAILURES = 3, 1
+
+
 def _dtu_data(num_stages: int) -> DataSection:
     """MVSNet's DTU split (``lists/dtu/``), so that no evaluation scan is trained on: 7
     views and 1.06× the cam files' depth interval for training, 5 views for validation
@@ -287,7 +296,7 @@ def _mvsnet_dtu(stage: str) -> TrainConfig:
         data=_dtu_data(num_stages=1),
         model=ModelSection(name="mvsnet"),
         schedule=ScheduleSection(epochs=epochs, batch_size=4 if stage != "flow" else 8, log_every=50),
-        runtime=RuntimeSection(workers=4, gpus_per_worker=1.0, cpus_per_worker=4.0),
+        runtime=RuntimeSection(workers=4, gpus_per_worker=1.0, cpus_per_worker=4.0, max_failures=CLUSTER_MAX_FAILURES),
     )
 
 
@@ -297,7 +306,7 @@ def _casmvsnet_dtu(stage: str) -> TrainConfig:
         data=_dtu_data(num_stages=3),
         model=ModelSection(name="casmvsnet"),
         schedule=ScheduleSection(epochs=epochs, batch_size=2 if stage != "flow" else 8, log_every=50),
-        runtime=RuntimeSection(workers=4, gpus_per_worker=1.0, cpus_per_worker=4.0),
+        runtime=RuntimeSection(workers=4, gpus_per_worker=1.0, cpus_per_worker=4.0, max_failures=CLUSTER_MAX_FAILURES),
     )
 
 
@@ -319,7 +328,7 @@ def _tiny_cpu(stage: str) -> TrainConfig:
         # steps (and an early occlusion mask marks every pixel occluded).
         loss=LossSection(flow=FlowLossConfig(census_from_step=None, occlusion=False)),
         schedule=ScheduleSection(epochs=2, batch_size=1, log_every=5, val_max_batches=4),
-        runtime=RuntimeSection(workers=1, amp=False, threads_per_worker=1),
+        runtime=RuntimeSection(workers=1, amp=False, threads_per_worker=1, max_failures=LOCAL_MAX_FAILURES),
     )
 
 

@@ -1,8 +1,9 @@
 """The epoch loop shared by every stage, in one process or in a Ray Train worker.
 
 ``run_training(config, runtime, tracker)``: seed, build the stage's task, resume from
-the runtime's last checkpoint, then per epoch train, validate (rank 0), log, and
-report a checkpoint holding model, optimizer, scheduler, epoch, step and config.
+the runtime's newest intact checkpoint (else ``runtime.resume_from``), then per epoch
+train, validate (rank 0), log, and report a checkpoint holding model, optimizer,
+scheduler, epoch, step and config.
 """
 
 from __future__ import annotations
@@ -20,7 +21,7 @@ import torch
 
 from umvs.config import to_dict
 from umvs.models.outputs import subsample_step
-from umvs.train.checkpoint import CHECKPOINT_FILE, load_checkpoint, save_checkpoint, unwrap
+from umvs.train.checkpoint import CHECKPOINT_FILE, load_resumable, save_checkpoint, unwrap
 from umvs.train.config import TrainConfig
 from umvs.train.runtime import LocalRuntime, hash_seed
 from umvs.train.stages import GT_SCALE, Task, depth_error_maps, make_task, to_device
@@ -51,8 +52,10 @@ def run_training(config: TrainConfig, runtime: LocalRuntime, tracker: NullTracke
 
     start_epoch, global_step = 0, 0
     with runtime.latest_checkpoint() as folder:
+        if folder is None and config.runtime.resume_from:
+            folder = Path(config.runtime.resume_from)
         if folder is not None:
-            state = load_checkpoint(folder, map_location=device)
+            state = load_resumable(folder, map_location=device)
             model.load_state_dict(state["model"])
             optimizer.load_state_dict(state["optimizer"])
             scheduler.load_state_dict(state["scheduler"])

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import contextlib
 import hashlib
-import re
+import logging
 import shutil
 from pathlib import Path
 from typing import Iterator
@@ -16,13 +16,23 @@ from typing import Iterator
 import torch
 from torch.utils.data import DataLoader, Dataset, DistributedSampler, RandomSampler
 
-#: Checkpoint folders of :class:`LocalRuntime`: ``checkpoint_000003`` for epoch 3.
-_LOCAL_CHECKPOINT = re.compile(r"^checkpoint_(\d{6})$")
+from umvs.errors import DatasetFormatError
+from umvs.train.checkpoint import (
+    CHECKPOINT_FILE,
+    checkpoint_folders,
+    commit_checkpoint,
+    load_resumable,
+    newest_intact,
+    remove_uncommitted,
+)
+
+log = logging.getLogger(__name__)
 
 
 class LocalRuntime:
     """One process, no Ray: checkpoints under ``storage/name/checkpoint_{epoch:06d}``,
-    the last ``num_to_keep`` kept."""
+    each committed by one rename, the last ``num_to_keep`` kept; resume takes the
+    newest that loads."""
 
     rank = 0
     world_size = 1
@@ -34,31 +44,26 @@ class LocalRuntime:
 
     @contextlib.contextmanager
     def latest_checkpoint(self) -> Iterator[Path | None]:
-        found = sorted(p for p in self.folder.glob("checkpoint_*") if _LOCAL_CHECKPOINT.match(p.name))
-        yield found[-1] if found else None
+        remove_uncommitted(self.folder)
+        found = newest_intact(checkpoint_folders(self.folder))
+        yield found[0] if found else None
 
     def prepare_model(self, model: torch.nn.Module, find_unused_parameters: bool = False) -> torch.nn.Module:
         return model.to(self.device)
 
     def loader(self, dataset: Dataset, batch_size: int, shuffle: bool, seed: int, workers: int = 0) -> DataLoader:
-        generator = torch.Generator().manual_seed(seed)
-        sampler = RandomSampler(dataset, generator=generator) if shuffle else None  # type: ignore[arg-type]  # map-style datasets have __len__
+        sampler = EpochRandomSampler(dataset, seed) if shuffle else None
         return DataLoader(dataset, batch_size=batch_size, sampler=sampler, num_workers=workers, drop_last=shuffle)
 
     def set_epoch(self, loader: DataLoader, epoch: int) -> None:
-        if isinstance(loader.sampler, RandomSampler) and loader.sampler.generator is not None:
-            loader.sampler.generator.manual_seed(hash_seed(loader.sampler.generator.initial_seed(), epoch))
+        if isinstance(loader.sampler, EpochRandomSampler):
+            loader.sampler.set_epoch(epoch)
 
     def report(self, metrics: dict, checkpoint_dir: Path | None, epoch: int) -> None:
         if checkpoint_dir is None:
             return
-        target = self.folder / f"checkpoint_{epoch:06d}"
-        target.parent.mkdir(parents=True, exist_ok=True)
-        if target.exists():
-            shutil.rmtree(target)
-        shutil.copytree(checkpoint_dir, target)
-        found = sorted(p for p in self.folder.glob("checkpoint_*") if _LOCAL_CHECKPOINT.match(p.name))
-        for old in found[: -self.num_to_keep]:
+        commit_checkpoint(checkpoint_dir, self.folder / f"checkpoint_{epoch:06d}")
+        for old in checkpoint_folders(self.folder)[: -self.num_to_keep]:
             shutil.rmtree(old, ignore_errors=True)
 
     def all_reduce_mean(self, values: dict[str, float]) -> dict[str, float]:
@@ -88,7 +93,11 @@ class RayRuntime(LocalRuntime):
             yield None
             return
         with checkpoint.as_directory() as folder:
-            yield Path(folder)
+            problem = _damage(Path(folder))
+            if problem is None:
+                yield Path(folder)
+                return
+        yield _intact_predecessor(checkpoint, problem)
 
     def prepare_model(self, model: torch.nn.Module, find_unused_parameters: bool = False) -> torch.nn.Module:
         import ray.train.torch
@@ -128,6 +137,54 @@ class RayRuntime(LocalRuntime):
 
     def _collective_device(self) -> torch.device:
         return self.device if torch.distributed.get_backend() == "nccl" else torch.device("cpu")
+
+
+class EpochRandomSampler(RandomSampler):
+    """A shuffle whose order in epoch ``e`` depends on ``(seed, e)`` only, like
+    ``DistributedSampler``'s: a resumed run draws what the uninterrupted one drew."""
+
+    def __init__(self, dataset: Dataset, seed: int):
+        self.seed = seed
+        self._epoch_generator = torch.Generator().manual_seed(seed)
+        super().__init__(dataset, generator=self._epoch_generator)  # type: ignore[arg-type]  # map-style datasets have __len__
+
+    def set_epoch(self, epoch: int) -> None:
+        self._epoch_generator.manual_seed(epoch_seed(self.seed, epoch))
+
+
+def epoch_seed(seed: int, epoch: int) -> int:
+    """The shuffle seed of ``epoch`` in a run of base ``seed``."""
+    return hash_seed(seed, epoch)
+
+
+def _damage(folder: Path) -> str | None:
+    """Why the checkpoint in ``folder`` cannot be resumed from, or ``None``."""
+    try:
+        load_resumable(folder)
+    except DatasetFormatError as exc:
+        return str(exc)
+    return None
+
+
+def _intact_predecessor(checkpoint, problem: str) -> Path:
+    """The newest intact checkpoint older than Ray's damaged latest ``checkpoint``,
+    looked for beside it; only on a local (or NFS-mounted) storage path, where the
+    run's folders can be listed reliably.
+
+    Raises:
+        DatasetFormatError: naming the damaged file, when none is found.
+    """
+    damaged = Path(checkpoint.path)
+    local = getattr(checkpoint.filesystem, "type_name", None) == "local"
+    older = [f for f in checkpoint_folders(damaged.parent) if f.name < damaged.name] if local else []
+    found = newest_intact(older)
+    if found is None:
+        where = "" if local else f" (storage {checkpoint.filesystem.type_name}: older checkpoints are not searched)"
+        raise DatasetFormatError(
+            damaged / CHECKPOINT_FILE, f"an intact checkpoint to resume from, or an intact older one beside it{where}", found=problem
+        )
+    log.warning("Ray Train's latest checkpoint %s is damaged (%s): resuming from %s", damaged / CHECKPOINT_FILE, problem, found[0])
+    return found[0]
 
 
 def parameter_digest(model: torch.nn.Module) -> str:
