@@ -2,6 +2,9 @@
 starting from the stage-1 model.
 
     python -m jobs.posttrain --config tiny_cpu --init outputs/.../checkpoint.pt
+
+The label set's files are checked against its manifest (SHA-256) before anything
+starts; a damaged set, like any error of the project's family, exits with status 2.
 """
 
 from __future__ import annotations
@@ -11,6 +14,11 @@ import sys
 from jobs.common import flow_cache_changes, out_paths, run_main
 from jobs.config import PipelineConfig
 from jobs.stage import run_stage
+from umvs.errors import UMVSError
+from umvs.io.labelset import LabelSet
+
+#: Exit status for an error of the project's family (as the ``umvs`` command's).
+ERROR_EXIT_CODE = 2
 
 
 def run(
@@ -21,14 +29,20 @@ def run(
     address: str | None = None,
     lineage: dict | None = None,
 ) -> dict:
+    labels = out_paths(pipeline).labels
+    LabelSet(labels).verify_files()  # raises naming a damaged file, in seconds
     changes = flow_cache_changes(pipeline, "posttrain")
-    changes["data"] = {**changes.get("data", {}), "label_set": str(out_paths(pipeline).labels)}
+    changes["data"] = {**changes.get("data", {}), "label_set": str(labels)}
     changes["init_checkpoint"] = init_checkpoint
     return run_stage(pipeline, "posttrain", parent_run_id=parent_run_id, address=address, runtime={"tags": lineage or {}}, **changes)
 
 
 def main(argv=None) -> int:
-    return run_main(__doc__.splitlines()[0], run, argv, checkpoint=("--init", "the stage-1 checkpoint to start from"))
+    try:
+        return run_main(__doc__.splitlines()[0], run, argv, checkpoint=("--init", "the stage-1 checkpoint to start from"))
+    except UMVSError as exc:
+        print(f"posttrain: error: {exc}", file=sys.stderr)
+        return ERROR_EXIT_CODE
 
 
 if __name__ == "__main__":

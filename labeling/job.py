@@ -4,10 +4,13 @@ scene into a Parquet label set (:mod:`umvs.io.labelset`).
 
 :func:`run_label_job` checks everything before any worker starts or any file is
 written (checkpoint loads strictly, dataset opens, the output folder is empty, new, or
-a label set of the same identity), skips committed scenes and removes what a killed
-run left, runs ``map_batches(MCLabeler, ActorPoolStrategy)`` over the pending items
-sorted by scene, and commits each scene as soon as all its views are in. MLflow, with a
-tracking URI, gets one run per label set, found again by name on resume.
+a label set of the same identity), skips committed scenes whose files still have the
+SHA-256 the manifest records, removes what a killed run left and any damaged scene
+file (named in a warning and in the result, and labelled again), runs
+``map_batches(MCLabeler, ActorPoolStrategy)`` over the pending items sorted by scene,
+and commits each scene as soon as all its views are in. MLflow, with a tracking URI,
+gets one run per label set, found again by name on resume. The content checksum it
+reports is computed from the files at the end.
 
 Labels depend only on the checkpoint, the data and the label config, so a resumed job
 writes the same bytes as an uninterrupted one.
@@ -81,6 +84,10 @@ class LabelJobResult:
             worker is up (Ray's scheduling, transfers and the commits included).
         workers: distinct actor processes that produced rows.
         manifest: the final manifest.
+        damaged: scenes the manifest listed whose files had changed since their
+            commit (→ what was wrong); removed and labelled again by this run.
+        content_checksum: the set's checksum computed from its files after the run
+            (:meth:`umvs.io.labelset.LabelSet.checksum`), not copied from the manifest.
     """
 
     root: Path
@@ -96,6 +103,8 @@ class LabelJobResult:
     steady_views_per_s: float
     workers: int
     manifest: dict
+    damaged: dict[str, str] = dataclasses.field(default_factory=dict)
+    content_checksum: str | None = None
 
     def summary(self) -> dict[str, Any]:
         """Plain figures for a CLI to print (no manifest)."""
@@ -105,10 +114,11 @@ class LabelJobResult:
             "run_id": self.run_id,
             "scenes_labelled": len(self.labelled),
             "scenes_skipped": len(self.skipped),
+            "scenes_damaged": dict(self.damaged),
             "views": self.views,
             "rows": self.manifest.get("num_rows"),
             "complete": self.manifest.get("complete"),
-            "content_checksum": self.manifest.get("content_checksum"),
+            "content_checksum": self.content_checksum,
             "wall_s": round(self.wall_s, 3),
             "startup_s": round(self.startup_s, 3),
             "views_per_s": round(self.views_per_s, 4),
@@ -165,6 +175,10 @@ def run_label_job(
     label_config = config.label_config()
     if crash_after_scenes is not None and not (isinstance(crash_after_scenes, int) and crash_after_scenes >= 1):
         raise ConfigError("crash_after_scenes", "None or an integer >= 1", crash_after_scenes)
+    if address:
+        from umvs.train.ray_instance import probe
+
+        probe(address)  # a dead address fails in seconds, before anything is written
     resolved = resolve_checkpoint(str(checkpoint), tracking.uri)
     try:
         label_model = load_label_model(resolved.path, model)
@@ -177,6 +191,7 @@ def run_label_job(
     model_run_id = tracking.model_run_id or resolved.run_id
     dataset_config = label_dataset_config(data, label_model, dataset_overrides)
     dataset = MVSDataset(dataset_config)  # raises naming a missing image / cam file
+    dataset.check_images()  # an empty or odd-sized view fails here, not in an actor
     identity = label_identity(label_model, dataset_config, label_config, device="cuda" if config.gpus_per_worker > 0 else "cpu")
     root = Path(out).resolve()
     manifest = labelset.open_label_set(
@@ -196,7 +211,7 @@ def run_label_job(
         },
         expected_scenes=dict(collections.Counter(item.scene for item in dataset.items)),
     )
-    manifest = _clean_partial(root, manifest)
+    manifest, damaged = _clean_partial(root, manifest)
     job = _Job(
         root,
         manifest,
@@ -206,6 +221,7 @@ def run_label_job(
         progress=progress,
         sample_images=config.sample_images,
         crash_after_scenes=crash_after_scenes,
+        damaged=damaged,
     )
     job.open_tracking(
         tracking,
@@ -229,8 +245,8 @@ def run_label_job(
 
                     ray.shutdown()
         return job.finish()
-    except BaseException:
-        job.fail()
+    except BaseException as exc:
+        job.fail("KILLED" if isinstance(exc, KeyboardInterrupt) else "FAILED")  # SIGINT / SIGTERM: KILLED
         raise
 
 
@@ -310,6 +326,7 @@ class _Job:
         progress: bool,
         sample_images: int,
         crash_after_scenes: int | None,
+        damaged: dict[str, str],
     ):
         self.root, self.manifest, self.dataset = root, manifest, dataset
         self.label_model, self.label_config = label_model, label_config
@@ -319,6 +336,7 @@ class _Job:
         self.skipped = [scene for scene in scenes if scene in manifest["scenes"]]
         self.pending_scenes = [scene for scene in scenes if scene not in manifest["scenes"]]
         self.labelled: list[str] = []
+        self.damaged = dict(damaged)
         self.views = 0
         self.workers: set[str] = set()
         self.wall_s = self.first_row_s = self.startup_s = 0.0
@@ -348,12 +366,12 @@ class _Job:
         self.manifest["mlflow"] = {"tracking_uri": tracking.uri, "experiment": tracking.experiment, "run_id": self.run_id, "run_name": name}
         labelset.write_manifest(self.root, self.manifest)
 
-    def fail(self) -> None:
+    def fail(self, status: str = "FAILED") -> None:
         if self.run_id:
             from umvs.train.tracking import close_run
 
             try:
-                close_run(self.tracking_uri, self.run_id, status="FAILED")
+                close_run(self.tracking_uri, self.run_id, status=status)
             except Exception:  # never hide the job's own error behind a tracking one
                 log.exception("could not mark MLflow run %s failed", self.run_id)
 
@@ -379,6 +397,8 @@ class _Job:
         context = ray.data.DataContext.get_current()
         bars = context.enable_progress_bars
         context.enable_progress_bars = False  # the job's own bar counts scenes
+        original = context.raise_original_map_exception
+        context.raise_original_map_exception = True  # an actor's UMVSError, not Ray's wrapper
         try:
             pipeline = ray.data.from_items(items).map_batches(
                 MCLabeler,
@@ -399,6 +419,7 @@ class _Job:
             )
         finally:
             context.enable_progress_bars = bars
+            context.raise_original_map_exception = original
         buffers: dict[str, dict[int, dict]] = collections.defaultdict(dict)
         started, started_clock = time.perf_counter(), time.time()
         ready_at = float("inf")
@@ -482,6 +503,7 @@ class _Job:
         self.manifest["complete"] = all(scene in self.manifest["scenes"] for scene in expected)
         labelset.write_manifest(self.root, self.manifest)
         self.manifest = labelset.read_manifest(self.root)
+        checksum = labelset.LabelSet(self.root).checksum()  # raises if a file changed during the run
         views_per_s = self.views / self.wall_s if self.wall_s > 0 else 0.0
         steady_s = self.wall_s - self.startup_s
         steady = self.views / steady_s if self.views and steady_s > 0 else 0.0
@@ -497,6 +519,7 @@ class _Job:
                     "startup_s": self.startup_s,
                     "scenes_labelled": len(self.labelled),
                     "scenes_skipped": len(self.skipped),
+                    "scenes_damaged": len(self.damaged),
                     "label_set_rows": self.manifest["num_rows"],
                     "workers_seen": len(self.workers),
                 },
@@ -512,9 +535,7 @@ class _Job:
             )
             self.tracker.log_image(histogram_figure(counts, f"label set {self.manifest['label_set_id']}"), "histograms/uncertainty.png")
             self.tracker.log_artifact(self.root / labelset.MANIFEST_FILE, "label_set")
-            self.tracker.set_tags(
-                {"umvs.label_set.complete": self.manifest["complete"], "umvs.label_set.checksum": self.manifest["content_checksum"]}
-            )
+            self.tracker.set_tags({"umvs.label_set.complete": self.manifest["complete"], "umvs.label_set.checksum": checksum})
             from umvs.train.tracking import close_run
 
             close_run(self.tracking_uri, self.run_id)
@@ -532,23 +553,28 @@ class _Job:
             steady_views_per_s=steady,
             workers=len(self.workers),
             manifest=self.manifest,
+            damaged=dict(self.damaged),
+            content_checksum=checksum,
         )
 
 
 # --------------------------------------------------------------------------- helpers
 
 
-def _clean_partial(root: Path, manifest: dict) -> dict:
-    """Drop what a killed run left and forget records whose files are not whole."""
-    committed = labelset.committed_scenes(root, manifest)
-    removed = labelset.remove_partial(root, manifest)
-    stale = set(manifest["scenes"]) - committed
-    if removed or stale:
-        log.info("label set %s: removed %d partial entries, redoing %d scenes", root, len(removed), len(stale))
-    if stale:
-        manifest = labelset.forget_scenes(manifest, stale)
+def _clean_partial(root: Path, manifest: dict) -> tuple[dict, dict[str, str]]:
+    """Drop what a killed run left, and the files of recorded scenes that are not the
+    ones committed (forgetting their records); returns the manifest and those damaged
+    scenes with what was wrong. Records from before SHA-256s were kept gain one."""
+    damaged = labelset.check_committed(root, manifest)
+    committed = set(manifest["scenes"]) - set(damaged)
+    for scene, problem in damaged.items():
+        log.warning("label set %s: scene %s is damaged (%s): removing its file and labelling it again", root, scene, problem)
+    removed = labelset.remove_partial(root, manifest, committed)
+    if removed:
+        log.info("label set %s: removed %d partial or damaged entries", root, len(removed))
+    manifest = labelset.add_missing_sha256(root, labelset.forget_scenes(manifest, damaged), committed)
     labelset.write_manifest(root, manifest)
-    return labelset.read_manifest(root)
+    return labelset.read_manifest(root), damaged
 
 
 def _cpus_per_worker(resources: Mapping[str, float], workers: int, gpus: float, cpus: float | None, threads: int) -> float:
@@ -565,25 +591,15 @@ def _cpus_per_worker(resources: Mapping[str, float], workers: int, gpus: float, 
 
 
 def _ensure_ray(address: str | None) -> bool:
-    """Connect to (or start) Ray unless this process already is; True if we did."""
-    import ray
+    """Connect to ``address`` (or start a private local Ray) unless this process already
+    is connected; True if we did."""
+    from umvs.train import ray_instance
 
-    if ray.is_initialized():
-        return False
-    ray.init(address=address, log_to_driver=False)
-    return True
+    return ray_instance.connect(address, log_to_driver=False)
 
 
 def _project_error(exc: BaseException) -> UMVSError | None:
     """The project's error inside a Ray-wrapped one (an actor's bad input), if any."""
-    seen = set()
-    stack = [exc]
-    while stack:
-        current = stack.pop()
-        if current is None or id(current) in seen:
-            continue
-        seen.add(id(current))
-        if isinstance(current, UMVSError):
-            return current
-        stack += [getattr(current, "cause", None), current.__cause__, current.__context__]
-    return None
+    from umvs.train.ray_instance import project_error
+
+    return project_error(exc)

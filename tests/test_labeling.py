@@ -8,6 +8,8 @@ Data: the synthetic ``micro`` preset cut to 3 scenes x 4 views at 96x64 (labels 
 from __future__ import annotations
 
 import collections
+import logging
+import os
 import shutil
 import subprocess
 import sys
@@ -18,6 +20,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 import torch
+from test_labelset import flip_64_bytes, without_sha256
 from torch.utils.data import DataLoader
 
 from labeling import (
@@ -39,6 +42,7 @@ from umvs.errors import ConfigError, DatasetFormatError, MissingFileError, Shape
 from umvs.io import labelset
 from umvs.losses.self_training import uncertainty_mask
 from umvs.models import CasMVSNetConfig, MVSNetConfig, build_model, mc_sample
+from umvs.train import ray_instance
 from umvs.train.checkpoint import checkpoint_hash, save_checkpoint
 from umvs.train.tracking import local_tracking_uri, open_run
 
@@ -181,7 +185,8 @@ def test_killed_job_resumes_with_every_view_once_and_identical_content(ray_sessi
         f"              dataset_overrides={OVERRIDES!r}, progress=False, crash_after_scenes=1)\n"
         "print('not reached')\n"
     )
-    killed = subprocess.run([sys.executable, "-c", script], cwd=REPO, capture_output=True, text=True, timeout=180)
+    env = {**os.environ, **ray_instance.private_env()}  # the session's Ray is private: its token
+    killed = subprocess.run([sys.executable, "-c", script], cwd=REPO, env=env, capture_output=True, text=True, timeout=180)
     assert killed.returncode == CRASH_EXIT_CODE, killed.stderr[-4000:]
     assert "not reached" not in killed.stdout
     first = labelset.read_manifest(out)
@@ -215,6 +220,37 @@ def test_killed_job_resumes_with_every_view_once_and_identical_content(ray_sessi
         assert labelset.scene_file(out, scene).read_bytes() == labelset.scene_file(uninterrupted.root, scene).read_bytes()
     again = run_label_job(checkpoint, data, out, LabelJobConfig(T=T, workers=2), dataset_overrides=OVERRIDES, progress=False)
     assert again.labelled == [] and again.views == 0 and sorted(again.skipped) == list(SCENES)
+
+
+def test_resume_relabels_a_committed_scene_with_64_flipped_bytes_to_identical_bytes(
+    ray_session, uninterrupted, data, checkpoint, tmp_path, caplog
+):
+    out = tmp_path / "damaged"
+    shutil.copytree(uninterrupted.root, out)
+    flip_64_bytes(labelset.scene_file(out, "scan2"))
+    assert pq.ParquetFile(labelset.scene_file(out, "scan2")).metadata.num_rows == VIEWS_PER_SCENE  # the footer still agrees
+
+    with caplog.at_level(logging.WARNING, logger="labeling.job"):
+        resumed = run_label_job(checkpoint, data, out, LabelJobConfig(T=T, workers=2), dataset_overrides=OVERRIDES, progress=False)
+
+    assert list(resumed.damaged) == ["scan2"] and "SHA-256" in resumed.damaged["scan2"]
+    assert any("scene scan2 is damaged" in record.getMessage() for record in caplog.records)
+    assert resumed.labelled == ["scan2"] and sorted(resumed.skipped) == ["scan1", "scan3"]
+    summary = resumed.summary()
+    assert list(summary["scenes_damaged"]) == ["scan2"] and summary["complete"]
+    assert summary["content_checksum"] == uninterrupted.summary()["content_checksum"] == uninterrupted.manifest["content_checksum"]
+    for scene in SCENES:
+        assert labelset.scene_file(out, scene).read_bytes() == labelset.scene_file(uninterrupted.root, scene).read_bytes()
+        ours, theirs = resumed.manifest["scenes"][scene], uninterrupted.manifest["scenes"][scene]
+        assert (ours["sha256"], ours["checksum"]) == (theirs["sha256"], theirs["checksum"])
+
+    # a set written before files had a SHA-256 resumes as it is and gains them
+    without_sha256(out)
+    again = run_label_job(checkpoint, data, out, LabelJobConfig(T=T, workers=2), dataset_overrides=OVERRIDES, progress=False)
+    assert again.labelled == [] and again.damaged == {} and again.content_checksum == summary["content_checksum"]
+    assert {s: r["sha256"] for s, r in labelset.read_manifest(out)["scenes"].items()} == {
+        s: r["sha256"] for s, r in uninterrupted.manifest["scenes"].items()
+    }
 
 
 def test_mlflow_run_has_params_metrics_images_and_manifest_linked_to_model_run(uninterrupted, tracking):
@@ -279,6 +315,42 @@ def test_post_training_dataset_names_missing_labels_and_wrong_resolution(uninter
     smaller = WithPseudoLabels(dataset(data, resize_to=(64, 32)), uninterrupted.root)
     with pytest.raises(ShapeError, match=r"\(8, 16\) \(scale 0.25 of the 64x32 images\), got \(16, 24\)"):
         smaller[0]
+
+
+def changed_depths(root: Path, scene: str, count: int) -> None:
+    """Rewrite ``scene``'s file (a valid one) with ``count`` depth values changed and
+    the manifest left as it was."""
+    labels = labelset.read_scene(root, scene)
+    labels.depth.reshape(-1)[:count] += 1.0
+    labelset.write_scene(root, labels)
+
+
+def test_post_training_dataset_refuses_a_damaged_set_naming_the_file_and_the_manifest(uninterrupted, data, tmp_path):
+    damaged = tmp_path / "damaged"
+    shutil.copytree(uninterrupted.root, damaged)
+    changed_depths(damaged, "scan2", 92)
+    with pytest.raises(DatasetFormatError) as error:
+        WithPseudoLabels(dataset(data), damaged)
+    assert error.value.path == str(labelset.scene_file(damaged, "scan2"))
+    assert str(damaged / labelset.MANIFEST_FILE) in str(error.value) and "SHA-256" in str(error.value)
+    # a set without SHA-256s (written before them) opens, and the damaged scene fails when read
+    without_sha256(damaged)
+    wrapped = WithPseudoLabels(dataset(data), damaged)
+    assert wrapped[0]["scene"] == "scan1"
+    scan2 = next(i for i, item in enumerate(wrapped.items) if item.scene == "scan2")
+    with pytest.raises(DatasetFormatError, match="content with the checksum .*_manifest.json records"):
+        wrapped[scan2]
+
+
+def test_posttrain_job_exits_2_on_a_damaged_label_set_before_training(uninterrupted, tmp_path, capsys):
+    from jobs import posttrain
+
+    out = tmp_path / "pipeline"
+    shutil.copytree(uninterrupted.root, out / "labels")
+    changed_depths(out / "labels", "scan1", 92)
+    code = posttrain.main(["--config", "micro", "--out", str(out), "--data", str(tmp_path / "no-data"), "--init", "none.pt"])
+    assert code == 2
+    assert "scene=scan1/part-0.parquet: expected the SHA-256" in capsys.readouterr().err
 
 
 # --------------------------------------------------------------------------- bad input

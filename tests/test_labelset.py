@@ -3,8 +3,10 @@ protocol and the reader -- with plain pyarrow / pandas, no torch model, no Ray."
 
 from __future__ import annotations
 
+import hashlib
 import json
 import pickle
+import shutil
 import subprocess
 import sys
 
@@ -13,6 +15,7 @@ import pandas as pd
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
+from faults import flip_byte
 
 from umvs.errors import DatasetFormatError, MissingFileError, ShapeError
 from umvs.io import labelset
@@ -190,6 +193,7 @@ def test_manifest_records_counts_checksums_and_schema(label_set):
     record = manifest["scenes"]["scan1"]
     assert record["rows"] == 3 and record["ref_views"] == [0, 1, 2] and record["compute_s"] == 1.5
     assert record["checksum"] == labelset.content_checksum(make_labels("scan1"))
+    assert record["sha256"] == hashlib.sha256(labelset.scene_file(label_set, "scan1").read_bytes()).hexdigest()
     assert manifest["content_checksum"] == labelset.set_checksum(manifest)
     assert LabelSet(label_set).verify() == {s: manifest["scenes"][s]["checksum"] for s in ("scan1", "scan2")}
 
@@ -283,8 +287,115 @@ def test_reader_gives_rows_and_caches_a_bounded_number_of_scenes(label_set):
 
 def test_reader_refuses_files_that_disagree_with_the_manifest(label_set):
     labelset.write_scene(label_set, make_labels("scan1", views=(0, 1, 5)))
-    with pytest.raises(DatasetFormatError, match="the manifest lists"):
+    with pytest.raises(DatasetFormatError, match="SHA-256"):
         LabelSet(label_set).read_scene("scan1")
+    without_sha256(label_set)
+    with pytest.raises(DatasetFormatError, match="_manifest.json lists, \\[0, 1, 2\\]"):
+        LabelSet(label_set).read_scene("scan1")
+
+
+# --------------------------------------------------------------------------- integrity
+
+
+def without_sha256(root):
+    """Make ``root`` a label set as written before files had a SHA-256."""
+    manifest = labelset.read_manifest(root)
+    scenes = {scene: {k: v for k, v in record.items() if k != "sha256"} for scene, record in manifest["scenes"].items()}
+    labelset.write_manifest(root, {**manifest, "scenes": scenes})
+
+
+def flip_64_bytes(path, column="depth") -> None:
+    """Flip the last 64 bytes of ``column``'s data in a scene file (its footer stays valid)."""
+    group = pq.ParquetFile(path).metadata.row_group(0)
+    (chunk,) = [group.column(i) for i in range(group.num_columns) if group.column(i).path_in_schema.split(".")[0] == column]
+    end = chunk.data_page_offset + chunk.total_compressed_size
+    for offset in range(end - 64, end):
+        flip_byte(path, offset)
+
+
+def test_resume_checks_find_64_flipped_bytes_that_keep_the_footer(label_set):
+    path = labelset.scene_file(label_set, "scan1")
+    flip_64_bytes(path)
+    assert pq.ParquetFile(path).metadata.num_rows == 3  # the footer still says the scene is whole
+    manifest = labelset.read_manifest(label_set)
+    problems = labelset.check_committed(label_set, manifest)
+    assert list(problems) == ["scan1"] and "SHA-256" in problems["scan1"]
+    assert labelset.committed_scenes(label_set, manifest) == {"scan2"}
+    assert [p.name for p in labelset.remove_partial(label_set, manifest)] == ["scene=scan1"]
+
+
+def test_reader_refuses_a_changed_file_naming_it_and_the_manifest(label_set):
+    labelset.write_scene(label_set, make_labels("scan2", seed=7))  # a valid file: same views, other depths
+    reader = LabelSet(label_set)
+    reader.get("scan1", 0)
+    file, manifest = labelset.scene_file(label_set, "scan2"), label_set / labelset.MANIFEST_FILE
+    for check in (lambda: reader.get("scan2", 0), reader.verify_files, reader.verify, reader.checksum):
+        with pytest.raises(DatasetFormatError) as error:
+            check()
+        assert error.value.path == str(file) and str(manifest) in str(error.value)
+
+
+def test_set_checksum_is_computed_from_the_files(label_set):
+    by_hand = hashlib.sha256()
+    for scene in ("scan1", "scan2"):
+        by_hand.update(f"{scene}\0{labelset.content_checksum(labelset.read_scene(label_set, scene))}\n".encode())
+    assert LabelSet(label_set).checksum() == by_hand.hexdigest() == labelset.read_manifest(label_set)["content_checksum"]
+    # a manifest that records other checksums than the files hold is refused, not echoed
+    manifest = labelset.read_manifest(label_set)
+    lying = {**manifest["scenes"], "scan1": {**manifest["scenes"]["scan1"], "checksum": "0" * 64}}
+    labelset.write_manifest(label_set, {**manifest, "scenes": lying})
+    with pytest.raises(DatasetFormatError, match="content with the checksum .* records, 0000"):
+        LabelSet(label_set).checksum()
+
+
+def test_old_label_set_without_sha256_loads_and_is_checked_by_content(label_set):
+    without_sha256(label_set)
+    reader = LabelSet(label_set)
+    assert reader.verify_files() == ["scan1", "scan2"]
+    assert reader.get("scan1", 1)["ref_view"] == 1 and set(reader.verify()) == {"scan1", "scan2"}
+    manifest = labelset.read_manifest(label_set)
+    assert labelset.check_committed(label_set, manifest) == {}
+    upgraded = labelset.add_missing_sha256(label_set, manifest, ["scan1"])
+    assert upgraded["scenes"]["scan1"]["sha256"] == labelset.file_sha256(labelset.scene_file(label_set, "scan1"))
+    assert "sha256" not in upgraded["scenes"]["scan2"]
+    labelset.write_scene(label_set, make_labels("scan2", seed=7))
+    with pytest.raises(DatasetFormatError, match="content with the checksum"):
+        LabelSet(label_set).get("scan2", 0)
+    assert list(labelset.check_committed(label_set, manifest)) == ["scan2"]
+
+
+@pytest.mark.parametrize(
+    "change, message",
+    [
+        (lambda m: m.update(scenes=[]), "scenes: an object of scene records"),
+        (lambda m: m["scenes"]["scan1"].update(rows="3"), "scenes.scan1.rows: a row count"),
+        (lambda m: m["scenes"]["scan1"].pop("checksum"), "scenes.scan1.checksum: a SHA-256 hex digest, found nothing"),
+        (lambda m: m["scenes"]["scan1"].update(sha256="ab"), "scenes.scan1.sha256: a SHA-256"),
+        (lambda m: m["scenes"]["scan1"].update(ref_views=[0, 1, None]), "scenes.scan1.ref_views: a list of view ids"),
+        (lambda m: m["scenes"]["scan1"].update(ref_views=[0, 1]), "scenes.scan1: rows distinct ref_views, found 3 rows"),
+        (lambda m: m["scenes"].update({"../x": m["scenes"]["scan1"]}), "plain folder names"),
+        (lambda m: m.update(schema_version=True), "schema_version 1"),
+        (lambda m: m.update(expected_scenes={"scan1": -1}), "expected_scenes.scan1: a view count"),
+    ],
+)
+def test_manifest_of_the_wrong_shape_is_a_format_error(label_set, change, message):
+    path = label_set / labelset.MANIFEST_FILE
+    manifest = json.loads(path.read_text())
+    change(manifest)
+    path.write_text(json.dumps(manifest))
+    with pytest.raises(DatasetFormatError, match=message.replace("[", "\\[")):
+        LabelSet(label_set)
+
+
+def test_file_of_another_scene_or_of_wrong_column_types_is_a_format_error(label_set):
+    shutil.copy(labelset.scene_file(label_set, "scan2"), labelset.scene_file(label_set, "scan1"))
+    with pytest.raises(DatasetFormatError, match="rows of scene scan1, found rows of scene scan2"):
+        labelset.read_scene(label_set, "scan1")
+    table = pq.read_table(labelset.scene_file(label_set, "scan2"))
+    wrong = table.set_column(table.column_names.index("T"), "T", table["T"].cast(pa.string()))
+    pq.write_table(wrong, labelset.scene_file(label_set, "scan2"))
+    with pytest.raises(DatasetFormatError, match="column T of type int32, found string"):
+        labelset.read_scene(label_set, "scan2")
 
 
 def test_format_module_imports_neither_torch_nor_ray():

@@ -3,7 +3,9 @@ whose samples also carry their pseudo label from a label set (:mod:`umvs.io.labe
 
 Labels are looked up by ``(scene, ref_view)``, so the wrapped dataset may use other
 source views, lights or augmentations than the labelling job did; only the depth
-resolution must be the one the labels were made at.
+resolution must be the one the labels were made at. Label files are checked against
+the manifest (SHA-256 of their bytes) when the dataset is built and again when each
+is read, so a damaged set fails before training, not in a worker.
 
 Example:
     >>> expected_label_shape((512, 640), 0.25)
@@ -12,6 +14,7 @@ Example:
 
 from __future__ import annotations
 
+import logging
 import math
 import os
 
@@ -24,6 +27,8 @@ from umvs.errors import DatasetFormatError, MissingFileError, ShapeError
 from umvs.io.labelset import DEFAULT_CACHED_SCENES, MANIFEST_FILE, LabelSet
 
 __all__ = ["WithPseudoLabels", "expected_label_shape"]
+
+log = logging.getLogger(__name__)
 
 #: Tolerance when rounding ``H * scale`` up to a whole pixel count.
 _EPS = 1e-6
@@ -44,8 +49,11 @@ class WithPseudoLabels(Dataset):
     per DataLoader worker.
 
     Raises :class:`MissingFileError` at construction when some ``(scene, ref_view)``
-    has no label, :class:`ShapeError` per sample when a label's size is not the
-    sample's depth resolution.
+    has no label, :class:`DatasetFormatError` (naming the file and the manifest) at
+    construction or first read when a label file is not the one the manifest records,
+    :class:`ShapeError` per sample when a label's size is not the sample's depth
+    resolution. Label sets written before files had a SHA-256 are checked by content
+    checksum as each scene is first read.
     """
 
     def __init__(self, dataset: MVSDataset, label_set_root: str | os.PathLike, max_cached_scenes: int = DEFAULT_CACHED_SCENES):
@@ -62,6 +70,14 @@ class WithPseudoLabels(Dataset):
                 self.labels.root / MANIFEST_FILE,
                 f"a pseudo label for every (scene, reference view) of the dataset at {dataset.config.root}",
                 found=f"{len(missing)} without: {shown}",
+            )
+        unhashed = self.labels.verify_files({item.scene for item in dataset.items})
+        if unhashed:
+            log.warning(
+                "label set %s records no SHA-256 for %d scene files (written before they were recorded): each is checked by content "
+                "as it is read; run the label job on it again to record them",
+                self.labels.root,
+                len(unhashed),
             )
 
     def _check_scale(self) -> None:

@@ -39,10 +39,13 @@ view_seed           int64                       the seed of this view's dropout 
 checkpoint_hash     string                      SHA-256 of the model weights
 ==================  ==========================  ==========================================
 
-A scene is *committed* when the manifest lists it and its file holds that many rows;
-files are written under ``.``-prefixed temp names and renamed, and
-:func:`remove_partial` deletes anything else. The checksum depends only on the labels,
-not on which run, worker or batch made them.
+A scene is *committed* when the manifest lists it and its file has the SHA-256 the
+manifest records for it (label sets written before files had one: the recorded
+content checksum); files are written under ``.``-prefixed temp names and renamed, and
+:func:`remove_partial` deletes anything else. The content checksum depends only on the
+labels, not on which run, worker, batch or Parquet writer made them; :class:`LabelSet`
+checks each file against the manifest before decoding it, and computes the set's
+checksum from the files.
 Example:
     >>> import tempfile
     >>> root = tempfile.mkdtemp()
@@ -75,7 +78,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from umvs.errors import DatasetFormatError, MissingFileError, ShapeError
+from umvs.errors import DatasetFormatError, MissingFileError, ShapeError, UMVSError
 from umvs.io.atomic import atomic_path, atomic_write_text
 
 __all__ = [
@@ -87,10 +90,13 @@ __all__ = [
     "LabelSet",
     "LabelSetMismatchError",
     "SceneLabels",
+    "add_missing_sha256",
     "certain_from_uncertainty",
+    "check_committed",
     "commit_scene",
     "committed_scenes",
     "content_checksum",
+    "file_sha256",
     "forget_scenes",
     "open_label_set",
     "read_manifest",
@@ -318,11 +324,23 @@ def content_checksum(labels: SceneLabels) -> str:
 
 
 def set_checksum(manifest: Mapping[str, Any]) -> str:
-    """One checksum of a whole label set: SHA-256 of the scenes' checksums in name order."""
+    """One checksum of a whole label set, from the scene checksums its manifest records
+    (:meth:`LabelSet.checksum` computes the same from the files)."""
+    return _combined_checksum({scene: record["checksum"] for scene, record in manifest["scenes"].items()})
+
+
+def _combined_checksum(checksums: Mapping[str, str]) -> str:
+    """SHA-256 of ``scene -> content checksum`` in name order."""
     digest = hashlib.sha256()
-    for scene in sorted(manifest["scenes"]):
-        digest.update(f"{scene}\0{manifest['scenes'][scene]['checksum']}\n".encode())
+    for scene in sorted(checksums):
+        digest.update(f"{scene}\0{checksums[scene]}\n".encode())
     return digest.hexdigest()
+
+
+def file_sha256(path: str | os.PathLike) -> str:
+    """SHA-256 of a file's bytes."""
+    with open(path, "rb") as file:
+        return hashlib.file_digest(file, "sha256").hexdigest()
 
 
 # --------------------------------------------------------------------------- files
@@ -346,9 +364,11 @@ def write_scene(root: str | os.PathLike, labels: SceneLabels) -> dict[str, Any]:
     path = scene_file(root, labels.scene)
     with atomic_path(path) as tmp:
         pq.write_table(labels.to_table(), tmp, compression=COMPRESSION)
+        sha256 = file_sha256(tmp)
     return {
         "rows": len(labels),
         "checksum": content_checksum(labels),
+        "sha256": sha256,
         "file": path.relative_to(Path(root)).as_posix(),
         "ref_views": labels.ref_view.tolist(),
         "height": labels.height,
@@ -357,38 +377,93 @@ def write_scene(root: str | os.PathLike, labels: SceneLabels) -> dict[str, Any]:
     }
 
 
-def read_scene(root: str | os.PathLike, scene: str, verify_checksum: str | None = None) -> SceneLabels:
-    """Read one scene file (rows sorted by ``ref_view``); with ``verify_checksum``,
-    raise :class:`DatasetFormatError` unless the content has that checksum."""
+def read_scene(root: str | os.PathLike, scene: str, verify_checksum: str | None = None, *, verify_sha256: str | None = None) -> SceneLabels:
+    """Read one scene file (rows sorted by ``ref_view``).
+
+    Raises :class:`DatasetFormatError` when the file is not a label file of ``scene``,
+    when ``verify_sha256`` is given and the file's bytes have another SHA-256 (checked
+    before decoding), and when ``verify_checksum`` is given and the content has another
+    checksum; :class:`MissingFileError` when there is no file.
+    """
     path = scene_file(root, scene)
-    if not path.is_file():
-        raise MissingFileError(path, f"the label file of scene {scene}")
-    try:
-        table = pq.read_table(path)
-    except (pa.ArrowException, OSError) as exc:
-        raise DatasetFormatError(path, "a Parquet label file", found=str(exc).splitlines()[0]) from None
-    labels = _labels_from_table(path, table)
+    data = _read_file(path, scene)
+    if verify_sha256 is not None:
+        _check_sha256(path, data, verify_sha256, "the SHA-256 the manifest records")
+    labels = _decode_scene(path, scene, data)
     if verify_checksum is not None and content_checksum(labels) != verify_checksum:
         raise DatasetFormatError(path, f"content with checksum {verify_checksum} (the manifest's)", found=content_checksum(labels))
     return labels
 
 
-def _labels_from_table(path: Path, table: pa.Table) -> SceneLabels:
+def _read_file(path: Path, scene: str) -> bytes:
+    try:
+        return path.read_bytes()
+    except FileNotFoundError:
+        raise MissingFileError(path, f"the label file of scene {scene}") from None
+    except OSError as exc:
+        raise DatasetFormatError(path, f"a readable label file of scene {scene}", found=exc.strerror or type(exc).__name__) from None
+
+
+def _check_sha256(path: Path, data: bytes, expected: str, source: str) -> None:
+    actual = hashlib.sha256(data).hexdigest()
+    if actual != expected:
+        raise DatasetFormatError(path, f"{source}, {expected}", found=f"{actual} (the file was changed after it was committed)")
+
+
+def _decode_scene(path: Path, scene: str, data: bytes) -> SceneLabels:
+    """The labels in a scene file's bytes; :class:`UMVSError` for any bytes that are not
+    a label file of ``scene``."""
+    try:
+        table = pq.ParquetFile(pa.BufferReader(data)).read()
+    except (pa.ArrowException, OSError, ValueError) as exc:  # ValueError: e.g. column names not UTF-8
+        raise DatasetFormatError(path, "a Parquet label file", found=_first_line(exc)) from None
+    _check_columns(path, table)
+    try:
+        labels = _labels_from_table(path, table)
+    except pa.ArrowException as exc:
+        raise DatasetFormatError(path, "label columns that decode", found=_first_line(exc)) from None
+    labels.check()
+    if len(labels) and labels.scene != scene:
+        raise DatasetFormatError(path, f"rows of scene {scene}", found=f"rows of scene {labels.scene}")
+    return labels
+
+
+def _check_columns(path: Path, table: pa.Table) -> None:
+    """Every column :func:`read_scene` decodes is there, of its type, without nulls."""
     missing = [name for name in _FILE_COLUMNS if name not in table.column_names]
     if missing:
         raise DatasetFormatError(path, "the label-set columns " + ", ".join(_FILE_COLUMNS), found="no " + ", ".join(missing))
+    shapes = set()
+    for name in _FILE_COLUMNS:
+        column = table[name]
+        kind, fits = _COLUMN_TYPES[name]
+        if not fits(column.type):
+            raise DatasetFormatError(path, f"column {name} of type {kind}", found=str(column.type))
+        if column.null_count or any(_nested_nulls(chunk) for chunk in column.chunks):
+            raise DatasetFormatError(path, f"column {name} without nulls", found=f"{column.null_count} null rows or null values")
+        if name in TENSOR_COLUMNS:
+            shapes.add(tuple(column.type.shape))
+    if len(shapes) > 1:
+        raise DatasetFormatError(path, "maps of one (h, w)", found=", ".join(map(str, sorted(shapes))))
+
+
+def _nested_nulls(chunk: pa.Array) -> int:
+    if isinstance(chunk, pa.ExtensionArray):
+        chunk = chunk.storage
+    return chunk.flatten().null_count if isinstance(chunk, pa.FixedSizeListArray) else 0
+
+
+def _labels_from_table(path: Path, table: pa.Table) -> SceneLabels:
     maps = {}
     for name, dtype in TENSOR_COLUMNS.items():
         column = table[name].combine_chunks()
-        if not isinstance(column.type, pa.FixedShapeTensorType):
-            raise DatasetFormatError(path, f"column {name} as arrow.fixed_shape_tensor", found=str(column.type))
         values = column.to_numpy_ndarray() if len(column) else np.zeros((0, *column.type.shape), dtype)
         maps[name] = values.astype(dtype, copy=False)
     scenes = set(table["scene"].to_pylist())
     if len(scenes) > 1:
         raise DatasetFormatError(path, "rows of one scene", found=", ".join(sorted(map(str, scenes))))
     src = table["src_views"].combine_chunks()
-    width = src.type.list_size if len(src) else 0
+    width = src.type.list_size
     labels = SceneLabels(
         scene=scenes.pop() if scenes else unquote(path.parent.name[len(SCENE_PREFIX) :]),
         ref_view=table["ref_view"].to_numpy().astype(np.int64),
@@ -408,41 +483,145 @@ def _labels_from_table(path: Path, table: pa.Table) -> SceneLabels:
     return labels.sorted()
 
 
+def _first_line(exc: BaseException) -> str:
+    return (str(exc).splitlines() or [type(exc).__name__])[0]
+
+
+def _tensor_type(value_type: pa.DataType) -> Any:
+    def fits(kind: pa.DataType) -> bool:
+        return (
+            isinstance(kind, pa.FixedShapeTensorType)
+            and kind.value_type == value_type
+            and len(kind.shape) == 2
+            and list(kind.permutation or [0, 1]) == [0, 1]
+        )
+
+    return f"arrow.fixed_shape_tensor<{value_type}> of 2 dimensions", fits
+
+
+def _exactly(kind: pa.DataType) -> Any:
+    return str(kind), lambda found: found == kind
+
+
+#: What each column :func:`read_scene` decodes must be: (description, test of the type).
+_COLUMN_TYPES = {
+    "scene": ("string or dictionary<int32, string>", lambda kind: kind in (pa.string(), pa.dictionary(pa.int32(), pa.string()))),
+    "ref_view": _exactly(pa.int32()),
+    "src_views": (
+        "fixed_size_list<int32>",
+        lambda kind: isinstance(kind, pa.FixedSizeListType) and kind.value_type == pa.int32(),
+    ),
+    **{name: _tensor_type(pa.from_numpy_dtype(dtype)) for name, dtype in TENSOR_COLUMNS.items()},
+    "xi": _exactly(pa.float32()),
+    "depth_min": _exactly(pa.float32()),
+    "depth_max": _exactly(pa.float32()),
+    "T": _exactly(pa.int32()),
+    "seed": _exactly(pa.int64()),
+    "view_seed": _exactly(pa.int64()),
+    "checkpoint_hash": _exactly(pa.string()),
+}
 #: Columns :func:`read_scene` needs.
-_FILE_COLUMNS = (
-    "scene",
-    "ref_view",
-    "src_views",
-    *TENSOR_COLUMNS,
-    "xi",
-    "depth_min",
-    "depth_max",
-    "T",
-    "seed",
-    "view_seed",
-    "checkpoint_hash",
-)
+_FILE_COLUMNS = tuple(_COLUMN_TYPES)
 
 
 # --------------------------------------------------------------------------- manifest
 
 
 def read_manifest(root: str | os.PathLike) -> dict[str, Any]:
-    """The manifest of the label set at ``root``."""
+    """The manifest of the label set at ``root``; :class:`DatasetFormatError` unless it
+    is one (JSON, this format and schema version, the fields readers use of their
+    types), :class:`MissingFileError` when there is none."""
     path = Path(root) / MANIFEST_FILE
     if not path.is_file():
         raise MissingFileError(path, f"a label set's {MANIFEST_FILE}")
     try:
-        manifest = json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise DatasetFormatError(path, "a JSON manifest", found=str(exc)) from None
-    if not isinstance(manifest, dict) or manifest.get("format") != FORMAT_NAME:
-        raise DatasetFormatError(
-            path, f"a manifest with format {FORMAT_NAME!r}", found=repr(manifest.get("format") if isinstance(manifest, dict) else manifest)
-        )
-    if manifest.get("schema_version") != SCHEMA_VERSION:
-        raise DatasetFormatError(path, f"schema_version {SCHEMA_VERSION}", found=repr(manifest.get("schema_version")))
+        data = path.read_bytes()
+    except OSError as exc:
+        raise DatasetFormatError(path, f"a readable {MANIFEST_FILE}", found=exc.strerror or type(exc).__name__) from None
+    try:
+        manifest = json.loads(data.decode("utf-8"))
+    except json.JSONDecodeError as exc:
+        raise DatasetFormatError(path, "a JSON manifest", line=exc.lineno, found=exc.msg) from None
+    except (ValueError, RecursionError) as exc:  # not UTF-8, an integer too long, nesting too deep
+        raise DatasetFormatError(path, "a JSON manifest", found=_first_line(exc)[:200]) from None
+    _check_manifest(path, manifest)
     return manifest
+
+
+def _check_manifest(path: Path, manifest: Any) -> None:
+    if not isinstance(manifest, dict) or manifest.get("format") != FORMAT_NAME:
+        found = manifest.get("format") if isinstance(manifest, dict) else type(manifest).__name__
+        raise DatasetFormatError(path, f"a manifest with format {FORMAT_NAME!r}", found=_short(found))
+    if not _is_int(manifest.get("schema_version")) or manifest["schema_version"] != SCHEMA_VERSION:
+        raise DatasetFormatError(path, f"schema_version {SCHEMA_VERSION}", found=_short(manifest.get("schema_version", "<absent>")))
+    _check_fields(path, manifest, _MANIFEST_FIELDS, "")
+    for scene, record in manifest["scenes"].items():
+        if not _is_scene_name(scene):
+            raise DatasetFormatError(path, "scenes named by plain folder names", found=_short(scene))
+        if not isinstance(record, dict):
+            raise DatasetFormatError(path, f"scenes.{scene}: a record (an object)", found=_short(record))
+        _check_fields(path, record, _RECORD_FIELDS, f"scenes.{scene}.")
+        if record["rows"] != len(record["ref_views"]) or len(set(record["ref_views"])) != len(record["ref_views"]):
+            found = f"{record['rows']} rows, views {_short(record['ref_views'])}"
+            raise DatasetFormatError(path, f"scenes.{scene}: rows distinct ref_views", found=found)
+    for scene, rows in (manifest.get("expected_scenes") or {}).items():
+        if not _is_count(rows):
+            raise DatasetFormatError(path, f"expected_scenes.{scene}: a view count", found=_short(rows))
+
+
+def _check_fields(path: Path, content: Mapping[str, Any], fields: Mapping[str, tuple[bool, str, Any]], prefix: str) -> None:
+    for name, (required, what, fits) in fields.items():
+        if name not in content:
+            if required:
+                raise DatasetFormatError(path, f"{prefix}{name}: {what}", found="nothing")
+        elif not fits(content[name]):
+            raise DatasetFormatError(path, f"{prefix}{name}: {what}", found=_short(content[name]))
+
+
+def _is_int(value: Any) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
+def _is_count(value: Any) -> bool:
+    return _is_int(value) and value >= 0
+
+
+def _is_digest(value: Any) -> bool:
+    return isinstance(value, str) and re.fullmatch("[0-9a-f]{64}", value) is not None
+
+
+def _is_scene_name(value: Any) -> bool:
+    return isinstance(value, str) and bool(value) and not value.startswith(".") and "/" not in value and "\\" not in value
+
+
+#: The manifest's fields that readers use: name -> (required, description, test).
+_MANIFEST_FIELDS: dict[str, tuple[bool, str, Any]] = {
+    "label_set_id": (True, "a string", lambda v: isinstance(v, str)),
+    "identity": (False, "an object", lambda v: isinstance(v, dict)),
+    "scenes": (True, "an object of scene records", lambda v: isinstance(v, dict)),
+    "expected_scenes": (False, "an object of view counts", lambda v: isinstance(v, dict)),
+    "complete": (False, "true or false", lambda v: isinstance(v, bool)),
+    "num_rows": (False, "a row count", _is_count),
+    "content_checksum": (False, "a SHA-256 hex digest", _is_digest),
+}
+#: The fields of a scene's record; ``sha256`` is absent from label sets written before
+#: it was recorded (their files are checked by content checksum instead).
+_RECORD_FIELDS: dict[str, tuple[bool, str, Any]] = {
+    "rows": (True, "a row count", _is_count),
+    "checksum": (True, "a SHA-256 hex digest", _is_digest),
+    "sha256": (False, "a SHA-256 hex digest", _is_digest),
+    "file": (True, "a path", lambda v: isinstance(v, str)),
+    "ref_views": (True, "a list of view ids", lambda v: isinstance(v, list) and all(map(_is_int, v))),
+    "height": (True, "a pixel count", _is_count),
+    "width": (True, "a pixel count", _is_count),
+    "bytes": (False, "a byte count", _is_count),
+    "depth_scale": (False, "a positive number", lambda v: _is_number(v) and v > 0),
+    "u_hist": (False, "a list of counts", lambda v: isinstance(v, list) and all(map(_is_count, v))),
+}
+
+
+def _is_number(value: Any) -> bool:
+    return (isinstance(value, float) and np.isfinite(value)) or _is_int(value)
 
 
 def write_manifest(root: str | os.PathLike, manifest: Mapping[str, Any]) -> Path:
@@ -514,26 +693,52 @@ def commit_scene(root: str | os.PathLike, manifest: dict[str, Any], labels: Scen
     return read_manifest(root)
 
 
-def committed_scenes(root: str | os.PathLike, manifest: Mapping[str, Any]) -> set[str]:
-    """Scenes the manifest lists whose file exists and holds the recorded rows (read
-    from the Parquet footer, not the data)."""
-    done = set()
-    for scene, record in manifest["scenes"].items():
+def check_committed(root: str | os.PathLike, manifest: Mapping[str, Any]) -> dict[str, str]:
+    """The scenes the manifest lists whose file is not the one it recorded, each with
+    what is wrong: missing, other bytes than its SHA-256 (records without one: other
+    content than its checksum, or other rows)."""
+    problems = {}
+    for scene, record in sorted(manifest["scenes"].items()):
         path = scene_file(root, scene)
         try:
-            if path.is_file() and pq.ParquetFile(path).metadata.num_rows == record["rows"]:
-                done.add(scene)
-        except (pa.ArrowException, OSError):
-            pass
-    return done
+            if "sha256" in record:
+                actual = file_sha256(path)
+                if actual != record["sha256"]:
+                    problems[scene] = f"its file's SHA-256 is {actual}, the manifest records {record['sha256']}"
+                continue
+            labels = read_scene(root, scene, verify_checksum=record["checksum"])
+            if labels.ref_view.tolist() != sorted(record["ref_views"]):
+                problems[scene] = f"its file holds views {labels.ref_view.tolist()}, the manifest records {sorted(record['ref_views'])}"
+        except FileNotFoundError:
+            problems[scene] = f"its file {path} is missing"
+        except (UMVSError, OSError) as exc:
+            problems[scene] = str(exc)
+    return problems
 
 
-def remove_partial(root: str | os.PathLike, manifest: Mapping[str, Any]) -> list[Path]:
-    """Delete what a killed job left: ``scene=`` folders not committed, and temp files
-    (``.*.tmp*``, as :func:`umvs.io.atomic.atomic_path` names them) at the top and
-    inside committed scenes. Returns what was removed. Nothing else is touched."""
+def committed_scenes(root: str | os.PathLike, manifest: Mapping[str, Any]) -> set[str]:
+    """Scenes the manifest lists whose file is the one it recorded (see
+    :func:`check_committed`)."""
+    return set(manifest["scenes"]) - set(check_committed(root, manifest))
+
+
+def add_missing_sha256(root: str | os.PathLike, manifest: Mapping[str, Any], scenes: Iterable[str]) -> dict[str, Any]:
+    """The manifest with the files' SHA-256 added to the records of ``scenes`` that
+    have none (call it for files just verified by content checksum)."""
+    records = dict(manifest["scenes"])
+    for scene in scenes:
+        if "sha256" not in records[scene]:
+            records[scene] = {**records[scene], "sha256": file_sha256(scene_file(root, scene))}
+    return {**manifest, "scenes": records}
+
+
+def remove_partial(root: str | os.PathLike, manifest: Mapping[str, Any], committed: Iterable[str] | None = None) -> list[Path]:
+    """Delete what a killed job left: ``scene=`` folders not committed (``committed``,
+    default :func:`committed_scenes`), and temp files (``.*.tmp*``, as
+    :func:`umvs.io.atomic.atomic_path` names them) at the top and inside committed
+    scenes. Returns what was removed. Nothing else is touched."""
     root = Path(root)
-    committed = committed_scenes(root, manifest)
+    committed = committed_scenes(root, manifest) if committed is None else set(committed)
     removed = []
     for entry in sorted(root.iterdir()):
         if _is_temp(entry.name) and entry.is_file():
@@ -565,8 +770,9 @@ def forget_scenes(manifest: Mapping[str, Any], scenes: Iterable[str]) -> dict[st
 
 class LabelSet:
     """Read access to a label set: the manifest, and scenes decoded on first use
-    (an LRU of ``max_cached_scenes``). Pickles without its cache, so DataLoader
-    workers each decode what they use."""
+    (an LRU of ``max_cached_scenes``), each file checked against the manifest before
+    it is decoded. Pickles without its cache, so DataLoader workers each decode what
+    they use."""
 
     def __init__(self, root: str | os.PathLike, max_cached_scenes: int = DEFAULT_CACHED_SCENES):
         self.root = Path(root)
@@ -591,16 +797,13 @@ class LabelSet:
         return scene in self.manifest["scenes"] and int(ref_view) in self.manifest["scenes"][scene]["ref_views"]
 
     def read_scene(self, scene: str) -> SceneLabels:
-        """One scene's labels (cached); checks the row count against the manifest."""
+        """One scene's labels (cached), read from a file with the SHA-256 the manifest
+        records (sets without one: content with the recorded checksum) and the views
+        it lists; else :class:`DatasetFormatError` naming the file and the manifest."""
         if scene in self._cache:
             self._cache.move_to_end(scene)
             return self._cache[scene]
-        record = self._record(scene)
-        labels = read_scene(self.root, scene)
-        if labels.ref_view.tolist() != sorted(record["ref_views"]):
-            raise DatasetFormatError(
-                scene_file(self.root, scene), f"the views {record['ref_views']} the manifest lists", found=labels.ref_view.tolist()
-            )
+        labels = self._read_verified(scene, content="sha256" not in self._record(scene))
         self._cache[scene] = labels
         while len(self._cache) > self.max_cached_scenes:
             self._cache.popitem(last=False)
@@ -613,10 +816,59 @@ class LabelSet:
         return self.read_scene(scene).row(int(ref_view))
 
     def verify(self) -> dict[str, str]:
-        """Re-read every scene and check its checksum; returns scene → checksum."""
-        return {
-            scene: content_checksum(read_scene(self.root, scene, verify_checksum=self._record(scene)["checksum"])) for scene in self.scenes
-        }
+        """Re-read every scene and check its file's SHA-256 and its content checksum
+        against the manifest; returns scene → content checksum computed from the file."""
+        return {scene: content_checksum(self._read_verified(scene, content=True)) for scene in self.scenes}
+
+    def verify_files(self, scenes: Iterable[str] | None = None) -> list[str]:
+        """Check the SHA-256 of ``scenes``' files (default: all) against the manifest,
+        without decoding them; returns those whose record has none (a set written
+        before SHA-256s were recorded: :meth:`read_scene` checks their content)."""
+        unhashed = []
+        for scene in sorted(self.scenes if scenes is None else set(scenes)):
+            record = self._record(scene)
+            if "sha256" not in record:
+                unhashed.append(scene)
+                continue
+            path = scene_file(self.root, scene)
+            try:
+                actual = file_sha256(path)
+            except FileNotFoundError:
+                raise MissingFileError(path, f"the label file of scene {scene} that {self.manifest_path} lists") from None
+            except OSError as exc:
+                raise DatasetFormatError(path, f"a readable label file of scene {scene}", found=exc.strerror) from None
+            if actual != record["sha256"]:
+                raise DatasetFormatError(
+                    path, f"the SHA-256 {self.manifest_path} records, {record['sha256']}", found=f"{actual} (the file was changed)"
+                )
+        return unhashed
+
+    def checksum(self) -> str:
+        """The set's content checksum computed from its files (every scene verified as
+        in :meth:`verify`); equals the manifest's ``content_checksum`` for a whole set."""
+        return _combined_checksum(self.verify())
+
+    @property
+    def manifest_path(self) -> Path:
+        return self.root / MANIFEST_FILE
+
+    def _read_verified(self, scene: str, content: bool) -> SceneLabels:
+        """Decode ``scene``'s file after checking its bytes' SHA-256 (where recorded),
+        then, with ``content``, its content checksum, and its views."""
+        record = self._record(scene)
+        path = scene_file(self.root, scene)
+        data = _read_file(path, scene)
+        if "sha256" in record:
+            _check_sha256(path, data, record["sha256"], f"the SHA-256 {self.manifest_path} records")
+        labels = _decode_scene(path, scene, data)
+        if labels.ref_view.tolist() != sorted(record["ref_views"]):
+            expected = f"the views {self.manifest_path} lists, {sorted(record['ref_views'])}"
+            raise DatasetFormatError(path, expected, found=str(labels.ref_view.tolist()))
+        if content and content_checksum(labels) != record["checksum"]:
+            raise DatasetFormatError(
+                path, f"content with the checksum {self.manifest_path} records, {record['checksum']}", found=content_checksum(labels)
+            )
+        return labels
 
     def _record(self, scene: str) -> dict[str, Any]:
         if scene not in self.manifest["scenes"]:
@@ -674,5 +926,8 @@ def _dumps(content: Mapping[str, Any]) -> str:
 
 
 def _short(value: Any) -> str:
-    text = json.dumps(value, default=str)
+    try:
+        text = json.dumps(value, default=str)
+    except (ValueError, RecursionError):
+        text = f"<a {type(value).__name__}>"
     return text if len(text) <= 80 else text[:77] + "..."
