@@ -75,31 +75,31 @@ def uninterrupted(micro_data, tmp_path_factory):
     storage = tmp_path_factory.mktemp("whole")
     code = training_code(micro_data, storage, "whole")
     calls = count_calls(code, cwd=ROOT)
-    assert calls % EPOCHS == 0, calls  # each epoch: the checkpoint file, then its folder
+    assert calls % EPOCHS == 0, calls
     return final_hash(storage, "whole"), calls // EPOCHS
 
 
-@pytest.mark.slow  # training subprocesses
-def test_killed_after_a_commit_resumes_to_the_same_weights(uninterrupted, micro_data, tmp_path):
-    expected, per_epoch = uninterrupted
-    code = training_code(micro_data, tmp_path, "run")
-    killed = run_killed_at(code, n=per_epoch, when="after", cwd=ROOT)
-    assert killed.returncode == -9, killed.stderr[-4000:]
-    assert [f.name for f in checkpoint_folders(tmp_path / "run")] == ["checkpoint_000000"]
-    run_to_end(code)
-    assert final_hash(tmp_path, "run") == expected
+#: Renames an epoch makes: the checkpoint file, its SHA-256 record, then its folder.
+PER_EPOCH = 3
+#: Every commit point of the run: (n, when) kills it at its n-th rename, before it takes
+#: effect, and after the last one.
+COMMIT_POINTS = [(n, "before") for n in range(1, PER_EPOCH * EPOCHS + 1)] + [(PER_EPOCH * EPOCHS, "after")]
 
 
 @pytest.mark.slow  # training subprocesses
-def test_killed_in_a_commit_resumes_from_the_previous_checkpoint(uninterrupted, micro_data, tmp_path):
+@pytest.mark.parametrize(("n", "when"), COMMIT_POINTS)
+def test_killed_at_every_commit_point_resumes_to_the_same_weights(uninterrupted, micro_data, tmp_path, n, when):
     expected, per_epoch = uninterrupted
+    assert per_epoch == PER_EPOCH
     code = training_code(micro_data, tmp_path, "run")
-    killed = run_killed_at(code, n=2 * per_epoch, when="before", cwd=ROOT)  # epoch 1's folder written, not renamed
+    killed = run_killed_at(code, n=n, when=when, cwd=ROOT)
     assert killed.returncode == -9, killed.stderr[-4000:]
     folder = tmp_path / "run"
-    assert [f.name for f in checkpoint_folders(folder)] == ["checkpoint_000000"]
-    (leftover,) = folder.glob(".checkpoint_000001.*")
-    assert load_resumable(leftover)["epoch"] == 1  # whole, but never committed
+    committed = (n - 1) // per_epoch + (when == "after")  # checkpoint folders renamed into place
+    assert [f.name for f in checkpoint_folders(folder)] == [f"checkpoint_{e:06d}" for e in range(committed)]
+    if n % per_epoch == 0 and when == "before":  # the folder was written whole, never renamed
+        (leftover,) = folder.glob(f".checkpoint_{committed:06d}.*")
+        assert load_resumable(leftover)["epoch"] == committed
     run_to_end(code)
     assert final_hash(tmp_path, "run") == expected
     assert not list(folder.glob(".checkpoint_*"))
@@ -167,7 +167,7 @@ def test_commit_replaces_a_folder_whole(tmp_path):
     target = commit_checkpoint(tiny_checkpoint(tmp_path / "a", 1), tmp_path / "run" / "checkpoint_000001")
     (target / "stale.txt").write_text("from the damaged copy")
     commit_checkpoint(tiny_checkpoint(tmp_path / "b", 1), target)
-    assert sorted(p.name for p in target.iterdir()) == [CHECKPOINT_FILE]
+    assert sorted(p.name for p in target.iterdir()) == [CHECKPOINT_FILE, CHECKPOINT_FILE + ".sha256"]
     assert sorted(p.name for p in target.parent.iterdir()) == ["checkpoint_000001"]
 
 

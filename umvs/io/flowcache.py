@@ -24,6 +24,7 @@ from __future__ import annotations
 import io
 import json
 import os
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -59,11 +60,11 @@ class FlowCache:
         path = self.path(scene, ref, src)
         if not path.is_file():
             raise MissingFileError(path, f"cached flows of scene {scene} pair ({ref}, {src}); rebuild the flow cache")
-        try:
-            with np.load(path) as data:
+        try:  # the zip's CRC-32 finds a flipped byte
+            with np.load(path, allow_pickle=False) as data:
                 return data["fw"].astype(np.float32), data["bw"].astype(np.float32)
-        except (KeyError, ValueError, OSError) as exc:
-            raise DatasetFormatError(path, "an .npz holding 'fw' and 'bw' flows", found=type(exc).__name__) from None
+        except (KeyError, ValueError, OSError, EOFError, zipfile.BadZipFile) as exc:
+            raise DatasetFormatError(path, "an .npz holding 'fw' and 'bw' flows", found=f"{type(exc).__name__}: {exc}") from None
 
     def write_manifest(self, **fields) -> Path:
         content = {"version": FLOW_CACHE_VERSION, **fields}
@@ -73,7 +74,11 @@ class FlowCache:
         path = self.root / MANIFEST
         if not path.is_file():
             raise MissingFileError(path, "a flow cache manifest (is this folder a flow cache?)")
-        content = json.loads(path.read_text())
-        if content.get("version") != FLOW_CACHE_VERSION:
-            raise DatasetFormatError(path, f"flow cache version {FLOW_CACHE_VERSION}", found=str(content.get("version")))
+        try:
+            content = json.loads(path.read_bytes().decode("utf-8"))
+        except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise DatasetFormatError(path, "a flow cache manifest in JSON", found=f"{type(exc).__name__}: {exc}") from None
+        if not isinstance(content, dict) or content.get("version") != FLOW_CACHE_VERSION:
+            found = str(content.get("version")) if isinstance(content, dict) else type(content).__name__
+            raise DatasetFormatError(path, f"flow cache version {FLOW_CACHE_VERSION}", found=found)
         return content

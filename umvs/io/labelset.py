@@ -664,6 +664,9 @@ def open_label_set(
             )
         manifest.update(json.loads(json.dumps(info, default=str)))
         return manifest
+    if root.is_dir():
+        for leftover in [p for p in root.iterdir() if p.is_file() and _is_temp(p.name)]:
+            leftover.unlink()  # a first manifest never renamed into place: a job killed at its start
     if root.is_dir() and any(root.iterdir()):
         raise DatasetFormatError(root, f"an empty folder or an existing label set (with {MANIFEST_FILE})", found="other files")
     root.mkdir(parents=True, exist_ok=True)

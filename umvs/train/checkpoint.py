@@ -17,6 +17,7 @@ Example:
 from __future__ import annotations
 
 import hashlib
+import io
 import logging
 import os
 import re
@@ -25,13 +26,17 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, Iterable
 
 from umvs.errors import DatasetFormatError, MissingFileError, UMVSError
-from umvs.io.atomic import atomic_dir, atomic_path
+from umvs.io.atomic import atomic_dir, atomic_write_bytes, atomic_write_text
 
 if TYPE_CHECKING:
     import torch
 
 #: The file name of a checkpoint inside its folder (a Ray Train checkpoint folder).
 CHECKPOINT_FILE = "checkpoint.pt"
+
+#: Beside each checkpoint file: its SHA-256 in ``sha256sum`` format (``sha256sum -c``
+#: checks it), verified on load; torch.load itself reads a flipped byte silently.
+DIGEST_SUFFIX = ".sha256"
 
 #: Bumped when the checkpoint's content changes incompatibly.
 CHECKPOINT_VERSION = 1
@@ -79,8 +84,11 @@ def save_checkpoint(
     if network is not None:
         content["network"] = network
     path = Path(folder) / CHECKPOINT_FILE
-    with atomic_path(path) as tmp:
-        torch.save(content, tmp)
+    buffer = io.BytesIO()  # serialised in memory: torch's own file writer hides ENOSPC in a RuntimeError
+    torch.save(content, buffer)
+    data = buffer.getvalue()
+    atomic_write_bytes(path, data)
+    atomic_write_text(_digest_file(path), f"{hashlib.sha256(data).hexdigest()}  {path.name}\n")
     return path
 
 
@@ -94,6 +102,7 @@ def load_checkpoint(path: str | os.PathLike, map_location: str | torch.device = 
         path = path / CHECKPOINT_FILE
     if not path.is_file():
         raise MissingFileError(path, "a checkpoint file")
+    verify_digest(path)
     try:
         content = torch.load(path, map_location=map_location, weights_only=True)
     except Exception as exc:  # torch raises pickle/zip/runtime errors for bad files
@@ -101,6 +110,31 @@ def load_checkpoint(path: str | os.PathLike, map_location: str | torch.device = 
     if not isinstance(content, dict) or "model" not in content:
         raise DatasetFormatError(path, "a checkpoint dict with a 'model' entry")
     return content
+
+
+def verify_digest(path: str | os.PathLike) -> None:
+    """Raise :class:`DatasetFormatError` unless ``path`` has the SHA-256 recorded beside
+    it (a checkpoint without the record, e.g. a downloaded one, passes)."""
+    path = Path(path)
+    record = _digest_file(path)
+    if not record.is_file():
+        return
+    expected = record.read_text(errors="replace").split(maxsplit=1)[0] if record.stat().st_size else ""
+    if _sha256(path) != expected:
+        found = "other bytes (damaged or changed after it was written)"
+        raise DatasetFormatError(path, f"the bytes whose SHA-256 is in {record.name}", found=found)
+
+
+def _digest_file(path: Path) -> Path:
+    return path.with_name(path.name + DIGEST_SUFFIX)
+
+
+def _sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
 
 
 def load_resumable(path: str | os.PathLike, map_location: str | torch.device = "cpu") -> dict:
