@@ -15,8 +15,8 @@ import signal
 import sys
 import threading
 from pathlib import Path
-from typing import Any
 
+from jobs.common import interrupt
 from umvs.errors import ConfigError, UMVSError
 from umvs.train.config import FLOW_DEPTH_STAGES, STAGES
 
@@ -33,7 +33,7 @@ def main(argv: list[str] | None = None) -> int:
         return 1
     main_thread = threading.current_thread() is threading.main_thread()
     # SIGTERM unwinds like Ctrl-C: MLflow runs end KILLED, temp files are removed.
-    previous = signal.signal(signal.SIGTERM, _interrupt) if main_thread else None
+    previous = signal.signal(signal.SIGTERM, interrupt) if main_thread else None
     try:
         return int(args.handler(args) or 0)
     except UMVSError as exc:
@@ -55,10 +55,6 @@ def main(argv: list[str] | None = None) -> int:
 
 #: OS errors a user causes (and fixes) by the paths they give.
 _USER_ERRNOS = {errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EACCES, errno.EPERM, errno.ENOTDIR, errno.EISDIR, errno.EEXIST, errno.ENOENT}
-
-
-def _interrupt(signum: int, frame: Any) -> None:
-    raise KeyboardInterrupt(signal.Signals(signum).name)
 
 
 def build_parser() -> argparse.ArgumentParser:

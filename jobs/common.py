@@ -8,6 +8,7 @@ import argparse
 import dataclasses
 import json
 import logging
+import signal
 import sys
 from pathlib import Path
 from typing import Any
@@ -213,12 +214,24 @@ def run_main(description: str, run, argv=None, *, checkpoint: tuple[str, str] | 
     args = parser.parse_args(argv)
     setup_logging(args.verbose)
     given = (args.checkpoint,) if checkpoint is not None else ()
+    previous = signal.signal(signal.SIGTERM, interrupt)  # `ray job stop` sends SIGTERM: runs end KILLED
     try:
         run(pipeline_from_args(args), *given, address=args.address)
     except UMVSError as exc:  # bad input: one line and status 2, as from `umvs`
         print(f"{parser.prog}: error: {exc}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print(f"{parser.prog}: interrupted", file=sys.stderr)
+        return 130
+    finally:
+        signal.signal(signal.SIGTERM, previous)
     return 0
+
+
+def interrupt(signum: int, frame: Any) -> None:
+    """A SIGTERM handler that unwinds like Ctrl-C, so that ``finally`` blocks close
+    MLflow runs (KILLED) and remove temp files."""
+    raise KeyboardInterrupt(signal.Signals(signum).name)
 
 
 def pipeline_from_args(args: argparse.Namespace) -> PipelineConfig:

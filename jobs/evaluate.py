@@ -36,7 +36,7 @@ from umvs.models.outputs import at_scale
 from umvs.train.config import TrainConfig
 from umvs.train.loading import load_model
 from umvs.train.stages import GT_SCALE, make_task
-from umvs.train.tracking import MLflowTracker, close_run, open_run
+from umvs.train.tracking import MLflowTracker, closing_run, open_run
 
 log = logging.getLogger(__name__)
 
@@ -86,8 +86,7 @@ def evaluate_model(pipeline: PipelineConfig, name: str, checkpoint: str, *, pare
         parent_run_id=parent_run_id,
     )
     tracker = MLflowTracker(uri, run_id)
-    status = "FAILED"
-    try:
+    with closing_run(uri, run_id):
         scored = predict_all(model, task, dataset, predictions, settings.mc_samples, tracker, name)
         metrics = summarise_depth(scored)
         metrics.update(fuse_and_score(pipeline, dataset.scans, predictions, paths, tracker))
@@ -102,9 +101,6 @@ def evaluate_model(pipeline: PipelineConfig, name: str, checkpoint: str, *, pare
         metrics["seconds"] = round(time.perf_counter() - started, 1)
         tracker.log_metrics({k: v for k, v in metrics.items() if isinstance(v, (int, float))}, step=0)
         tracker.log_dict(metrics, "metrics.json")
-        status = "FINISHED"
-    finally:
-        close_run(uri, run_id, status)
     metrics["run_id"] = run_id
     print(f"[evaluate] {name}: " + ", ".join(f"{k} {v:.4g}" for k, v in metrics.items() if isinstance(v, float)), flush=True)
     return metrics

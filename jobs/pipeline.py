@@ -26,7 +26,7 @@ from jobs.common import (
 )
 from jobs.config import PipelineConfig
 from jobs.stage import run_stage
-from umvs.train.tracking import close_run, open_run
+from umvs.train.tracking import closing_run, open_run
 
 #: Rows of the final table: the model of each step that is evaluated.
 EVALUATED = {"pretrain": "after pre-training (L'_ssp)", "posttrain": "after post-training (U-MVS)", "supervised": "supervised reference"}
@@ -37,13 +37,8 @@ def run(pipeline: PipelineConfig, *, address: str | None = None) -> dict:
     started = time.perf_counter()
     uri = tracking_uri(pipeline)
     parent = open_run(uri, pipeline.experiment, run_name(pipeline, "pipeline"), "pipeline", config_params(pipeline))
-    steps: dict = {}
-    status = "FAILED"
-    try:
+    with closing_run(uri, parent):
         steps = run_steps(pipeline, parent, address)
-        status = "FINISHED"
-    finally:
-        close_run(uri, parent, status)
     outcome = {
         "steps": steps,
         "evaluation": steps.get("evaluate", {}),

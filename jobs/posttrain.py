@@ -14,11 +14,7 @@ import sys
 from jobs.common import flow_cache_changes, out_paths, run_main
 from jobs.config import PipelineConfig
 from jobs.stage import run_stage
-from umvs.errors import UMVSError
 from umvs.io.labelset import LabelSet
-
-#: Exit status for an error of the project's family (as the ``umvs`` command's).
-ERROR_EXIT_CODE = 2
 
 
 def run(
@@ -38,11 +34,7 @@ def run(
 
 
 def main(argv=None) -> int:
-    try:
-        return run_main(__doc__.splitlines()[0], run, argv, checkpoint=("--init", "the stage-1 checkpoint to start from"))
-    except UMVSError as exc:
-        print(f"posttrain: error: {exc}", file=sys.stderr)
-        return ERROR_EXIT_CODE
+    return run_main(__doc__.splitlines()[0], run, argv, checkpoint=("--init", "the stage-1 checkpoint to start from"))
 
 
 if __name__ == "__main__":

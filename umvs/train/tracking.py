@@ -15,6 +15,7 @@ for every new store.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import os
@@ -23,7 +24,7 @@ import sqlite3
 import tempfile
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterator
 
 import numpy as np
 
@@ -137,6 +138,22 @@ def open_run(
             run.info.run_id, params=flat[start : start + 100], tags=[RunTag(k, str(v)) for k, v in ({} if start else all_tags).items()]
         )
     return run.info.run_id
+
+
+@contextlib.contextmanager
+def closing_run(tracking_uri: str | None, run_id: str | None) -> Iterator[None]:
+    """End the run when the block ends: FINISHED, KILLED on an interrupt (SIGINT, or
+    SIGTERM through the CLI's handler), FAILED on any other error."""
+    status = "FAILED"
+    try:
+        yield
+        status = "FINISHED"
+    except KeyboardInterrupt:
+        status = "KILLED"
+        raise
+    finally:
+        if tracking_uri and run_id:
+            close_run(tracking_uri, run_id, status)
 
 
 def close_run(tracking_uri: str, run_id: str, status: str = "FINISHED") -> None:

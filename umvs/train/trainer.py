@@ -20,7 +20,7 @@ from umvs.train import ray_instance
 from umvs.train.config import TrainConfig
 from umvs.train.loop import run_training
 from umvs.train.runtime import LocalRuntime
-from umvs.train.tracking import MLflowTracker, NullTracker, close_run, open_run
+from umvs.train.tracking import MLflowTracker, NullTracker, closing_run, open_run
 
 log = logging.getLogger(__name__)
 
@@ -58,20 +58,10 @@ def train(config: TrainConfig | Mapping[str, Any], *, address: str | None = None
             tags={**config.runtime.tags, "umvs.model": config.model.name},
             parent_run_id=config.runtime.parent_run_id,
         )
-    status = "FAILED"
-    try:
+    with closing_run(config.runtime.mlflow_uri, run_id):
         if config.runtime.workers == 0:
-            result = _train_local(config, run_id)
-        else:
-            result = _train_ray(config, run_id, address)
-        status = "FINISHED"
-        return result
-    except KeyboardInterrupt:  # SIGINT, or SIGTERM through the CLI's handler
-        status = "KILLED"
-        raise
-    finally:
-        if run_id is not None and config.runtime.mlflow_uri:
-            close_run(config.runtime.mlflow_uri, run_id, status)
+            return _train_local(config, run_id)
+        return _train_ray(config, run_id, address)
 
 
 def absolute_paths(config: TrainConfig) -> TrainConfig:
