@@ -402,7 +402,9 @@ def _garbage_manifest(work: Work, name: str):
     assert work.labels is not None
     out = work.root / "cases" / name
     shutil.copytree(work.labels, out)
-    (out / "manifest.json").write_text('{"format": "umvs-labels", "scenes": [1, 2')
+    from umvs.io import labelset
+
+    (out / labelset.MANIFEST_FILE).write_text('{"format": "umvs-labels", "scenes": [1, 2')
     return _label(work, work.data, out)
 
 

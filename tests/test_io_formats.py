@@ -649,3 +649,14 @@ def test_written_files_are_readable_by_others(tmp_path):
         (tmp / "x.txt").write_text("x")
     assert stat.S_IMODE(path.stat().st_mode) == 0o666 & ~umask
     assert stat.S_IMODE((tmp_path / "scene").stat().st_mode) == 0o777 & ~umask
+
+
+@pytest.mark.parametrize("suffix", [".jpg", ".png"])
+def test_a_truncated_image_is_refused_not_decoded_with_a_grey_bottom(tmp_path, suffix):
+    from umvs.io.images import header_size, read_image, write_image
+
+    path = write_image(tmp_path / f"view{suffix}", np.random.default_rng(0).uniform(0, 1, (32, 48, 3)))
+    path.write_bytes(path.read_bytes()[: path.stat().st_size * 2 // 3])
+    for reader in (read_image, header_size):
+        with pytest.raises(DatasetFormatError, match="a whole"):
+            reader(path)

@@ -29,6 +29,7 @@ def load_image(path: str | os.PathLike, flags: int = cv2.IMREAD_UNCHANGED, what:
         raise MissingFileError(path, what)
     if path.stat().st_size == 0:
         raise DatasetFormatError(path, _DECODABLE, found="an empty file")
+    _check_complete(path)
     try:
         image = cv2.imread(str(path), flags)
     except cv2.error as exc:  # e.g. a header claiming more than CV_IO_MAX_IMAGE_PIXELS
@@ -55,6 +56,7 @@ def header_size(path: str | os.PathLike) -> tuple[int, int]:
         raise MissingFileError(path, "an image file")
     if path.stat().st_size == 0:
         raise DatasetFormatError(path, _DECODABLE, found="an empty file")
+    _check_complete(path)
     try:
         with Image.open(path) as image:
             width, height = image.size
@@ -62,6 +64,22 @@ def header_size(path: str | os.PathLike) -> tuple[int, int]:
     except (UnidentifiedImageError, OSError, ValueError, Image.DecompressionBombError):
         height, width = load_image(path).shape[:2]
         return height, width
+
+
+#: The end of a whole file, by suffix: JPEG's EOI marker, PNG's IEND chunk. OpenCV
+#: decodes a truncated file of either into an image with a grey or black bottom.
+_TRAILERS = {".jpg": b"\xff\xd9", ".jpeg": b"\xff\xd9", ".png": b"IEND"}
+
+
+def _check_complete(path: Path) -> None:
+    trailer = _TRAILERS.get(path.suffix.lower())
+    if trailer is None:
+        return
+    with open(path, "rb") as f:
+        f.seek(max(0, path.stat().st_size - 4096))
+        tail = f.read()
+    if trailer not in tail:
+        raise DatasetFormatError(path, f"a whole {path.suffix} file", found=f"no end marker {trailer!r} (a truncated file?)")
 
 
 def write_image(path: str | os.PathLike, image: np.ndarray) -> Path:
