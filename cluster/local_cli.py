@@ -38,8 +38,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     up = actions.add_parser("up", help="start a head and a worker node on this machine")
     up.add_argument("--dashboard-port", type=int, default=8265, help="Jobs API port; 0: any free port (default: %(default)s)")
     up.add_argument("--head-port", type=int, default=0, help="GCS port; 0: any free port (default)")
-    up.add_argument("--num-cpus-head", type=float, default=1.0)
-    up.add_argument("--num-cpus-worker", type=float, default=1.0)
+    up.add_argument("--num-cpus-head", type=float, default=1.0, help="CPUs the head node offers (default: %(default)s)")
+    up.add_argument("--num-cpus-worker", type=float, default=1.0, help="CPUs the worker node offers (default: %(default)s)")
     up.add_argument(
         "--worker-resources",
         default=json.dumps(DEFAULT_WORKER_RESOURCES),

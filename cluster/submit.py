@@ -251,8 +251,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     parser.add_argument(
         "--token-file", default=None, help="the cluster's auth token file (default: RAY_AUTH_TOKEN(_PATH), ~/.ray/auth_token)"
     )
-    parser.add_argument("--entrypoint-num-cpus", type=float, default=None)
-    parser.add_argument("--entrypoint-num-gpus", type=float, default=None)
+    parser.add_argument("--entrypoint-num-cpus", type=float, default=None, help="CPUs the driver reserves on the cluster")
+    parser.add_argument("--entrypoint-num-gpus", type=float, default=None, help="GPUs the driver reserves on the cluster")
     parser.add_argument("--json", action="store_true", help="print the result as one JSON line at the end")
     parser.add_argument("entrypoint", nargs="+", metavar="-- COMMAND", help="the job's command, after --")
     return parser

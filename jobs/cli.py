@@ -16,7 +16,7 @@ import sys
 import threading
 from pathlib import Path
 
-from jobs.common import interrupt
+from jobs.common import add_set_argument, interrupt
 from umvs.errors import ConfigError, UMVSError
 from umvs.train.config import FLOW_DEPTH_STAGES, STAGES
 
@@ -60,6 +60,7 @@ _USER_ERRNOS = {errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EACCES, errno.EPE
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="umvs", description="U-MVS: self-supervised multi-view stereo with uncertainty.")
     parser.add_argument("-v", "--verbose", action="store_true", help="log progress of every step")
+    parser.add_argument("--version", action="version", version=f"%(prog)s {_version()}")
     commands = parser.add_subparsers(dest="command", metavar="COMMAND")
 
     synth = commands.add_parser("synth", help="generate synthetic scenes with exact ground truth")
@@ -80,18 +81,25 @@ def build_parser() -> argparse.ArgumentParser:
     colmap.add_argument("source", help="the sparse model folder")
     colmap.add_argument("images", help="the folder of (undistorted) images")
     colmap.add_argument("out", help="output folder")
-    colmap.add_argument("--world-scale", type=float, default=1.0)
+    colmap.add_argument("--world-scale", type=float, default=1.0, help="world unit multiplier (default: %(default)s)")
     neus = kinds.add_parser("neus", help="IDR/NeuS case folder with cameras_sphere.npz and image/")
     neus.add_argument("source", help="the case folder")
     neus.add_argument("out", help="output folder")
-    neus.add_argument("--frame", choices=["world", "normalized"], default="world")
-    neus.add_argument("--world-scale", type=float, default=1.0)
+    neus.add_argument("--frame", choices=["world", "normalized"], default="world", help="cameras in DTU's world frame or the unit sphere's")
+    neus.add_argument("--world-scale", type=float, default=1.0, help="world unit multiplier (default: %(default)s)")
     for sub in (middlebury, colmap, neus):
         sub.add_argument("--scene", default=None, help="scene name (default: from the source folder)")
-        sub.add_argument("--bbox", type=float, nargs=6, default=None, metavar=("XMIN", "YMIN", "ZMIN", "XMAX", "YMAX", "ZMAX"))
+        sub.add_argument(
+            "--bbox",
+            type=float,
+            nargs=6,
+            default=None,
+            metavar=("XMIN", "YMIN", "ZMIN", "XMAX", "YMAX", "ZMAX"),
+            help="the object's bounding box in world units (default: from the source, else the sparse points)",
+        )
         sub.add_argument("--sources", type=int, default=10, help="source views per reference in pair.txt")
         sub.add_argument("--depths", type=int, default=192, help="depth_num written to the cam files")
-        sub.add_argument("--overwrite", action="store_true")
+        sub.add_argument("--overwrite", action="store_true", help="replace the scene if it was imported before")
     importer.set_defaults(handler=_import)
 
     demo = commands.add_parser("demo", help="run the whole U-MVS chain on the embedded synthetic dataset (or --data)")
@@ -103,12 +111,12 @@ def build_parser() -> argparse.ArgumentParser:
     demo.set_defaults(handler=_demo)
 
     trainer = commands.add_parser("train", help="train one stage on Ray Train (DDP), tracked in MLflow")
-    trainer.add_argument("--stage", required=True, choices=STAGES)
+    trainer.add_argument("--stage", required=True, choices=STAGES, help="the stage to train")
     trainer.add_argument("--config", default="tiny_cpu", help="pipeline YAML or a name in jobs/configs/ (default: %(default)s)")
     trainer.add_argument("--data", default=None, help="override the data folder")
     trainer.add_argument("--out", default=None, help="override the output folder (runs/, MLflow store)")
     trainer.add_argument("--workers", type=int, default=None, help="Ray Train workers (0: one process, no Ray)")
-    trainer.add_argument("--gpus-per-worker", type=float, default=None)
+    trainer.add_argument("--gpus-per-worker", type=float, default=None, help="GPUs per Ray Train worker (default: the config's)")
     trainer.add_argument("--lambda-fc", type=float, default=None, help="λ of L_fc (0: L_pc only, no flows needed)")
     for split in ("train", "val"):
         trainer.add_argument(
@@ -119,8 +127,9 @@ def build_parser() -> argparse.ArgumentParser:
     trainer.add_argument("--flow-cache", default=None, help="pretrain: the flow cache folder")
     trainer.add_argument("--flow-checkpoint", default=None, help="pretrain: the RGB2Flow checkpoint (flows on the fly)")
     trainer.add_argument("--labels", default=None, help="posttrain: the pseudo-label set folder")
-    trainer.add_argument("--epochs", type=int, default=None)
+    trainer.add_argument("--epochs", type=int, default=None, help="override the stage's epochs")
     trainer.add_argument("--address", default=None, help="Ray cluster address (default: start a local Ray)")
+    add_set_argument(trainer)
     trainer.set_defaults(handler=_train)
 
     from labeling.config import CASCADE_MODES, LabelJobConfig
@@ -130,9 +139,11 @@ def build_parser() -> argparse.ArgumentParser:
     labeler.add_argument("--data", required=True, help="dataset folder (DTU training or test layout)")
     labeler.add_argument("--out", required=True, help="label set folder (new, or this label set to resume)")
     labeler.add_argument("--workers", type=int, default=LabelJobConfig.workers, help="actors, each loading the model once")
-    labeler.add_argument("--gpus-per-worker", type=float, default=LabelJobConfig.gpus_per_worker)
+    labeler.add_argument(
+        "--gpus-per-worker", type=float, default=LabelJobConfig.gpus_per_worker, help="GPUs per actor (default: %(default)s)"
+    )
     labeler.add_argument("--T", type=int, default=LabelJobConfig.T, help="MC-Dropout samples per view (default: %(default)s)")
-    labeler.add_argument("--seed", type=int, default=LabelJobConfig.seed)
+    labeler.add_argument("--seed", type=int, default=LabelJobConfig.seed, help="seed of the dropout masks (default: %(default)s)")
     labeler.add_argument(
         "--cascade",
         choices=CASCADE_MODES,
@@ -140,13 +151,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="CasMVSNet: exact sampling of every stage (full) or stage-1 samples refined once (stage1, approximate, faster)",
     )
     labeler.add_argument("--mlflow-uri", default=None, help="tracking URI (default: none)")
-    labeler.add_argument("--address", default=None)
+    labeler.add_argument("--address", default=None, help="Ray cluster address (default: a private local Ray)")
     labeler.set_defaults(handler=_label)
 
     fuse = commands.add_parser("fuse", help="fuse predicted depth maps of one scan into a PLY point cloud")
     fuse.add_argument("--data", required=True, help="the scan's dataset (test layout)")
     fuse.add_argument("--predictions", required=True, help="folder of {scan}/depth_est|confidence/*.pfm")
-    fuse.add_argument("--scan", required=True)
+    fuse.add_argument("--scan", required=True, help="the scan (scene folder name) to fuse")
     fuse.add_argument("--ply", default=None, help="output PLY (default: in the predictions folder)")
     fuse.add_argument("--min-views", type=int, default=3, help="consistent views a pixel needs")
     fuse.add_argument("--confidence", type=float, default=0.8, help="photometric confidence threshold (0: off)")
@@ -154,13 +165,27 @@ def build_parser() -> argparse.ArgumentParser:
 
     evaluator = commands.add_parser("eval", help="evaluate models (--model) or score one PLY against DTU files (--ply)")
     evaluator.add_argument("--config", default="tiny_cpu", help="pipeline YAML for --model evaluation")
-    evaluator.add_argument("--data", default=None)
-    evaluator.add_argument("--out", default=None)
-    evaluator.add_argument("--model", action="append", default=[], metavar="NAME=CHECKPOINT")
+    evaluator.add_argument("--data", default=None, help="override the test data folder")
+    evaluator.add_argument("--out", default=None, help="override the output folder")
+    evaluator.add_argument(
+        "--model",
+        action="append",
+        default=[],
+        metavar="NAME=CHECKPOINT",
+        help="a model to evaluate and its checkpoint (repeatable)",
+    )
     evaluator.add_argument("--ply", default=None, help="a point cloud to score")
     evaluator.add_argument("--scan", default=None, help="with --ply: the scan (number or name)")
     evaluator.add_argument("--eval-root", default=None, help="with --ply: DTU's evaluation folder (ObsMask/, Points/)")
+    add_set_argument(evaluator)
     evaluator.set_defaults(handler=_eval)
+
+    config = commands.add_parser("config", help="show the config a run will use")
+    config_commands = config.add_subparsers(dest="action", metavar="ACTION", required=True)
+    show = config_commands.add_parser("show", help="print a pipeline config, every stage resolved, as YAML")
+    show.add_argument("name", nargs="?", default="tiny_cpu", help="pipeline YAML or a name in jobs/configs/ (default: %(default)s)")
+    add_set_argument(show)
+    show.set_defaults(handler=_config_show)
 
     from cluster import local_cli as cluster_local
     from cluster import submit as cluster_submit
@@ -173,6 +198,28 @@ def build_parser() -> argparse.ArgumentParser:
     cluster_local.add_arguments(cluster)
     cluster.set_defaults(handler=cluster_local.run_from_args)
     return parser
+
+
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("umvs")
+    except PackageNotFoundError:  # run from a checkout that was not installed
+        return "0.1.0+checkout"
+
+
+def _config_show(args: argparse.Namespace) -> int:
+    import yaml
+
+    from jobs.common import pipeline_from_args
+    from umvs.config import to_dict
+
+    args.config, args.data, args.out, args.workers, args.gpus_per_worker = args.name, None, None, None, None
+    pipeline = pipeline_from_args(args)
+    resolved = {"pipeline": to_dict(pipeline), "stages": {name: to_dict(stage) for name, stage in pipeline.stage_configs().items()}}
+    print(yaml.safe_dump(resolved, sort_keys=False, default_flow_style=False), end="")
+    return 0
 
 
 def _synth(args: argparse.Namespace) -> int:

@@ -13,7 +13,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from jobs.config import ALL_SCANS, PipelineConfig, load_pipeline_config
+from jobs.config import ALL_SCANS, PipelineConfig, load_pipeline_config, parse_settings
 from umvs.config import replace, to_dict
 from umvs.errors import DatasetFormatError, MissingFileError, UMVSError
 from umvs.io.layouts import DTU_STANDARD_LIGHT, DTUTrainLayout, detect_layout
@@ -193,15 +193,26 @@ def job_parser(description: str) -> argparse.ArgumentParser:
     parser.add_argument("--data", default=None, help="override the data folder")
     parser.add_argument("--out", default=None, help="override the output folder")
     parser.add_argument("--workers", type=int, default=None, help="override Ray Train workers per stage")
-    parser.add_argument("--gpus-per-worker", type=float, default=None)
+    parser.add_argument("--gpus-per-worker", type=float, default=None, help="override GPUs per Ray Train worker")
     parser.add_argument("--lambda-fc", type=float, default=None, help="λ of L_fc (0: train without RGB2Flow flows)")
     for split in ("train", "val", "test"):
         parser.add_argument(
             f"--{split}-list", default=None, metavar="FILE", help=f"scan list of the {split} set ('all': every scan on disk)"
         )
     parser.add_argument("--address", default=None, help="Ray cluster address (default: local Ray, or RAY_ADDRESS)")
-    parser.add_argument("-v", "--verbose", action="store_true")
+    add_set_argument(parser)
+    parser.add_argument("-v", "--verbose", action="store_true", help="log progress of every step")
     return parser
+
+
+def add_set_argument(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="change one config key, dotted as in the YAML (repeatable), e.g. --set stages.pretrain.optim.lr=5e-4",
+    )
 
 
 def run_main(description: str, run, argv=None, *, checkpoint: tuple[str, str] | None = None) -> int:
@@ -236,6 +247,9 @@ def interrupt(signum: int, frame: Any) -> None:
 
 def pipeline_from_args(args: argparse.Namespace) -> PipelineConfig:
     pipeline = load_pipeline_config(args.config)
+    if getattr(args, "set", None):
+        pipeline = replace(pipeline, **parse_settings(args.set))
+        pipeline.stage_configs()  # every stage override checked now, naming its key
     given = {
         "data": args.data,
         "out": args.out,

@@ -16,8 +16,12 @@ Example:
 from __future__ import annotations
 
 import os
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
+
+import yaml
 
 from labeling.config import LabelJobConfig
 from umvs.config import deep_merge, from_dict, load_yaml
@@ -180,4 +184,50 @@ def load_pipeline_config(path: str | os.PathLike | None) -> PipelineConfig:
     return load_yaml(PipelineConfig, candidate)
 
 
-__all__ = ["PipelineConfig", "StageOverrides", "LabelJobConfig", "EvaluateSection", "STEPS", "load_pipeline_config", "from_dict"]
+def parse_settings(items: list[str] | tuple[str, ...]) -> dict[str, Any]:
+    """``--set`` items (``stages.pretrain.optim.lr=5e-4``) as one nested dict of
+    changes; each value is read as YAML (``5e-4`` and ``1e3`` as numbers too). The
+    config then checks every key and type, naming the dotted key.
+
+    Example:
+        >>> parse_settings(["stages.pretrain.optim.lr=5e-4", "label.T=8", "workers=2"])
+        {'stages': {'pretrain': {'optim': {'lr': 0.0005}}}, 'label': {'T': 8}, 'workers': 2}
+    """
+    changes: dict[str, Any] = {}
+    for item in items:
+        key, sep, text = item.partition("=")
+        parts = key.strip().split(".")
+        if not sep or not all(part.strip() for part in parts):
+            raise ConfigError("--set", "KEY=VALUE with a dotted KEY (e.g. stages.pretrain.optim.lr=5e-4)", repr(item))
+        try:
+            value = yaml.safe_load(text) if text.strip() else None
+        except yaml.YAMLError as exc:
+            raise ConfigError(
+                f"--set {key}",
+                "a YAML value (a number, true/false, a string, [a, b])",
+                f"{text!r} ({getattr(exc, 'problem', None) or 'not YAML'})",
+            ) from None
+        if isinstance(value, str) and _NUMBER.fullmatch(value.strip()):
+            value = float(value)  # YAML 1.1 reads 5e-4 (no dot) as a string
+        node = changes
+        for part in parts[:-1]:
+            node = node.setdefault(part.strip(), {})
+            if not isinstance(node, dict):
+                raise ConfigError(f"--set {key}", "keys that do not also set a value above them", repr(item))
+        node[parts[-1].strip()] = value
+    return changes
+
+
+_NUMBER = re.compile(r"[-+]?(\d+\.?\d*|\.\d+)[eE][-+]?\d+")
+
+
+__all__ = [
+    "PipelineConfig",
+    "StageOverrides",
+    "LabelJobConfig",
+    "EvaluateSection",
+    "STEPS",
+    "load_pipeline_config",
+    "parse_settings",
+    "from_dict",
+]
