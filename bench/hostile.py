@@ -82,6 +82,12 @@ def _label(work: Work, data: Path, out: Path | None = None, *extra: str, timeout
     return umvs("label", *args, timeout_s=timeout_s)
 
 
+def train_args(data: str | Path, *extra: str) -> list[str]:
+    """``umvs train`` of the micro config on ``data`` (supervised unless ``extra`` says)."""
+    args = ["train", "--config", "micro", "--data", str(data), *extra]
+    return args if "--stage" in extra else [*args, "--stage", "supervised"]
+
+
 def _edit(path: Path, edit: Callable[[bytes], bytes]) -> None:
     path.write_bytes(edit(path.read_bytes()))
 
@@ -152,7 +158,7 @@ def _train_mixed_sizes(work: Work, name: str):
     image = cv2.imread(str(images[1]))
     cv2.imwrite(str(images[1]), cv2.resize(image, (image.shape[1] // 2, image.shape[0] // 2)))
     out = data.parent / f"{name}-out"
-    return umvs("train", "--stage", "supervised", "--config", "micro", "--data", str(data), "--out", str(out), "--workers", "1")
+    return umvs(*train_args(data, "--out", str(out), "--workers", "1"))
 
 
 def _checkpoint_case(edit: Callable[[Path], None]) -> Callable[[Work, str], tuple]:
@@ -191,21 +197,7 @@ def _wrong_init(work: Work, name: str):
     folder = work.root / "cases" / name
     save_checkpoint(folder, model=build_model("casmvsnet", CasMVSNetConfig()), epoch=0, step=0, config={"model": {"name": "casmvsnet"}})
     out = work.root / "cases" / f"{name}-out"
-    return umvs(
-        "train",
-        "--stage",
-        "supervised",
-        "--config",
-        "micro",
-        "--data",
-        str(work.data),
-        "--out",
-        str(out),
-        "--workers",
-        "0",
-        "--init",
-        str(folder),
-    )
+    return umvs(*train_args(str(work.data), "--out", str(out), "--workers", "0", "--init", str(folder)))
 
 
 def _colmap_case(cameras: str, images: str, make_escape: bool = False) -> Callable[[Work, str], tuple]:
@@ -293,7 +285,7 @@ def _read_only_out(command: str) -> Callable[[Work, str], tuple]:
             return umvs("synth", "--preset", "micro", "--scenes", "1", "--out", str(out))
         if command == "import":
             return umvs("import", "neus", str(REPO / "data" / "real" / "dtu_scan37"), str(out))
-        return umvs("train", "--stage", "supervised", "--config", "micro", "--data", str(work.data), "--out", str(out), "--workers", "0")
+        return umvs(*train_args(work.data, "--out", str(out), "--workers", "0"))
 
     return run
 
@@ -305,21 +297,7 @@ def _dead_address(command: str, address: str = "127.0.0.1:1") -> Callable[[Work,
         if command == "submit":
             return umvs("submit", "--address", address, "--", "python", "-c", "print(1)")
         out = work.root / "cases" / name
-        return umvs(
-            "train",
-            "--stage",
-            "supervised",
-            "--config",
-            "micro",
-            "--data",
-            str(work.data),
-            "--out",
-            str(out),
-            "--workers",
-            "1",
-            "--address",
-            address,
-        )
+        return umvs(*train_args(str(work.data), "--out", str(out), "--workers", "1", "--address", address))
 
     return run
 
@@ -378,23 +356,21 @@ def _damaged_label_posttrain(work: Work, name: str):
     data[len(data) // 2] ^= 0xFF
     scene_file.write_bytes(bytes(data))
     return umvs(
-        "train",
-        "--stage",
-        "posttrain",
-        "--config",
-        "micro",
-        "--data",
-        str(work.data),
-        "--out",
-        str(out / "train"),
-        "--workers",
-        "0",
-        "--labels",
-        str(out),
-        "--init",
-        str(work.checkpoint),
-        "--epochs",
-        "1",
+        *train_args(
+            str(work.data),
+            "--stage",
+            "posttrain",
+            "--out",
+            str(out / "train"),
+            "--workers",
+            "0",
+            "--labels",
+            str(out),
+            "--init",
+            str(work.checkpoint),
+            "--epochs",
+            "1",
+        )
     )
 
 
@@ -413,7 +389,7 @@ def _killed_training_resumes(work: Work, name: str):
     import torch
 
     out = work.root / "cases" / name
-    common = ["train", "--stage", "supervised", "--config", "micro", "--data", str(work.data), "--workers", "0", "--epochs", "3"]
+    common = train_args(work.data, "--workers", "0", "--epochs", "3")
     outcome, reference = umvs(*common, "--out", str(out / "a"), "--resume", "run", timeout_s=300)
     if outcome != "silent":
         return outcome, reference
@@ -445,7 +421,7 @@ def _killed_training_resumes(work: Work, name: str):
 
 def _truncated_newest_checkpoint(work: Work, name: str):
     out = work.root / "cases" / name
-    common = ["train", "--stage", "supervised", "--config", "micro", "--data", str(work.data), "--workers", "0", "--out", str(out)]
+    common = train_args(work.data, "--workers", "0", "--out", str(out))
     outcome, done = umvs(*common, "--epochs", "2", "--resume", "run", timeout_s=300)
     if outcome != "silent":
         return outcome, done
@@ -458,21 +434,7 @@ def _truncated_newest_checkpoint(work: Work, name: str):
 def _sigterm_training(work: Work, name: str):
     out = work.root / "cases" / name
     env = {name: value for name, value in os.environ.items() if not name.startswith("RAY_")}
-    args = [
-        "train",
-        "--stage",
-        "supervised",
-        "--config",
-        "micro",
-        "--data",
-        str(work.data),
-        "--out",
-        str(out),
-        "--workers",
-        "0",
-        "--epochs",
-        "500",
-    ]
+    args = train_args(str(work.data), "--out", str(out), "--workers", "0", "--epochs", "500")
     proc = subprocess.Popen(
         [sys.executable, "-m", "jobs.cli", *args], cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
     )
@@ -546,9 +508,7 @@ CASES: dict[str, Callable[[Work, str], tuple]] = {
     "config: unknown key": _bad_config("name: x\nbogus_key: 1\n"),
     "config: wrong type": _bad_config("name: x\nstages:\n  supervised:\n    schedule:\n      epochs: many\n"),
     "eval: --model without =": lambda w, n: umvs("eval", "--model", "pretrain"),
-    "train: --workers -1": lambda w, n: umvs(
-        "train", "--stage", "supervised", "--config", "micro", "--data", str(w.data), "--workers", "-1", "--out", str(w.root / "cases" / n)
-    ),
+    "train: --workers -1": lambda w, n: umvs(*train_args(w.data, "--workers", "-1", "--out", str(w.root / "cases" / n))),
     # addresses
     "label: dead --address": _dead_address("label"),
     "train: dead --address": _dead_address("train"),
