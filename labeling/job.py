@@ -35,10 +35,11 @@ from labeling.model import LabelModel, load_label_model, resolve_checkpoint
 from labeling.report import HISTOGRAM_EDGES, histogram_figure, map_images, total_histogram, uncertainty_histogram
 from umvs.config import from_dict, to_dict
 from umvs.data.datasets import DTU_STANDARD_LIGHT, DatasetConfig, MVSDataset, dataset_summary
-from umvs.errors import ConfigError, DatasetFormatError, UMVSError
+from umvs.errors import ConfigError, DatasetFormatError
 from umvs.io import labelset
 from umvs.io.layouts import DTUTrainLayout, detect_layout
 from umvs.models.outputs import stage_scales
+from umvs.train import ray_instance
 
 __all__ = ["CRASH_EXIT_CODE", "LabelJobResult", "label_dataset_config", "label_identity", "run_label_job"]
 
@@ -176,9 +177,7 @@ def run_label_job(
     if crash_after_scenes is not None and not (isinstance(crash_after_scenes, int) and crash_after_scenes >= 1):
         raise ConfigError("crash_after_scenes", "None or an integer >= 1", crash_after_scenes)
     if address:
-        from umvs.train.ray_instance import probe
-
-        probe(address)  # a dead address fails in seconds, before anything is written
+        ray_instance.probe(address)  # a dead address fails in seconds, before anything is written
     resolved = resolve_checkpoint(str(checkpoint), tracking.uri)
     try:
         label_model = load_label_model(resolved.path, model)
@@ -236,7 +235,7 @@ def run_label_job(
     )
     try:
         if job.pending_scenes:
-            started_ray = _ensure_ray(address)
+            started_ray = ray_instance.connect(address, log_to_driver=False)
             try:
                 job.run_pipeline(config)
             finally:
@@ -441,7 +440,7 @@ class _Job:
                             self.wall_s = time.perf_counter() - started
                             bar.update(1)
             except Exception as exc:
-                cause = _project_error(exc)
+                cause = ray_instance.project_error(exc)
                 if cause is not None and cause is not exc:
                     raise cause from None
                 raise
@@ -588,18 +587,3 @@ def _cpus_per_worker(resources: Mapping[str, float], workers: int, gpus: float, 
         return float(cpus)
     wanted = 1.0 if gpus > 0 else float(threads)
     return min(wanted, total / workers) if total else wanted
-
-
-def _ensure_ray(address: str | None) -> bool:
-    """Connect to ``address`` (or start a private local Ray) unless this process already
-    is connected; True if we did."""
-    from umvs.train import ray_instance
-
-    return ray_instance.connect(address, log_to_driver=False)
-
-
-def _project_error(exc: BaseException) -> UMVSError | None:
-    """The project's error inside a Ray-wrapped one (an actor's bad input), if any."""
-    from umvs.train.ray_instance import project_error
-
-    return project_error(exc)

@@ -88,13 +88,14 @@ def flip_byte(path: str | os.PathLike, offset: int | None = None, *, seed: int =
 
 @contextlib.contextmanager
 def full_filesystem(size_bytes: int = 256 * 1024) -> Iterator[Path]:
-    """A folder on a tmpfs of ``size_bytes`` (needs root to mount; skips the test
-    otherwise). Writes past its size fail with ENOSPC."""
+    """A folder on a tmpfs of ``size_bytes``; writes past its size fail with ENOSPC.
+    Mounting needs root (or CAP_SYS_ADMIN), as the suite has in CI and in the
+    project's container: without it the test fails, saying so."""
     folder = Path(tempfile.mkdtemp(prefix="umvs-full-"))
     mounted = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size_bytes}", "tmpfs", str(folder)], capture_output=True, text=True)
     if mounted.returncode != 0:
         folder.rmdir()
-        pytest.skip(f"cannot mount a small tmpfs here: {mounted.stderr.strip()}")
+        pytest.fail(f"cannot mount a {size_bytes}-byte tmpfs (run the suite as root): {mounted.stderr.strip()}")
     try:
         yield folder
     finally:

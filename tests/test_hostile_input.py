@@ -28,8 +28,13 @@ REPO = Path(__file__).resolve().parents[1]
 DEAD_ADDRESS_LIMIT_S = 15.0
 
 
+def without_ray_env(env: dict | None = None) -> dict:
+    """``env`` (default: this process's) without Ray's variables: a fresh user's shell."""
+    return {name: value for name, value in (env or os.environ).items() if not name.startswith("RAY_")}
+
+
 def umvs(*args: str, timeout_s: float = 120, env: dict | None = None) -> subprocess.CompletedProcess:
-    clean = {name: value for name, value in (env or os.environ).items() if not name.startswith("RAY_")}
+    clean = without_ray_env(env)
     return subprocess.run([sys.executable, "-m", "jobs.cli", *args], cwd=REPO, env=clean, capture_output=True, text=True, timeout=timeout_s)
 
 
@@ -157,7 +162,7 @@ def test_sigterm_ends_training_promptly_and_marks_its_run_killed(micro_data, tmp
 
     out = tmp_path / "train"
     args = ["train", "--stage", "supervised", "--config", "micro", "--data", str(micro_data), "--out", str(out), "--workers", "0"]
-    env = {name: value for name, value in os.environ.items() if not name.startswith("RAY_")}
+    env = without_ray_env()
     proc = subprocess.Popen(
         [sys.executable, "-m", "jobs.cli", *args, "--epochs", "500"],
         cwd=REPO,
@@ -283,7 +288,7 @@ def test_project_error_is_found_inside_ray_train_and_ray_data_wrappers():
 def test_private_ray_instance_refuses_a_driver_without_its_token(ray_session):
     address = ray_session.get_runtime_context().gcs_address
     code = f"import ray\nray.init(address={address!r}, log_to_driver=False)\nprint('CONNECTED')"
-    env = {name: value for name, value in os.environ.items() if not name.startswith("RAY_")}
+    env = without_ray_env()
     env["RAY_AUTH_MODE"] = "disabled"
     done = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=90)
     assert "CONNECTED" not in done.stdout

@@ -237,14 +237,18 @@ class MVSDataset(Dataset):
         unidentifiable or differently sized view fails here, in the driver, rather than
         in a Ray worker; returns how many images were checked."""
         sizes: dict[Path, tuple[int, int]] = {}
+
+        def size(path: Path) -> tuple[int, int]:
+            if path not in sizes:
+                sizes[path] = header_size(path)
+            return sizes[path]
+
         for item in self.items:
             for light in item.lights:
                 ref_path = self._source.image(item.scene, item.ref_view, light)
                 for view in item.views:
                     path = self._source.image(item.scene, view, light)
-                    if path not in sizes:
-                        sizes[path] = header_size(path)
-                    if sizes[path] != sizes.setdefault(ref_path, header_size(ref_path)):
+                    if size(path) != size(ref_path):
                         (ref_h, ref_w), (h, w) = sizes[ref_path], sizes[path]
                         raise DatasetFormatError(
                             path, f"an image of {ref_w}x{ref_h} (W x H) like the reference view's {ref_path.name}", found=f"{w}x{h}"

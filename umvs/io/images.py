@@ -24,12 +24,7 @@ def load_image(path: str | os.PathLike, flags: int = cv2.IMREAD_UNCHANGED, what:
     """OpenCV's array of an image file (``cv2.imread`` with ``flags``): a missing file
     raises :class:`MissingFileError` expecting ``what``; an empty, undecodable or
     oversized one :class:`DatasetFormatError` naming it."""
-    path = Path(path)
-    if not path.is_file():
-        raise MissingFileError(path, what)
-    if path.stat().st_size == 0:
-        raise DatasetFormatError(path, _DECODABLE, found="an empty file")
-    _check_complete(path)
+    path = _check_file(Path(path), what)
     try:
         image = cv2.imread(str(path), flags)
     except cv2.error as exc:  # e.g. a header claiming more than CV_IO_MAX_IMAGE_PIXELS
@@ -51,12 +46,7 @@ def header_size(path: str | os.PathLike) -> tuple[int, int]:
     empty or unidentifiable file raises like :func:`load_image`."""
     from PIL import Image, UnidentifiedImageError
 
-    path = Path(path)
-    if not path.is_file():
-        raise MissingFileError(path, "an image file")
-    if path.stat().st_size == 0:
-        raise DatasetFormatError(path, _DECODABLE, found="an empty file")
-    _check_complete(path)
+    path = _check_file(Path(path), "an image file")
     try:
         with Image.open(path) as image:
             width, height = image.size
@@ -71,15 +61,21 @@ def header_size(path: str | os.PathLike) -> tuple[int, int]:
 _TRAILERS = {".jpg": b"\xff\xd9", ".jpeg": b"\xff\xd9", ".png": b"IEND"}
 
 
-def _check_complete(path: Path) -> None:
+def _check_file(path: Path, what: str) -> Path:
+    """``path`` if it is a non-empty file that ends as its format says (no decoding)."""
+    if not path.is_file():
+        raise MissingFileError(path, what)
+    if path.stat().st_size == 0:
+        raise DatasetFormatError(path, _DECODABLE, found="an empty file")
     trailer = _TRAILERS.get(path.suffix.lower())
     if trailer is None:
-        return
+        return path
     with open(path, "rb") as f:
         f.seek(max(0, path.stat().st_size - 4096))
         tail = f.read()
     if trailer not in tail:
         raise DatasetFormatError(path, f"a whole {path.suffix} file", found=f"no end marker {trailer!r} (a truncated file?)")
+    return path
 
 
 def write_image(path: str | os.PathLike, image: np.ndarray) -> Path:
