@@ -8,10 +8,12 @@
 #   umvs submit --address http://127.0.0.1:8265 --token-file umvs.token \
 #       -- python -m jobs.pipeline --config jobs/configs/mvsnet_dtu.yaml
 #
-# Image: the project's own, built FROM rayproject/ray:2.61.0-py311-gpu with the
-# repository copied to /home/ray/umvs and `bash scripts/bootstrap.sh` run there
-# (TORCH_INDEX_URL set to the CUDA wheel index matching the nodes' driver), and
-# /home/ray/umvs/.venv/bin first on PATH. Push it to your registry and name it below.
+# Image: umvs:<version>-gpu, built by the repository's Dockerfile (README.md, "The
+# cluster image"): the repository at /home/ray/umvs set up by `bash scripts/bootstrap.sh`
+# with TORCH_INDEX_URL set to the CUDA wheel index matching the nodes' driver, and
+# /home/ray/umvs/.venv/bin first on PATH. Push it to your registry and name it below
+# (REGISTRY/umvs:0.1.0-gpu); tests/test_cluster_manifests.py checks that every image
+# here follows the Dockerfile's tag scheme at pyproject.toml's version.
 #
 # Shared storage: the PersistentVolumeClaim umvs-shared (ReadWriteMany: NFS, EFS,
 # Filestore, CephFS ...) is mounted at /shared on every pod, where the pipeline config's

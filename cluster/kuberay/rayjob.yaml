@@ -5,8 +5,9 @@
 #   kubectl logs -f job/umvs-mvsnet-dtu          # the submitter follows the job's log
 #
 # The image and the volumes are those of cluster/kuberay/raycluster.yaml (see there: the
-# project's image with the repository at /home/ray/umvs; the claim umvs-shared at /shared
-# for checkpoints, flow caches and label sets, or an object-store URI as `out`).
+# Dockerfile's umvs:<version>-gpu with the repository at /home/ray/umvs; the claim
+# umvs-shared at /shared for checkpoints, flow caches and label sets, or an object-store
+# URI as `out`).
 apiVersion: v1
 kind: PersistentVolumeClaim
 metadata:

@@ -6,6 +6,9 @@
 #   umvs submit --address http://127.0.0.1:8265 -- python -m jobs.pipeline --config jobs/configs/mvsnet_dtu.yaml
 #   ray down cluster/launcher/umvs-gpu.yaml
 #
+# The nodes are VMs that run the project's bootstrap themselves (setup_commands below),
+# so the launcher needs no image; the Dockerfile's image is the KubeRay manifests'.
+#
 # Token authentication stays on (auth_mode: token): `ray up` ships this machine's token
 # (~/.ray/auth_token, created if missing) to every node, so `umvs submit` from here works.
 #
