@@ -11,11 +11,22 @@ Local default: a SQLite store with a project-local artifact folder
 SQLite store starts as a copy of an empty, migrated one kept per MLflow version in the
 user's cache (:func:`mlflow_client`): MLflow would otherwise run its schema migrations
 for every new store.
+
+Tracking never ends a training. :func:`open_run` fails at once, before any work, where
+the store does not answer; after that every logging call of :class:`MLflowTracker` and
+the run's end (:func:`close_run`) retry a failure a few times, then drop that call with
+a warning, at most one per :data:`WARN_EVERY_S` for one tracking URI. While a server is
+down, calls are dropped without trying for :data:`RETRY_AFTER_S`, so a dead server costs
+a few seconds a minute, not one wait per call. MLflow's own HTTP retries (7 by default,
+with a 120 s timeout) are bounded by :data:`HTTP_LIMITS` unless the environment sets
+them.
 """
 
 from __future__ import annotations
 
 import contextlib
+import dataclasses
+import functools
 import json
 import logging
 import os
@@ -23,12 +34,15 @@ import shutil
 import sqlite3
 import tempfile
 import time
+import urllib.error
+import urllib.request
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any, Callable, Iterator, MutableMapping
 
 import numpy as np
 
 from umvs.config import flatten
+from umvs.errors import UMVSError
 
 log = logging.getLogger(__name__)
 
@@ -39,6 +53,63 @@ TAG_PARENT = "mlflow.parentRunId"
 
 #: MLflow's limit on a param value's length.
 MAX_PARAM_LENGTH = 6000
+
+#: Tries of one logging call, and the pause before the first retry (doubled each retry).
+LOG_ATTEMPTS = 3
+LOG_BACKOFF_S = 0.5
+#: After a call failed every try, the calls of the next this many seconds are dropped
+#: without trying; the first one after that tries once.
+RETRY_AFTER_S = 60.0
+#: At most one warning this often per tracking URI; the others go to the INFO log.
+WARN_EVERY_S = 300.0
+#: Bounds on MLflow's HTTP client, whose defaults retry a dead server for minutes (7
+#: retries, 120 s to connect or answer): no retries of its own under ours, and 20 s to
+#: connect or to answer (a checkpoint's upload through the server's artifact proxy too).
+HTTP_LIMITS = {"MLFLOW_HTTP_REQUEST_MAX_RETRIES": "0", "MLFLOW_HTTP_REQUEST_TIMEOUT": "20"}
+#: The answer limit of :func:`check_tracking_server`.
+PROBE_TIMEOUT_S = 5.0
+
+
+class TrackingUnavailableError(UMVSError, ConnectionError):
+    """The tracking server does not answer (raised before a run starts)."""
+
+    def __init__(self, uri: str, reason: str):
+        self.uri = uri
+        self.reason = reason
+        super().__init__(f"MLflow tracking server {uri}: {reason} (the tracking URI comes from mlflow_uri, else MLFLOW_TRACKING_URI)")
+
+    def __reduce__(self):
+        return (type(self), (self.uri, self.reason))
+
+
+def is_remote(tracking_uri: str | None) -> bool:
+    """Whether ``tracking_uri`` names an MLflow server (``http(s)://``)."""
+    if not tracking_uri:
+        return False
+    return tracking_uri.split("://", 1)[0].lower() in ("http", "https")
+
+
+def bound_http_retries(env: MutableMapping[str, str] | None = None) -> None:
+    """Put :data:`HTTP_LIMITS` into ``env`` (default: this process's environment) where
+    it sets none of them itself."""
+    target = os.environ if env is None else env
+    for name, value in HTTP_LIMITS.items():
+        target.setdefault(name, value)
+
+
+def check_tracking_server(tracking_uri: str, timeout_s: float = PROBE_TIMEOUT_S) -> None:
+    """Raise :class:`TrackingUnavailableError` unless the server at ``tracking_uri``
+    answers HTTP within ``timeout_s`` (any status: an auth proxy's 401 is an answer)."""
+    url = tracking_uri.rstrip("/") + "/health"
+    opener = urllib.request.build_opener(urllib.request.ProxyHandler({}))  # the URI itself, never a proxy
+    try:
+        with opener.open(urllib.request.Request(url, method="GET"), timeout=timeout_s):
+            return
+    except urllib.error.HTTPError:
+        return
+    except (urllib.error.URLError, OSError, ValueError) as exc:
+        reason = getattr(exc, "reason", exc)
+        raise TrackingUnavailableError(tracking_uri, f"no answer from {url} within {timeout_s:g} s ({reason})") from None
 
 
 def local_tracking_uri(folder: str | os.PathLike) -> str:
@@ -56,15 +127,16 @@ def mlflow_client(tracking_uri: str):
 
     path = tracking_uri[len("sqlite:///") :]
     if tracking_uri.startswith("sqlite:///") and path and "?" not in path and path != ":memory:":
-        _create_sqlite_store(Path(path).absolute())
+        create_sqlite_store(Path(path).absolute())
     return MlflowClient(tracking_uri)
 
 
-def _create_sqlite_store(db: Path) -> None:
-    """Put a copy of the empty migrated store at ``db`` unless a file is there. The
-    copy lands under a temp name and is hard-linked into place, so a store another
-    process created meanwhile is never overwritten; where that fails, MLflow creates
-    the store itself."""
+def create_sqlite_store(db: Path, default_artifacts: str | None = None) -> None:
+    """Put a copy of the empty migrated store at ``db`` unless a file is there, with
+    MLflow's Default experiment's artifacts at ``default_artifacts`` (default:
+    ``mlartifacts/0`` beside the store). The copy lands under a temp name and is
+    hard-linked into place, so a store another process created meanwhile is never
+    overwritten; where that fails, MLflow creates the store itself."""
     if db.exists() or not db.parent.is_dir():
         return
     try:
@@ -72,9 +144,9 @@ def _create_sqlite_store(db: Path) -> None:
         with tempfile.TemporaryDirectory(dir=db.parent, prefix=".mlflow-") as tmp:
             copy = Path(tmp) / db.name
             shutil.copyfile(template, copy)
-            default_artifacts = (db.parent / "mlartifacts" / "0").as_uri()  # MLflow's Default experiment, beside the store
+            location = default_artifacts or (db.parent / "mlartifacts" / "0").as_uri()
             with sqlite3.connect(copy) as con:
-                con.execute("UPDATE experiments SET artifact_location = ? WHERE experiment_id = 0", (default_artifacts,))
+                con.execute("UPDATE experiments SET artifact_location = ? WHERE experiment_id = 0", (location,))
             con.close()
             os.link(copy, db)
     except (OSError, sqlite3.Error) as exc:
@@ -119,6 +191,9 @@ def open_run(
     name is reused (resume), else a new one is created with ``params`` logged."""
     from mlflow.entities import Param, RunTag
 
+    if is_remote(tracking_uri):
+        bound_http_retries()
+        check_tracking_server(tracking_uri)
     client = mlflow_client(tracking_uri)
     experiment_id = ensure_experiment(tracking_uri, experiment)
     existing = client.search_runs(
@@ -157,9 +232,14 @@ def closing_run(tracking_uri: str | None, run_id: str | None) -> Iterator[None]:
 
 
 def close_run(tracking_uri: str, run_id: str, status: str = "FINISHED") -> None:
+    """Set the run's end status. A store that does not answer is retried, then warned
+    about: the work the run tracked is done either way."""
     from mlflow.tracking import MlflowClient
 
-    MlflowClient(tracking_uri).set_terminated(run_id, status=status)
+    if is_remote(tracking_uri):
+        bound_http_retries()
+    client = MlflowClient(tracking_uri)
+    _guarded(tracking_uri, f"ending run {run_id} as {status}", lambda: client.set_terminated(run_id, status=status), always_try=True)
 
 
 class NullTracker:
@@ -184,12 +264,16 @@ class NullTracker:
 
 
 class MLflowTracker(NullTracker):
-    """Logs to one existing run through ``MlflowClient``."""
+    """Logs to one existing run through ``MlflowClient``. A call that fails is retried,
+    then dropped with a rate-limited warning (:func:`_guarded`); none raises."""
 
     def __init__(self, tracking_uri: str, run_id: str):
         from mlflow.tracking import MlflowClient
 
+        if is_remote(tracking_uri):
+            bound_http_retries()  # in a Ray worker too, which builds its own tracker
         self.client = MlflowClient(tracking_uri)
+        self.tracking_uri = tracking_uri
         self.run_id = run_id
         self._run: str = run_id  # the run every call logs to (never None here)
 
@@ -199,7 +283,8 @@ class MLflowTracker(NullTracker):
         now = int(time.time() * 1000)
         batch = [Metric(_metric_key(k), float(v), now, int(step)) for k, v in metrics.items() if np.isfinite(v)]
         for start in range(0, len(batch), 1000):
-            self.client.log_batch(self._run, metrics=batch[start : start + 1000])
+            chunk = batch[start : start + 1000]
+            self._call(f"logging {len(chunk)} metrics at step {step}", functools.partial(self.client.log_batch, self._run, metrics=chunk))
 
     def log_image(self, image: np.ndarray, artifact_file: str) -> None:
         from umvs.io.images import write_image
@@ -208,17 +293,111 @@ class MLflowTracker(NullTracker):
             path = Path(folder) / Path(artifact_file).name
             write_image(path, image)
             parent = str(Path(artifact_file).parent)
-            self.client.log_artifact(self._run, str(path), None if parent == "." else parent)
+            self._call(
+                f"logging {artifact_file}", lambda: self.client.log_artifact(self._run, str(path), None if parent == "." else parent)
+            )
 
     def log_artifact(self, path: str | os.PathLike, artifact_path: str | None = None) -> None:
-        self.client.log_artifact(self._run, str(path), artifact_path)
+        self._call(f"logging {Path(path).name}", lambda: self.client.log_artifact(self._run, str(path), artifact_path))
 
     def log_dict(self, content: dict, artifact_file: str) -> None:
-        self.client.log_text(self._run, json.dumps(content, indent=2, sort_keys=True, default=str), artifact_file)
+        text = json.dumps(content, indent=2, sort_keys=True, default=str)
+        self._call(f"logging {artifact_file}", lambda: self.client.log_text(self._run, text, artifact_file))
 
     def set_tags(self, tags: dict[str, Any]) -> None:
         for key, value in tags.items():
-            self.client.set_tag(self._run, key, str(value))
+            self._call(f"setting tag {key}", functools.partial(self.client.set_tag, self._run, key, str(value)))
+
+    def _call(self, what: str, call: Callable[[], Any]) -> None:
+        _guarded(self.tracking_uri, f"{what} (run {self._run})", call)
+
+
+@dataclasses.dataclass
+class _Outage:
+    """What this process knows of one tracking URI's failures."""
+
+    down_until: float | None = None  # monotonic time; None: the store answers
+    warned_at: float | None = None
+    dropped: int = 0
+
+
+#: Per tracking URI, shared by the trackers and run ends of this process.
+_OUTAGES: dict[str, _Outage] = {}
+
+
+def _guarded(tracking_uri: str, what: str, call: Callable[[], Any], always_try: bool = False) -> None:
+    """Run one tracking call: retried on a transient failure (a connection, a timeout,
+    a 5xx or 429 answer), dropped on any other MLflow error; a dropped call is counted
+    and warned about (:func:`_report`). While the URI is down, calls are dropped without
+    trying until :data:`RETRY_AFTER_S` has passed (``always_try``: the run's end, which
+    always tries), and the first one after that tries only once."""
+    outage = _OUTAGES.setdefault(tracking_uri, _Outage())
+    if not always_try and outage.down_until is not None and time.monotonic() < outage.down_until:
+        outage.dropped += 1
+        return
+    attempts = LOG_ATTEMPTS if (outage.down_until is None or always_try) else 1
+    for attempt in range(attempts):
+        try:
+            call()
+        except _tracking_errors() as exc:
+            if not _transient(exc):
+                outage.dropped += 1
+                _report(tracking_uri, outage, what, exc, attempt + 1)
+                return
+            if attempt + 1 == attempts:
+                outage.dropped += 1
+                outage.down_until = time.monotonic() + RETRY_AFTER_S
+                _report(tracking_uri, outage, what, exc, attempts)
+                return
+            time.sleep(LOG_BACKOFF_S * 2**attempt)
+        else:
+            if outage.down_until is not None:
+                log.info("MLflow tracking at %s answers again; %d tracking calls were dropped meanwhile", tracking_uri, outage.dropped)
+                outage.down_until, outage.dropped = None, 0
+            return
+
+
+def _report(tracking_uri: str, outage: _Outage, what: str, exc: BaseException, tries: int) -> None:
+    """Warn of a dropped call, or only log it at INFO where a warning for this URI was
+    given less than :data:`WARN_EVERY_S` ago."""
+    now = time.monotonic()
+    quiet = outage.warned_at is not None and now - outage.warned_at < WARN_EVERY_S
+    lines = str(exc).strip().splitlines()
+    detail = lines[0][:200] if lines else ""
+    log.log(
+        logging.INFO if quiet else logging.WARNING,
+        "MLflow tracking at %s: %s failed %d time(s) (%s: %s); dropped, the work goes on "
+        "(%d tracking calls dropped so far; at most one such warning per %g s)",
+        tracking_uri,
+        what,
+        tries,
+        type(exc).__name__,
+        detail,
+        outage.dropped,
+        WARN_EVERY_S,
+    )
+    if not quiet:
+        outage.warned_at = now
+
+
+def _tracking_errors() -> tuple[type[BaseException], ...]:
+    """What a tracking call raises when the store fails: MLflow's errors (its HTTP
+    client wraps connection errors and timeouts in them), requests' and the OS's."""
+    import requests
+    from mlflow.exceptions import MlflowException
+
+    return (MlflowException, requests.RequestException, OSError)
+
+
+def _transient(exc: BaseException) -> bool:
+    """A failure that a retry may get past: anything but an MLflow error that maps to
+    a 4xx answer other than 408 (timeout) and 429 (too many requests)."""
+    from mlflow.exceptions import MlflowException
+
+    if not isinstance(exc, MlflowException):
+        return True
+    status = exc.get_http_status_code()
+    return status >= 500 or status in (408, 429)
 
 
 def _param_value(value: Any) -> str:
