@@ -93,7 +93,12 @@ def out_paths(pipeline: PipelineConfig) -> OutPaths:
 
 
 def tracking_uri(pipeline: PipelineConfig) -> str:
-    return pipeline.mlflow_uri or local_tracking_uri(out_paths(pipeline).root)
+    """The config's ``mlflow_uri``, else the environment's ``MLFLOW_TRACKING_URI`` (on a
+    cluster, its tracking server: ``umvs cluster up`` and the cluster manifests set it on
+    every node), else the SQLite store under ``out``."""
+    import os
+
+    return pipeline.mlflow_uri or os.environ.get("MLFLOW_TRACKING_URI") or local_tracking_uri(out_paths(pipeline).root)
 
 
 def run_name(pipeline: PipelineConfig, step: str) -> str:

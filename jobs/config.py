@@ -82,7 +82,7 @@ class PipelineConfig:
     Attributes:
         out: shared output folder (runs/, flow_cache/, labels/, predictions/, the local
             MLflow store): on a cluster, a path every node sees (NFS).
-        mlflow_uri: tracking URI; ``None``: ``sqlite:///<out>/mlflow.db``.
+        mlflow_uri: tracking URI; ``None``: ``$MLFLOW_TRACKING_URI`` (a cluster's tracking server), else ``sqlite:///<out>/mlflow.db``.
         name: prefix of run names (``<name>-flow``, ``<name>-pretrain``, ...).
         workers, gpus_per_worker, cpus_per_worker: Ray Train workers of every stage.
         train_list, val_list, test_list: scan lists (one scan a line) of the training,
