@@ -9,6 +9,12 @@ and the head has no GPUs, as on the real cluster. Token authentication stays on
 (``<root>/auth_token``): Ray's gRPC servers listen on every interface, and the token is
 what keeps others out; the dashboard binds 127.0.0.1 only. Without ``ray[default]``
 there is no Jobs API (:attr:`LocalCluster.jobs_api` is False).
+
+With ``tracking_server=True`` it also runs the cluster's MLflow tracking server
+(:class:`cluster.tracking_server.TrackingServer`: its store under ``<root>/tracking``,
+its artifacts under ``<root>/shared/mlartifacts``, bound to 127.0.0.1) and gives its URI
+to both nodes' Ray as ``MLFLOW_TRACKING_URI``, so every job driver and Ray worker on the
+cluster logs there; :meth:`LocalCluster.stop` stops it after the nodes.
 """
 
 from __future__ import annotations
@@ -28,6 +34,7 @@ import time
 from pathlib import Path
 
 from cluster.address import AUTH_MODE_ENV, TOKEN_ENV, TOKEN_PATH_ENV, ClusterAuthError, ClusterUnreachableError, check_address
+from cluster.tracking_server import TrackingServer
 from umvs.errors import ConfigError, MissingFileError, UMVSError
 
 logger = logging.getLogger(__name__)
@@ -44,6 +51,15 @@ OBJECT_STORE_BYTES = 128 * 1024**2
 START_TIMEOUT_S = 90.0
 #: SIGTERM-to-SIGKILL grace when stopping: Ray's processes exit within a second or two.
 STOP_GRACE_S = 6.0
+#: The tracking server's folder (store, log) under the root, and its artifacts' under
+#: the shared storage.
+TRACKING_DIR = "tracking"
+TRACKING_ARTIFACTS_DIR = "mlartifacts"
+#: MLflow settings of the nodes' processes with a tracking server. MLflow's usage
+#: telemetry is off, as Ray's usage stats are: its start-up thread, where the telemetry
+#: endpoint does not answer, removes a variable from ``os.environ`` while the HTTP
+#: client may be iterating it (a ``KeyError`` in a request).
+NODE_MLFLOW_ENV = {"MLFLOW_DISABLE_TELEMETRY": "true"}
 #: The worker node's default custom resources.
 DEFAULT_WORKER_RESOURCES = {"node_b": 1.0}
 #: Resources that ``ray start`` sets from its own flags, never from ``--resources``.
@@ -126,6 +142,12 @@ class LocalCluster:
         dashboard_port: dashboard / Jobs API port; ``None``: a free port (8265 is
             Ray's default, taken by the CLI).
         num_cpus_head, num_cpus_worker: logical CPUs of each node.
+        num_gpus_head, num_gpus_worker: GPUs each node declares to Ray (the head none,
+            as on the real cluster; the worker ``None``: what Ray detects). Declared
+            GPUs need no hardware: with ``env={"UMVS_LOGICAL_GPUS": "1"}`` the work
+            given them runs on the CPU (:mod:`umvs.devices`), to test scheduling.
+        env: extra environment of both nodes' processes, and so of every worker and
+            job driver they start.
         worker_resources: custom resources of the worker node.
         token_file: the cluster's auth token file; ``None``: ``<root_dir>/auth_token``.
             Created with a fresh token where missing; an existing one is kept.
@@ -133,6 +155,8 @@ class LocalCluster:
         include_dashboard: ``None``: where the Jobs API's dependencies are installed;
             ``True``: required (raise if they are missing); ``False``: no dashboard.
         start_timeout_s: limit for each ``ray start`` and for the nodes to be alive.
+        tracking_server: also run an MLflow tracking server (:attr:`tracking_uri`) and
+            set ``MLFLOW_TRACKING_URI`` to it for every process of the nodes.
 
     Example (needs a few seconds and free CPUs, so not run as a doctest)::
 
@@ -149,10 +173,14 @@ class LocalCluster:
         num_cpus_head: float = 1,
         num_cpus_worker: float = 1,
         worker_resources: dict[str, float] | None = None,
+        num_gpus_head: float = 0,
+        num_gpus_worker: float | None = None,
+        env: dict[str, str] | None = None,
         token_file: str | os.PathLike | None = None,
         object_store_bytes: int = OBJECT_STORE_BYTES,
         include_dashboard: bool | None = None,
         start_timeout_s: float = START_TIMEOUT_S,
+        tracking_server: bool = False,
     ):
         self.root_dir = Path(root_dir).resolve()
         self.head_port = head_port
@@ -160,6 +188,8 @@ class LocalCluster:
         self.num_cpus_head = num_cpus_head
         self.num_cpus_worker = num_cpus_worker
         self.worker_resources = dict(DEFAULT_WORKER_RESOURCES if worker_resources is None else worker_resources)
+        self.num_gpus_head, self.num_gpus_worker = num_gpus_head, num_gpus_worker
+        self.env = dict(env or {})
         self.token_file = Path(token_file).expanduser().resolve() if token_file is not None else self.root_dir / TOKEN_NAME
         self.object_store_bytes = int(object_store_bytes)
         self.include_dashboard = include_dashboard
@@ -168,8 +198,13 @@ class LocalCluster:
         self.sessions: dict[str, int] = {}
         self.ports: dict[str, int] = {}
         self.jobs_api = False
+        self.tracking_server = bool(tracking_server)
+        self.tracking: TrackingServer | None = None
         _check_positive("num_cpus_head", num_cpus_head)
         _check_positive("num_cpus_worker", num_cpus_worker)
+        for field, gpus in (("num_gpus_head", num_gpus_head), ("num_gpus_worker", num_gpus_worker)):
+            if gpus is not None and not (isinstance(gpus, (int, float)) and not isinstance(gpus, bool) and gpus >= 0):
+                raise ConfigError(field, "a number of GPUs >= 0", gpus)
         for name, amount in self.worker_resources.items():
             if name in BUILTIN_RESOURCES:
                 raise ConfigError(f"worker_resources.{name}", "a custom resource (CPUs are num_cpus_worker; GPUs are detected)", name)
@@ -196,6 +231,11 @@ class LocalCluster:
     def shared_storage(self) -> Path:
         """The dev cluster's shared storage folder (every node is this machine)."""
         return self.root_dir / "shared"
+
+    @property
+    def tracking_uri(self) -> str | None:
+        """The tracking server's URI (``MLFLOW_TRACKING_URI`` on the nodes), or ``None``."""
+        return self.tracking.uri if self.tracking is not None and self.tracking.port is not None else None
 
     @property
     def token(self) -> str:
@@ -237,13 +277,18 @@ class LocalCluster:
         self.ports, self.sessions = self._pick_ports(), {}
         self.temp_dir = Path(tempfile.mkdtemp(prefix=TEMP_PREFIX, dir=_short_tmp()))
         try:
+            if self.tracking_server:  # its URI goes into the nodes' environment; it comes up meanwhile
+                self.tracking = TrackingServer(self.root_dir / TRACKING_DIR, self.shared_storage / TRACKING_ARTIFACTS_DIR)
+                self.tracking.start(wait=False)
             self._ray_start("head", self._head_args())
             self._ray_start("worker", self._worker_args())
             self._wait_ready()
+            if self.tracking is not None:
+                self.tracking.wait_ready()
         except BaseException:
             self.stop()
             raise
-        logger.info("local cluster up: %s (dashboard %s)", self.address, self.dashboard_url)
+        logger.info("local cluster up: %s (dashboard %s, tracking %s)", self.address, self.dashboard_url, self.tracking_uri)
         return self
 
     def stop(self, grace_s: float = STOP_GRACE_S) -> int:
@@ -257,25 +302,31 @@ class LocalCluster:
             ended = _end_processes(set(self.sessions.values()), str(self.temp_dir), grace_s)
             if self.temp_dir.name.startswith(TEMP_PREFIX):
                 shutil.rmtree(self.temp_dir, ignore_errors=True)
+        if self.tracking is not None:  # after the nodes: their jobs may log to it until they end
+            ended += self.tracking.stop()
         self.record_path.unlink(missing_ok=True)
         return ended
 
     def processes(self) -> list[int]:
-        """Pids of this cluster's live processes (none after :meth:`stop`)."""
-        if self.temp_dir is None:
-            return []
-        return sorted(p.pid for p in _cluster_processes(set(self.sessions.values()), str(self.temp_dir)))
+        """Pids of this cluster's live processes, its tracking server's included (none
+        after :meth:`stop`)."""
+        pids = [] if self.temp_dir is None else [p.pid for p in _cluster_processes(set(self.sessions.values()), str(self.temp_dir))]
+        if self.tracking is not None:
+            pids += [p.pid for p in self.tracking.processes()]
+        return sorted(pids)
 
     def status(self, probe: bool = True, timeout_s: float = 30.0) -> dict:
-        """What runs: ``{"running", "address", "dashboard_url", "jobs_api", "nodes",
-        "processes", "token_file", "shared_storage", "root_dir"}``; ``nodes`` (the alive
-        nodes, from a short driver) only with ``probe``."""
+        """What runs: ``{"running", "address", "dashboard_url", "jobs_api", "tracking_uri",
+        "nodes", "tracking_answers", "processes", "token_file", "shared_storage",
+        "root_dir"}``; ``nodes`` (the alive nodes, from a short driver) and
+        ``tracking_answers`` (where there is a tracking server) only with ``probe``."""
         pids = self.processes()
         info: dict = {
             "running": bool(pids),
             "address": self.address if self.ports else None,
             "dashboard_url": self.dashboard_url if self.ports else None,
             "jobs_api": self.jobs_api,
+            "tracking_uri": self.tracking_uri,
             "processes": len(pids),
             "token_file": str(self.token_file),
             "shared_storage": str(self.shared_storage),
@@ -283,6 +334,8 @@ class LocalCluster:
         }
         if probe and pids:
             info["nodes"] = self.nodes(want=1, timeout_s=timeout_s)
+            if self.tracking is not None:
+                info["tracking_answers"] = self.tracking.answers()
         return info
 
     def nodes(self, want: int = 1, timeout_s: float = 30.0) -> list[dict]:
@@ -335,6 +388,9 @@ class LocalCluster:
             cluster.sessions = {role: int(sid) for role, sid in record["sessions"].items()}
             cluster.ports = {name: int(port) for name, port in record["ports"].items()}
             cluster.jobs_api = bool(record["jobs_api"])
+            if record.get("tracking_server"):
+                cluster.tracking = TrackingServer.from_record(record["tracking_server"], source=str(path))
+                cluster.tracking_server = True
         except (ValueError, KeyError, TypeError) as exc:
             raise ConfigError(f"cluster.json: {exc}", "a record written by `python -m cluster.local up`", source=str(path)) from None
         return cluster
@@ -346,6 +402,8 @@ class LocalCluster:
             "address": self.address,
             "dashboard_url": self.dashboard_url,
             "jobs_api": self.jobs_api,
+            "tracking_uri": self.tracking_uri,
+            "tracking_server": self.tracking.record() if self.tracking is not None else None,
             "ports": self.ports,
             "sessions": self.sessions,
             "temp_dir": str(self.temp_dir),
@@ -393,13 +451,16 @@ class LocalCluster:
         return {**{name: port for name, port in wanted.items() if port is not None}, **free}
 
     def _head_args(self) -> list[str]:
-        args = ["--head", "--port", str(self.ports["gcs"]), "--num-cpus", _num(self.num_cpus_head), "--num-gpus", "0"]
+        args = ["--head", "--port", str(self.ports["gcs"]), "--num-cpus", _num(self.num_cpus_head)]
+        args += ["--num-gpus", _num(self.num_gpus_head)]
         args += ["--dashboard-host", "127.0.0.1", "--dashboard-port", str(self.ports["dashboard"])]
         args += ["--include-dashboard", "true" if self.jobs_api else "false"]
         return args + self._common_args("head")
 
     def _worker_args(self) -> list[str]:
         args = ["--address", self.address, "--num-cpus", _num(self.num_cpus_worker), "--resources", json.dumps(self.worker_resources)]
+        if self.num_gpus_worker is not None:
+            args += ["--num-gpus", _num(self.num_gpus_worker)]
         args += ["--include-log-monitor", "false"]  # one log monitor per machine: the head's
         return args + self._common_args("worker")
 
@@ -419,7 +480,7 @@ class LocalCluster:
                 stdin=subprocess.DEVNULL,
                 # RAY_ADDRESS: how the processes of these nodes find their own cluster
                 # (the State API would otherwise read Ray's machine-wide default files).
-                env={**self.driver_env(), "RAY_ADDRESS": self.address},
+                env={**self.driver_env(), **self.env, "RAY_ADDRESS": self.address, **self._tracking_env()},
                 cwd=self.root_dir,
                 start_new_session=True,  # its daemons keep this session id: how stop() finds them
             )
@@ -439,6 +500,17 @@ class LocalCluster:
             raise ClusterStartError(
                 f"`ray start` of the {role} node exited with status {code}", log_path, _tail(log_path.read_text(errors="replace"))
             )
+
+    def _tracking_env(self) -> dict[str, str]:
+        """``MLFLOW_TRACKING_URI`` and the bounds on MLflow's HTTP retries for the nodes'
+        processes (each bound only where this environment sets none); empty without a
+        tracking server."""
+        if self.tracking_uri is None:
+            return {}
+        from umvs.train.tracking import HTTP_LIMITS
+
+        own = {k: os.environ[k] for k in (*HTTP_LIMITS, *NODE_MLFLOW_ENV) if k in os.environ}
+        return {**HTTP_LIMITS, **NODE_MLFLOW_ENV, **own, "MLFLOW_TRACKING_URI": self.tracking_uri}
 
     def _wait_ready(self) -> None:
         deadline = time.monotonic() + self.start_timeout_s

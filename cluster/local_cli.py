@@ -1,13 +1,15 @@
 """The command line of the local cluster (:mod:`cluster.local`), as ``umvs cluster`` and
 as ``python -m cluster.local``:
 
-    python -m cluster.local up     [--root outputs/cluster] [--dashboard-port 8265]
+    python -m cluster.local up     [--root outputs/cluster] [--dashboard-port 8265] [--no-tracking-server]
     python -m cluster.local status [--root outputs/cluster] [--json]
     python -m cluster.local down   [--root outputs/cluster]
 
-``up`` starts a :class:`~cluster.local.LocalCluster` under ``--root`` and prints where
-it listens; ``status`` and ``down`` find that cluster again through the record ``up``
-left in ``<root>/cluster.json``, so they work from another shell.
+``up`` starts a :class:`~cluster.local.LocalCluster` under ``--root``, with its MLflow
+tracking server unless ``--no-tracking-server`` (every job on the cluster logs there
+through ``MLFLOW_TRACKING_URI``), and prints where they listen; ``status`` and ``down``
+find that cluster again through the record ``up`` left in ``<root>/cluster.json``, so
+they work from another shell.
 
 Exit status of :func:`main`: 0 done (``status``: a cluster runs); 1 ``status`` found
 none running; 2 an error: argparse's usage message for arguments it rejects, else
@@ -47,6 +49,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     )
     up.add_argument("--token-file", default=None, help="the cluster's auth token file (default: <root>/auth_token, created)")
     up.add_argument("--no-dashboard", action="store_true", help="start without the dashboard (no Jobs API)")
+    up.add_argument(
+        "--no-tracking-server",
+        action="store_true",
+        help="start without the MLflow tracking server (jobs then log to their own SQLite store under `out`)",
+    )
     status = actions.add_parser("status", help="show the recorded cluster and its alive nodes")
     down = actions.add_parser("down", help="stop the recorded cluster (only its processes)")
     for sub in (up, status, down):
@@ -81,6 +88,7 @@ def _up(args: argparse.Namespace) -> int:
         worker_resources=resources,
         token_file=args.token_file,
         include_dashboard=False if args.no_dashboard else None,
+        tracking_server=not args.no_tracking_server,
     ).start()
     _print_status(cluster.status(probe=False), args.json)
     return 0
@@ -121,6 +129,11 @@ def _print_status(info: dict, as_json: bool) -> None:
         print(f"jobs API        : {info['dashboard_url']}   (umvs submit --address ...)")
     else:
         print("jobs API        : none (install ray[default] for the dashboard and `umvs submit`)")
+    if info.get("tracking_uri"):
+        answers = "   NOT ANSWERING" if info.get("tracking_answers") is False else ""
+        print(f"tracking URI    : {info['tracking_uri']}   (MLFLOW_TRACKING_URI of every job on the cluster; the MLflow UI){answers}")
+    else:
+        print("tracking URI    : none (each job logs to the SQLite store under its `out`)")
     print(f"auth token file : {info['token_file']}   (export RAY_AUTH_TOKEN_PATH=... for the ray CLI)")
     print(f"shared storage  : {info['shared_storage']}")
     print(f"processes       : {info['processes']}")
