@@ -108,6 +108,7 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--data", default=None, help="run on your own data (test layout, e.g. from `umvs import`)")
     demo.add_argument("--workers", type=int, default=None, help="Ray Train workers per stage (default: the config's)")
     demo.add_argument("--address", default=None, help="an existing Ray cluster (default: a local one)")
+    add_set_argument(demo)
     demo.set_defaults(handler=_demo)
 
     trainer = commands.add_parser("train", help="train one stage on Ray Train (DDP), tracked in MLflow")
@@ -174,6 +175,10 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="NAME=CHECKPOINT",
         help="a model to evaluate and its checkpoint (repeatable)",
     )
+    evaluator.add_argument(
+        "--workers", type=int, default=None, help="0: evaluate in this process; else as Ray tasks (default: the config's workers)"
+    )
+    evaluator.add_argument("--address", default=None, help="Ray cluster address (default: local Ray, or RAY_ADDRESS)")
     evaluator.add_argument("--ply", default=None, help="a point cloud to score")
     evaluator.add_argument("--scan", default=None, help="with --ply: the scan (number or name)")
     evaluator.add_argument("--eval-root", default=None, help="with --ply: DTU's evaluation folder (ObsMask/, Points/)")
@@ -260,7 +265,7 @@ def _import(args: argparse.Namespace) -> int:
 def _demo(args: argparse.Namespace) -> int:
     from jobs import demo
 
-    demo.run(out_dir=Path(args.out), preset=args.preset, data=args.data, workers=args.workers, address=args.address)
+    demo.run(out_dir=Path(args.out), preset=args.preset, data=args.data, workers=args.workers, address=args.address, settings=args.set)
     return 0
 
 
@@ -329,14 +334,14 @@ def _eval(args: argparse.Namespace) -> int:
     from jobs import evaluate
     from jobs.common import pipeline_from_args
 
-    args.workers = args.gpus_per_worker = None
+    args.gpus_per_worker = None
     models = {}
     for item in args.model:
         name, sep, checkpoint = item.partition("=")
         if not (sep and name and checkpoint):
             raise ConfigError("--model", "NAME=CHECKPOINT", repr(item))
         models[name] = checkpoint
-    print(json.dumps(evaluate.run(pipeline_from_args(args), models), indent=2, default=str))
+    print(json.dumps(evaluate.run(pipeline_from_args(args), models, address=args.address), indent=2, default=str))
     return 0
 
 

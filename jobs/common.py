@@ -111,6 +111,7 @@ def stage_config(pipeline: PipelineConfig, stage: str, *, parent_run_id: str | N
     paths = data_paths(pipeline)
     base = preset(pipeline.preset, stage)
     train, val, test = stage_datasets(pipeline, base.data, paths)
+    resources = pipeline.resources_for(stage)
     config = dataclasses.replace(
         base,
         data=dataclasses.replace(base.data, train=train, val=val, test=test),
@@ -118,9 +119,9 @@ def stage_config(pipeline: PipelineConfig, stage: str, *, parent_run_id: str | N
             base.runtime,
             name=run_name(pipeline, stage),
             storage=str(out_paths(pipeline).runs),
-            workers=pipeline.workers,
-            gpus_per_worker=pipeline.gpus_per_worker,
-            cpus_per_worker=pipeline.cpus_per_worker,
+            workers=resources.workers,
+            gpus_per_worker=resources.gpus,
+            cpus_per_worker=resources.cpus,
             mlflow_uri=tracking_uri(pipeline),
             experiment=pipeline.experiment,
             parent_run_id=parent_run_id,

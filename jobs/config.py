@@ -18,6 +18,7 @@ from __future__ import annotations
 import os
 import re
 from dataclasses import dataclass, field
+from dataclasses import replace as dataclass_replace
 from pathlib import Path
 from typing import Any
 
@@ -46,6 +47,60 @@ class StageOverrides:
     posttrain: dict = field(default_factory=dict)
     supervised: dict = field(default_factory=dict)
     semisupervised: dict = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class Resources:
+    """What one worker of a step asks the cluster for; ``None``: the pipeline's
+    default (``workers``, ``gpus_per_worker``, ``cpus_per_worker``).
+
+    Attributes:
+        workers: Ray Train workers (training stages), actors (label), or scenes
+            computed at once (flow cache, evaluation); 0: the step runs in one process,
+            without Ray (labelling: one actor).
+        gpus, cpus: per worker, actor or task.
+    """
+
+    workers: int | None = None
+    gpus: float | None = None
+    cpus: float | None = None
+
+    def __post_init__(self):
+        if self.workers is not None and (isinstance(self.workers, bool) or not isinstance(self.workers, int) or self.workers < 0):
+            raise ConfigError("workers", "an integer >= 0 (or leave it out: the pipeline's workers)", self.workers)
+        if self.gpus is not None and not (_is_number(self.gpus) and self.gpus >= 0):
+            raise ConfigError("gpus", "a number >= 0", self.gpus)
+        if self.cpus is not None and not (_is_number(self.cpus) and self.cpus > 0):
+            raise ConfigError("cpus", "a number > 0", self.cpus)
+
+
+@dataclass(frozen=True)
+class ResourcesSection:
+    """Per-step changes to the pipeline's default resources: the training stages
+    (Ray Train workers), ``flow_cache`` (the flows of stage 0's model, one task per
+    scene), ``label`` (the MC-Dropout actors) and ``evaluate`` (prediction with MC
+    sampling, then fusion and scoring, one task per scan; fusion uses the CPUs only).
+
+    Example:
+        >>> pipeline = from_dict(PipelineConfig, {"gpus_per_worker": 1.0, "resources": {"label": {"workers": 8}}})
+        >>> pipeline.resources_for("label"), pipeline.resources_for("evaluate").gpus
+        (Resources(workers=8, gpus=1.0, cpus=1.0), 1.0)
+    """
+
+    flow: Resources = field(default_factory=Resources)
+    pretrain: Resources = field(default_factory=Resources)
+    posttrain: Resources = field(default_factory=Resources)
+    supervised: Resources = field(default_factory=Resources)
+    semisupervised: Resources = field(default_factory=Resources)
+    flow_cache: Resources = field(default_factory=Resources)
+    label: Resources = field(default_factory=Resources)
+    evaluate: Resources = field(default_factory=Resources)
+
+
+#: The ``label:`` fields that are resources (set in ``resources.label``).
+LABEL_RESOURCE_FIELDS = {"workers": "workers", "gpus_per_worker": "gpus", "cpus_per_worker": "cpus"}
+#: The ``stages.<stage>.runtime`` fields that are resources (set in ``resources.<stage>``).
+RUNTIME_RESOURCE_FIELDS = {"workers": "workers", "gpus_per_worker": "gpus", "cpus_per_worker": "cpus"}
 
 
 #: ``train_list: all``: every scan on disk, whatever the preset's list.
@@ -84,7 +139,9 @@ class PipelineConfig:
             MLflow store): on a cluster, a path every node sees (NFS).
         mlflow_uri: tracking URI; ``None``: ``$MLFLOW_TRACKING_URI`` (a cluster's tracking server), else ``sqlite:///<out>/mlflow.db``.
         name: prefix of run names (``<name>-flow``, ``<name>-pretrain``, ...).
-        workers, gpus_per_worker, cpus_per_worker: Ray Train workers of every stage.
+        workers, gpus_per_worker, cpus_per_worker: the resources of every step's
+            workers, actors and tasks (``workers: 0``: one process, no Ray);
+            ``resources`` changes them per step.
         train_list, val_list, test_list: scan lists (one scan a line) of the training,
             validation and evaluation sets; ``None``: the preset's (MVSNet's DTU split
             for the DTU presets, every scan for ``tiny_cpu``); ``all``: every scan on disk.
@@ -109,6 +166,7 @@ class PipelineConfig:
     lambda_fc: float | None = None
     steps: tuple[str, ...] = STEPS
     stages: StageOverrides = field(default_factory=StageOverrides)
+    resources: ResourcesSection = field(default_factory=ResourcesSection)
     label: LabelJobConfig = field(default_factory=LabelJobConfig)
     evaluate: EvaluateSection = field(default_factory=EvaluateSection)
 
@@ -118,11 +176,52 @@ class PipelineConfig:
             raise ConfigError("steps", "steps among " + ", ".join(STEPS), unknown)
         if self.workers < 0:
             raise ConfigError("workers", "a non-negative integer", self.workers)
+        if not (_is_number(self.gpus_per_worker) and self.gpus_per_worker >= 0):
+            raise ConfigError("gpus_per_worker", "a number >= 0", self.gpus_per_worker)
+        if not (_is_number(self.cpus_per_worker) and self.cpus_per_worker > 0):
+            raise ConfigError("cpus_per_worker", "a number > 0", self.cpus_per_worker)
+        self._check_one_home()
         if self.lambda_fc is not None and self.lambda_fc < 0:
             raise ConfigError("lambda_fc", "a number >= 0 (0: no L_fc)", self.lambda_fc)
         configs = self.stage_configs()
         self._check_backbones(configs)
         self._check_steps(configs)
+
+    def resources_for(self, step: str) -> Resources:
+        """The resources of one worker of ``step`` (a training stage, ``flow_cache``,
+        ``label`` or ``evaluate``): ``resources.<step>`` over the pipeline's defaults."""
+        own = getattr(self.resources, step)
+        return Resources(
+            workers=own.workers if own.workers is not None else self.workers,
+            gpus=float(own.gpus if own.gpus is not None else self.gpus_per_worker),
+            cpus=float(own.cpus if own.cpus is not None else self.cpus_per_worker),
+        )
+
+    def label_job_config(self) -> LabelJobConfig:
+        """The ``label:`` section with the label step's resources."""
+        resources = self.resources_for("label")
+        return dataclass_replace(
+            self.label, workers=max(resources.workers or 1, 1), gpus_per_worker=resources.gpus, cpus_per_worker=resources.cpus
+        )
+
+    def _check_one_home(self) -> None:
+        """Resources live under ``resources:`` only: the same setting under ``label:``
+        or ``stages.<stage>.runtime`` is refused, naming where it goes."""
+        defaults = LabelJobConfig()
+        for name, target in LABEL_RESOURCE_FIELDS.items():
+            if getattr(self.label, name) != getattr(defaults, name):
+                raise ConfigError(
+                    f"label.{name}", f"resources.label.{target} (every step's resources are under resources:)", getattr(self.label, name)
+                )
+        for stage in STAGES:
+            runtime = getattr(self.stages, stage).get("runtime") or {}
+            for name, target in RUNTIME_RESOURCE_FIELDS.items():
+                if name in runtime:
+                    raise ConfigError(
+                        f"stages.{stage}.runtime.{name}",
+                        f"resources.{stage}.{target} (every step's resources are under resources:)",
+                        runtime[name],
+                    )
 
     def stage_configs(self) -> dict:
         """The preset's TrainConfig of every stage with this file's overrides: checked
@@ -167,6 +266,10 @@ class PipelineConfig:
             for stage in FLOW_DEPTH_STAGES:
                 if stage in self.steps and uses_flow_depth(configs[stage]):
                     raise ConfigError("steps", f"'flow' for the L_fc of {stage} (or lambda_fc: 0 to train without it)", list(self.steps))
+
+
+def _is_number(value: Any) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
 
 
 def uses_flow_depth(config) -> bool:
@@ -224,6 +327,8 @@ _NUMBER = re.compile(r"[-+]?(\d+\.?\d*|\.\d+)[eE][-+]?\d+")
 __all__ = [
     "PipelineConfig",
     "StageOverrides",
+    "Resources",
+    "ResourcesSection",
     "LabelJobConfig",
     "EvaluateSection",
     "STEPS",

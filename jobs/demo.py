@@ -16,9 +16,10 @@ from __future__ import annotations
 import argparse
 import json
 from pathlib import Path
+from typing import Sequence
 
 from jobs import pipeline as pipeline_job
-from jobs.config import load_pipeline_config
+from jobs.config import load_pipeline_config, parse_settings
 from umvs.config import replace, to_dict
 from umvs.data import synthetic
 from umvs.train.config import STAGES
@@ -36,11 +37,22 @@ USER_DATA_MAX_SIZE = (640, 512)
 DEMO_PRESETS = {"default": ("default", "tiny_cpu"), "micro": ("micro", "micro")}
 
 
-def run(out_dir: Path, preset: str = "default", data: str | None = None, workers: int | None = None, address: str | None = None) -> dict:
-    """Run the demo; returns the pipeline's outcome plus ``table`` (the printed table)."""
+def run(
+    out_dir: Path,
+    preset: str = "default",
+    data: str | None = None,
+    workers: int | None = None,
+    address: str | None = None,
+    settings: Sequence[str] = (),
+) -> dict:
+    """Run the demo; returns the pipeline's outcome plus ``table`` (the printed table).
+    ``settings``: ``--set KEY=VALUE`` changes to the preset's pipeline config."""
     out_dir = Path(out_dir)
     synthetic_preset, pipeline_name = DEMO_PRESETS[preset]
     pipeline = load_pipeline_config(pipeline_name)
+    if settings:
+        pipeline = replace(pipeline, **parse_settings(list(settings)))
+        pipeline.stage_configs()  # every stage override checked now, naming its key
     if data is None:
         data_dir = out_dir / "data"
         summary = ensure_synthetic(synthetic.preset(synthetic_preset), data_dir)

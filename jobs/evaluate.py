@@ -16,14 +16,16 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from tqdm import tqdm
 
 from jobs.common import data_paths, job_parser, out_paths, pipeline_from_args, run_name, setup_logging, stage_config, tracking_uri
-from jobs.config import PipelineConfig
+from jobs.config import PipelineConfig, Resources
+from jobs.remote import run_calls
 from jobs.stage import record
 from umvs.config import from_dict, replace, to_dict
-from umvs.data.datasets import build_dataset
+from umvs.data.datasets import DatasetConfig, build_dataset
+from umvs.devices import worker_device
 from umvs.errors import UMVSError
+from umvs.eval.config import DTUMetricConfig, FusionConfig
 from umvs.eval.depth_metrics import depth_errors
 from umvs.eval.fusion import fuse_scene
 from umvs.eval.plots import depth_panel, plot_sparsification
@@ -35,28 +37,34 @@ from umvs.models.mc_dropout import mc_sample
 from umvs.models.outputs import at_scale
 from umvs.train.config import TrainConfig
 from umvs.train.loading import load_model
-from umvs.train.stages import GT_SCALE, make_task
+from umvs.train.ray_instance import placement
+from umvs.train.stages import GT_SCALE, make_task, to_device
 from umvs.train.tracking import MLflowTracker, closing_run, open_run
 
 log = logging.getLogger(__name__)
 
 
-def run(pipeline: PipelineConfig, models: dict[str, str], *, parent_run_id: str | None = None) -> dict:
+def run(pipeline: PipelineConfig, models: dict[str, str], *, parent_run_id: str | None = None, address: str | None = None) -> dict:
     """Evaluate every ``name -> checkpoint`` and return ``name -> metrics``."""
     results = {}
     for name, checkpoint in models.items():
-        results[name] = evaluate_model(pipeline, name, checkpoint, parent_run_id=parent_run_id)
+        results[name] = evaluate_model(pipeline, name, checkpoint, parent_run_id=parent_run_id, address=address)
     record(pipeline, "evaluate", results)
     return results
 
 
-def evaluate_model(pipeline: PipelineConfig, name: str, checkpoint: str, *, parent_run_id: str | None = None) -> dict:
-    """Predict, score, fuse and evaluate one model; returns its metrics."""
+def evaluate_model(
+    pipeline: PipelineConfig, name: str, checkpoint: str, *, parent_run_id: str | None = None, address: str | None = None
+) -> dict:
+    """Predict, score, fuse and evaluate one model; returns its metrics, with
+    ``placement`` (where each task ran). Prediction with MC sampling is one task per
+    scan with the ``evaluate`` step's CPUs and GPUs; fusion and the DTU metric one
+    task per scan with its CPUs; the driver only schedules, collects and logs."""
     started = time.perf_counter()
     paths = data_paths(pipeline)
     settings = pipeline.evaluate
-    loaded = load_model(checkpoint, tracking_uri=tracking_uri(pipeline))
-    model = loaded.model
+    uri = tracking_uri(pipeline)
+    loaded = load_model(checkpoint, tracking_uri=uri)  # here too: a bad checkpoint fails before any task starts
     train_config = replace(from_dict(TrainConfig, loaded.train_config), model={"name": loaded.name})  # the scales of the network loaded
     # the model's data settings (hypotheses, sizes), the pipeline's evaluation scans
     scans = stage_config(pipeline, "pretrain").data.test
@@ -73,9 +81,10 @@ def evaluate_model(pipeline: PipelineConfig, name: str, checkpoint: str, *, pare
     if settings.scans is not None:
         dataset_config = replace(dataset_config, scans=settings.scans)
     dataset = build_dataset(dataset_config)
-    task = make_task(train_config)
     predictions = out_paths(pipeline).predictions(name)
-    uri = tracking_uri(pipeline)
+    first_items: dict[str, int] = {}  # MC seeds: the view's index in the whole test set
+    for index, item in enumerate(dataset.items):
+        first_items.setdefault(item.scene, index)
     run_id = open_run(
         uri,
         pipeline.experiment,
@@ -86,10 +95,32 @@ def evaluate_model(pipeline: PipelineConfig, name: str, checkpoint: str, *, pare
         parent_run_id=parent_run_id,
     )
     tracker = MLflowTracker(uri, run_id)
+    resources = pipeline.resources_for("evaluate")
+    use_ray = bool(resources.workers)
     with closing_run(uri, run_id):
-        scored = predict_all(model, task, dataset, predictions, settings.mc_samples, tracker, name)
+        predict_calls = [
+            {
+                "checkpoint": checkpoint,
+                "tracking_uri": uri,
+                "dataset": to_dict(replace(dataset_config, scans=[scan], scan_list=None)),
+                "predictions": str(predictions),
+                "mc_samples": settings.mc_samples,
+                "gpus": resources.gpus,
+                "panel": index == 0,
+                "first_seed": first_items[scan],
+            }
+            for index, scan in enumerate(dataset.scans)
+        ]
+        per_scan = run_calls(
+            predict_scan, predict_calls, resources, use_ray=use_ray, what=f"predict {name}", field="resources.evaluate", address=address
+        )
+        scored = pool_scores(per_scan)
+        for scan_result in per_scan:
+            if scan_result["panel"] is not None:
+                tracker.log_image(scan_result["panel"], scan_result["panel_name"])
         metrics = summarise_depth(scored)
-        metrics.update(fuse_and_score(pipeline, dataset.scans, predictions, paths, tracker))
+        fused = fuse_and_score(pipeline, dataset.scans, predictions, paths, tracker, use_ray=use_ray, address=address)
+        metrics.update(fused["metrics"])
         if scored["errors"] and settings.mc_samples:
             curve = sparsification(np.concatenate(scored["errors"]), np.concatenate(scored["uncertainty"]))
             metrics["ause"] = float(curve["ause"])
@@ -99,35 +130,49 @@ def evaluate_model(pipeline: PipelineConfig, name: str, checkpoint: str, *, pare
                 )
                 tracker.log_artifact(plot, "plots")
         metrics["seconds"] = round(time.perf_counter() - started, 1)
+        placement = {"predict": [r["placement"] for r in per_scan], "fuse": fused["placement"]}
         tracker.log_metrics({k: v for k, v in metrics.items() if isinstance(v, (int, float))}, step=0)
         tracker.log_dict(metrics, "metrics.json")
+        tracker.log_dict(placement, "placement.json")
     metrics["run_id"] = run_id
     print(f"[evaluate] {name}: " + ", ".join(f"{k} {v:.4g}" for k, v in metrics.items() if isinstance(v, float)), flush=True)
-    return metrics
+    return {**metrics, "placement": placement}
 
 
 @torch.no_grad()
-def predict_all(model, task, dataset, predictions: Path, mc_samples: int, tracker, name: str) -> dict:
-    """Depth, confidence and U of every test view, written in the prediction layout;
-    returns the per-view depth errors and the pooled (error, U) pairs."""
-    scored: dict[str, list] = defaultdict(list)
-    for index in tqdm(range(len(dataset)), desc=f"predict {name}", unit="view"):
-        sample = dataset[index]
-        batch = torch.utils.data.default_collate([sample])
+def predict_scan(
+    checkpoint: str, tracking_uri: str, dataset: dict, predictions: str, mc_samples: int, gpus: float, panel: bool, first_seed: int
+) -> dict:
+    """One task: depth, confidence and U of every view of one scan, written in the
+    prediction layout; returns the per-view depth errors, the pooled (error, U)
+    pairs, the first view's depth panel (``panel``), and ``placement``. View ``i``'s
+    MC-Dropout passes are seeded ``first_seed + i``."""
+    device = worker_device(gpus, "an evaluation task")
+    loaded = load_model(checkpoint, tracking_uri=tracking_uri)
+    model = loaded.model.to(device).eval()
+    task = make_task(replace(from_dict(TrainConfig, loaded.train_config), model={"name": loaded.name}))
+    scan_set = build_dataset(from_dict(DatasetConfig, dataset))
+    scored: dict = defaultdict(list)
+    scored.update(panel=None, panel_name=None, placement=placement(device))
+    for index in range(len(scan_set)):
+        sample = scan_set[index]
+        batch = to_device(torch.utils.data.default_collate([sample]), device)
         out = task.predict(model, batch)
-        depth, confidence = out["depth"][0], out["confidence"][0]  # at the model's depth_scale
+        depth, confidence = out["depth"][0].float().cpu(), out["confidence"][0].float().cpu()  # at the model's depth_scale
         uncertainty = None
         if mc_samples:
-            result = mc_sample(model, batch["images"], batch["K"], batch["world_to_cam"], batch["depth_values"], T=mc_samples, seed=index)
-            uncertainty = result.uncertainty[0]
+            result = mc_sample(
+                model, batch["images"], batch["K"], batch["world_to_cam"], batch["depth_values"], T=mc_samples, seed=first_seed + index
+            )
+            uncertainty = result.uncertainty[0].float().cpu()
         scene, view = sample["scene"], int(sample["ref_view"])
-        write_depth_predictions(predictions, scene, view, depth, confidence, uncertainty)
+        write_depth_predictions(Path(predictions), scene, view, depth, confidence, uncertainty)
         if bool(sample.get("has_gt", False)):
             # scored at the ground truth's resolution (``depth_gt`` is at ¼)
             at_gt = at_scale({"depth": depth, "uncertainty": uncertainty}, task.depth_scale, GT_SCALE)
             depth, uncertainty = at_gt["depth"], at_gt["uncertainty"]
             gt, mask = sample["depth_gt"], sample["mask_gt"] > 0
-            interval = float(batch["depth_values"][0, 1] - batch["depth_values"][0, 0])
+            interval = float(sample["depth_values"][1] - sample["depth_values"][0])
             errors = depth_errors(depth, gt, mask, interval=interval)
             if errors["count"]:
                 scored["views"].append(errors)
@@ -135,11 +180,21 @@ def predict_all(model, task, dataset, predictions: Path, mc_samples: int, tracke
                 scored["errors"].append((depth - gt)[valid].abs().numpy())
                 if uncertainty is not None:
                     scored["uncertainty"].append(uncertainty[valid].numpy())
-            if index == 0:
+            if panel and index == 0:
                 reference = sample["images"][0].permute(1, 2, 0).numpy()
                 sigma = uncertainty.sqrt().numpy() if uncertainty is not None else None
-                tracker.log_image(depth_panel(reference, depth.numpy(), gt.numpy(), sigma, mask.numpy()), f"images/{scene}_{view:04d}.png")
-    return scored
+                scored["panel"] = depth_panel(reference, depth.numpy(), gt.numpy(), sigma, mask.numpy())
+                scored["panel_name"] = f"images/{scene}_{view:04d}.png"
+    return dict(scored)
+
+
+def pool_scores(per_scan: list[dict]) -> dict:
+    """The scans' per-view errors and (error, U) pairs, pooled in scan order."""
+    pooled: dict[str, list] = defaultdict(list)
+    for result in per_scan:
+        for key in ("views", "errors", "uncertainty"):
+            pooled[key].extend(result.get(key, []))
+    return pooled
 
 
 def summarise_depth(scored: dict) -> dict:
@@ -154,30 +209,63 @@ def summarise_depth(scored: dict) -> dict:
     return metrics
 
 
-def fuse_and_score(pipeline: PipelineConfig, scans, predictions: Path, paths, tracker) -> dict:
-    """Fuse every scan into a PLY; DTU metrics where the evaluation files exist."""
+def fuse_and_score(
+    pipeline: PipelineConfig, scans, predictions: Path, paths, tracker, *, use_ray: bool, address: str | None = None
+) -> dict:
+    """Fuse every scan into a PLY and score it where DTU's evaluation files exist:
+    one task per scan with the ``evaluate`` step's CPUs. Returns ``metrics`` and
+    ``placement``."""
+    resources = pipeline.resources_for("evaluate")
+    cpu_only = Resources(workers=resources.workers, gpus=0.0, cpus=resources.cpus)
+    calls = [
+        {
+            "test_root": str(paths.test_root),
+            "scan": scan,
+            "predictions": str(predictions),
+            "fusion": to_dict(pipeline.evaluate.fusion),
+            "eval_root": None if paths.eval_root is None else str(paths.eval_root),
+            "dtu": to_dict(pipeline.evaluate.dtu),
+        }
+        for scan in scans
+    ]
+    fused = run_calls(fuse_scan, calls, cpu_only, use_ray=use_ray, what="fuse", field="resources.evaluate", address=address)
     per_scan = defaultdict(list)
-    for scan in scans:
-        fused = fuse_scene(paths.test_root, scan, predictions, pipeline.evaluate.fusion)
-        per_scan["points"].append(fused["num_points"])
-        if fused["ply_path"] is not None:
-            tracker.log_artifact(fused["ply_path"], "point_clouds")
-        if paths.eval_root is not None and fused["num_points"]:
-            try:
-                scores = dtu_metrics(
-                    fused["points"], scan_number(scan), paths.eval_root, pipeline.evaluate.dtu, name=str(fused["ply_path"])
-                )
-            except UMVSError as exc:  # e.g. a poor model's few points all outside the observed volume
-                log.warning("no DTU metrics for %s: %s", scan, exc)
-                per_scan["unscored_scans"].append(scan)
-                continue
-            for key in ("accuracy", "completeness", "overall"):
-                per_scan[key].append(scores[key])
+    for scan, result in zip(scans, fused):
+        per_scan["points"].append(result["num_points"])
+        if result["ply_path"] is not None:
+            tracker.log_artifact(result["ply_path"], "point_clouds")
+        if result["unscored"]:
+            log.warning("no DTU metrics for %s: %s", scan, result["unscored"])
+            per_scan["unscored_scans"].append(scan)
+        for key, value in result["scores"].items():
+            per_scan[key].append(value)
     metrics = {"cloud/num_points": float(np.sum(per_scan["points"])), "cloud/unscored_scans": float(len(per_scan["unscored_scans"]))}
     for key in ("accuracy", "completeness", "overall"):
         if per_scan[key]:
             metrics[f"cloud/{key}"] = float(np.nanmean(per_scan[key]))
-    return metrics
+    return {"metrics": metrics, "placement": [result["placement"] for result in fused]}
+
+
+def fuse_scan(test_root: str, scan: str, predictions: str, fusion: dict, eval_root: str | None, dtu: dict) -> dict:
+    """One task: fuse one scan's predictions into its PLY, then DTU's accuracy /
+    completeness / overall where ``eval_root`` has the scan's files."""
+    fused = fuse_scene(Path(test_root), scan, Path(predictions), from_dict(FusionConfig, fusion))
+    result = {
+        "num_points": fused["num_points"],
+        "ply_path": None if fused["ply_path"] is None else str(fused["ply_path"]),
+        "scores": {},
+        "unscored": None,
+        "placement": placement(),
+    }
+    if eval_root is not None and fused["num_points"]:
+        try:
+            scores = dtu_metrics(
+                fused["points"], scan_number(scan), Path(eval_root), from_dict(DTUMetricConfig, dtu), name=str(fused["ply_path"])
+            )
+            result["scores"] = {key: scores[key] for key in ("accuracy", "completeness", "overall")}
+        except UMVSError as exc:  # e.g. a poor model's few points all outside the observed volume
+            result["unscored"] = str(exc)
+    return result
 
 
 def main(argv=None) -> int:
@@ -186,7 +274,7 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     setup_logging(args.verbose)
     models = dict(item.split("=", 1) for item in args.model)
-    run(pipeline_from_args(args), models)
+    run(pipeline_from_args(args), models, address=args.address)
     return 0
 
 

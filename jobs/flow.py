@@ -7,44 +7,77 @@ ray job submit --working-dir . -- python -m jobs.flow --config mvsnet_dtu
 from __future__ import annotations
 
 import sys
-
-import torch
+from pathlib import Path
 
 from jobs.common import data_paths, fixed_light, out_paths, run_main, stage_config, tracking_uri
 from jobs.config import PipelineConfig
+from jobs.remote import run_calls
 from jobs.stage import record, run_stage
-from umvs.config import replace
-from umvs.data.datasets import build_dataset
+from umvs.config import from_dict, replace, to_dict
+from umvs.data.datasets import DatasetConfig, build_dataset
+from umvs.devices import worker_device
 from umvs.io.flowcache import FlowCache
 from umvs.models.outputs import flow_scale
 from umvs.train.checkpoint import checkpoint_hash
-from umvs.train.flows import build_flow_cache
+from umvs.train.flows import build_flow_cache, write_flow_manifest
 from umvs.train.loading import load_model
+from umvs.train.ray_instance import placement
 
 
 def run(pipeline: PipelineConfig, *, parent_run_id: str | None = None, address: str | None = None) -> dict:
     outcome = run_stage(pipeline, "flow", parent_run_id=parent_run_id, address=address)
-    outcome["flow_cache"] = str(ensure_flow_cache(pipeline, outcome["checkpoint"]))
+    cache, where = ensure_flow_cache(pipeline, outcome["checkpoint"], address=address)
+    outcome["flow_cache"] = str(cache)
+    if where:
+        outcome["flow_cache_placement"] = where
     record(pipeline, "flow", outcome)
     return outcome
 
 
-def ensure_flow_cache(pipeline: PipelineConfig, checkpoint: str):
-    """Flows of every (reference, source) training pair, computed once per model."""
+def ensure_flow_cache(pipeline: PipelineConfig, checkpoint: str, *, address: str | None = None) -> tuple[Path, list[dict]]:
+    """Flows of every (reference, source) training pair, computed once per model: one
+    task per scene with the ``flow_cache`` step's resources (in this process with
+    ``workers: 0``). Returns the cache folder and where each task ran (none when the
+    cache was already complete)."""
     root = out_paths(pipeline).flow_cache
     model_hash = checkpoint_hash(checkpoint)
     cache = FlowCache(root)
     if (root / "manifest.json").is_file() and cache.manifest().get("model_hash") == model_hash:
-        return root
+        return root, []
     config = stage_config(pipeline, "pretrain")
-    train = replace(config.data.train, **fixed_light(data_paths(pipeline)))
-    flow_model = load_model(checkpoint, kind="flow", tracking_uri=tracking_uri(pipeline)).model
-    flow_model.to("cuda" if torch.cuda.is_available() else "cpu")
-    print(f"[flow] caching flows of every training pair into {root}", flush=True)
-    build_flow_cache(
-        flow_model, build_dataset(replace(train, load_gt=False)), str(root), flow_scale(config.model.name), model_hash=model_hash
+    train = replace(config.data.train, **fixed_light(data_paths(pipeline)), load_gt=False)
+    scenes = build_dataset(train).scans  # opens every scene here: a bad file fails before any task starts
+    resources = pipeline.resources_for("flow_cache")
+    scale = flow_scale(config.model.name)
+    print(f"[flow] caching flows of {len(scenes)} scene(s) into {root} ({resources.gpus:g} GPU, {resources.cpus:g} CPU a task)", flush=True)
+    calls = [
+        {
+            "checkpoint": checkpoint,
+            "tracking_uri": tracking_uri(pipeline),
+            "dataset": to_dict(replace(train, scans=[scene], scan_list=None)),
+            "root": str(root),
+            "scale": scale,
+            "model_hash": model_hash,
+            "gpus": resources.gpus,
+        }
+        for scene in scenes
+    ]
+    shards = run_calls(
+        cache_scene, calls, resources, use_ray=bool(resources.workers), what="flow cache", field="resources.flow_cache", address=address
     )
-    return root
+    write_flow_manifest(str(root), scale, model_hash, sum(s["pairs_written"] + s["pairs_skipped"] for s in shards))
+    return root, [shard["placement"] for shard in shards]
+
+
+def cache_scene(checkpoint: str, tracking_uri: str, dataset: dict, root: str, scale: float, model_hash: str, gpus: float) -> dict:
+    """One task: the flows of one scene's pairs into the cache (pairs already there
+    are kept); returns its summary and ``placement``."""
+    device = worker_device(gpus, "a flow-cache task")
+    flow_model = load_model(checkpoint, kind="flow", tracking_uri=tracking_uri).model.to(device)
+    summary = build_flow_cache(
+        flow_model, build_dataset(from_dict(DatasetConfig, dataset)), root, scale, model_hash=model_hash, progress=False, manifest=False
+    )
+    return {**summary, "placement": placement(device)}
 
 
 def main(argv=None) -> int:

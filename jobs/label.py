@@ -25,9 +25,13 @@ def run(
     model_run_id: str | None = None,
 ) -> dict:
     paths = data_paths(pipeline)
-    label = pipeline.label
+    label = pipeline.label_job_config()  # the label: section with the label step's resources
     started = time.perf_counter()
-    print(f"[label] T={label.T} MC-Dropout passes per view with {label.workers} actor(s) into {out_paths(pipeline).labels}", flush=True)
+    print(
+        f"[label] T={label.T} MC-Dropout passes per view with {label.workers} actor(s) "
+        f"({label.gpus_per_worker:g} GPU, {label.cpus_per_worker:g} CPU each) into {out_paths(pipeline).labels}",
+        flush=True,
+    )
     train = stage_config(pipeline, "pretrain").data.train
     overrides = {**fixed_light(paths), "scans": train.scans, "scan_list": train.scan_list}  # the scans post-training reads
     tracking = LabelTracking(
@@ -45,6 +49,7 @@ def run(
         "run_id": result.run_id,
         "seconds": round(time.perf_counter() - started, 1),
         "summary": result.summary(),
+        "placement": result.placement,
     }
     record(pipeline, "label", outcome)
     print(f"[label] done in {outcome['seconds']:.0f}s: {outcome['summary']}", flush=True)

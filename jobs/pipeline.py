@@ -78,7 +78,7 @@ def run_steps(pipeline: PipelineConfig, parent: str, address: str | None) -> dic
         steps["supervised"] = run_stage(pipeline, "supervised", parent_run_id=parent, address=address)
     if "evaluate" in wanted:
         models = {name: steps[name]["checkpoint"] for name in EVALUATED if name in steps}
-        steps["evaluate"] = evaluate.run(pipeline, models, parent_run_id=parent)
+        steps["evaluate"] = evaluate.run(pipeline, models, parent_run_id=parent, address=address)
     return steps
 
 

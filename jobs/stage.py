@@ -42,6 +42,7 @@ def run_stage(pipeline: PipelineConfig, stage: str, *, parent_run_id: str | None
         "metrics": {k: v for k, v in result.metrics.items() if isinstance(v, (int, float))},
         "seconds": round(time.perf_counter() - started, 1),
         "skipped": False,
+        "placement": result.metrics.get("placement"),
     }
     record(pipeline, stage, outcome)
     print(f"[{stage}] done in {outcome['seconds']:.0f}s: {summary_line(outcome['metrics'])}", flush=True)

@@ -16,15 +16,19 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import json
 import os
+import sys
 import time
 from typing import Any, Mapping, Sequence
 
 import numpy as np
 import torch
 
+from labeling.staging import stage_view
 from umvs.config import from_dict
 from umvs.data.datasets import DatasetConfig, MVSDataset
+from umvs.devices import worker_device
 from umvs.errors import ConfigError, DatasetFormatError
 from umvs.io.labelset import TENSOR_COLUMNS, SceneLabels
 from umvs.losses.self_training import SelfTrainingConfig, uncertainty_mask
@@ -122,7 +126,13 @@ class MCLabeler:
     ``__call__(batch)`` takes columns ``index``, ``scene``, ``ref_view``, ``view_seed``
     and returns one row per item: those, plus ``src_views (N, S)``, ``height``,
     ``width``, ``depth_min``, ``depth_max``, the maps as bytes, ``seconds``, ``worker``
-    (host:pid) and ``ready_at`` (when the worker finished loading).
+    (host:pid), ``ready_at`` (when the worker finished loading) and ``placement``
+    (JSON: node, assigned resources, device). With ``staging_root`` each view's maps
+    are written to that label set's staging area instead
+    (:func:`labeling.staging.stage_view`) and the rows carry no maps.
+
+    ``gpus``: the GPUs the scheduler gave this worker; it then computes on CUDA, and
+    fails with :class:`~umvs.devices.DeviceUnavailableError` where there is none.
     """
 
     def __init__(
@@ -132,17 +142,20 @@ class MCLabeler:
         state_dict: Mapping[str, torch.Tensor],
         dataset_config: Mapping,
         label_config: Mapping,
-        use_gpu: bool = False,
+        gpus: float = 0.0,
         threads: int = 1,
+        staging_root: str | None = None,
     ):
         torch.set_num_threads(max(1, int(threads)))
-        self.device = torch.device("cuda" if use_gpu else "cpu")
+        self.device = worker_device(gpus, "a labelling actor")
+        self.staging_root = staging_root
         model = build_model(model_name, dict(backbone_config))
         model.load_state_dict(state_dict, strict=True)
         self.model = model.eval().to(self.device)
         self.dataset = MVSDataset(from_dict(DatasetConfig, dict(dataset_config), prefix="dataset."))
         self.config = from_dict(LabelConfig, dict(label_config), prefix="label.")
         self.worker = f"{os.uname().nodename}:{os.getpid()}"
+        self.placement = json.dumps(_placement(self.device), sort_keys=True)
         self.ready_at = time.time()  # wall clock: when this worker could start labelling
 
     def __call__(self, batch: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
@@ -165,7 +178,7 @@ class MCLabeler:
         sample = self.dataset[index]
         maps = label_sample(self.model, sample, self.config, seed, self.device)
         height, width = maps["depth"].shape
-        return {
+        row = {
             "index": index,
             "scene": scene,
             "ref_view": ref_view,
@@ -177,11 +190,24 @@ class MCLabeler:
             "image_width": int(sample["images"].shape[-1]),
             "depth_min": float(sample["depth_values"][0]),
             "depth_max": float(sample["depth_values"][-1]),
-            **{name: np.ascontiguousarray(maps[name], dtype=TENSOR_COLUMNS[name]).tobytes() for name in MAP_COLUMNS},
-            "seconds": time.perf_counter() - started,
-            "worker": self.worker,
-            "ready_at": self.ready_at,
         }
+        arrays = {name: np.ascontiguousarray(maps[name], dtype=TENSOR_COLUMNS[name]) for name in MAP_COLUMNS}
+        if self.staging_root is not None:
+            stage_view(self.staging_root, scene, {**row, **arrays})
+        else:
+            row.update({name: array.tobytes() for name, array in arrays.items()})
+        row.update(seconds=time.perf_counter() - started, worker=self.worker, ready_at=self.ready_at, placement=self.placement)
+        return row
+
+
+def _placement(device: torch.device) -> dict[str, Any]:
+    """Where this worker runs (:func:`umvs.train.ray_instance.placement`); Ray is
+    asked only in a process that already imported it (an actor)."""
+    if "ray" not in sys.modules:
+        return {"node_id": None, "resources": {}, "host": os.uname().nodename, "pid": os.getpid(), "device": str(device)}
+    from umvs.train.ray_instance import placement
+
+    return placement(device)
 
 
 def _columns(rows: Sequence[Mapping[str, Any]]) -> dict[str, np.ndarray]:

@@ -1,6 +1,8 @@
 """The pseudo-labelling job (stage 2): Ray Data runs MC-Dropout over every
-``(scene, reference view)`` of a dataset and the driver commits the labels scene by
-scene into a Parquet label set (:mod:`umvs.io.labelset`).
+``(scene, reference view)`` of a dataset; the actors stage each view's labels in the
+label set, a worker writes each finished scene's Parquet file
+(:mod:`labeling.staging`), and the driver commits only the manifest, scene by scene
+(:mod:`umvs.io.labelset`). No label map passes through the driver.
 
 :func:`run_label_job` checks everything before any worker starts or any file is
 written (checkpoint loads strictly, dataset opens, the output folder is empty, new, or
@@ -20,6 +22,7 @@ from __future__ import annotations
 
 import collections
 import dataclasses
+import json
 import logging
 import os
 import sys
@@ -29,12 +32,14 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from labeling.compute import LabelConfig, MCLabeler, rows_to_scene_labels, split_rows, view_seed
+from labeling.compute import LabelConfig, MCLabeler, split_rows, view_seed
 from labeling.config import LabelJobConfig, LabelTracking
 from labeling.model import LabelModel, load_label_model, resolve_checkpoint
-from labeling.report import HISTOGRAM_EDGES, histogram_figure, map_images, total_histogram, uncertainty_histogram
+from labeling.report import HISTOGRAM_EDGES, histogram_figure, map_images, total_histogram
+from labeling.staging import clear_staging, finalize_scene
 from umvs.config import from_dict, to_dict
 from umvs.data.datasets import DTU_STANDARD_LIGHT, DatasetConfig, MVSDataset, dataset_summary
+from umvs.devices import expected_device_type
 from umvs.errors import ConfigError, DatasetFormatError
 from umvs.io import labelset
 from umvs.io.layouts import DTUTrainLayout, detect_layout
@@ -62,6 +67,8 @@ INHERITED_DATA_FIELDS = (
 #: Dataset fields that do not change any label's content (left out of the identity, so
 #: a label set can grow by scenes and follow its data to another folder).
 NON_CONTENT_DATA_FIELDS = ("root", "scans", "scan_list", "seed", "load_gt")
+#: Seconds for every actor of the pool to start (load model and data) before labelling.
+ACTOR_START_TIMEOUT_S = 600
 #: Exit status of the injected crash (``crash_after_scenes``).
 CRASH_EXIT_CODE = 17
 
@@ -89,6 +96,8 @@ class LabelJobResult:
             commit (→ what was wrong); removed and labelled again by this run.
         content_checksum: the set's checksum computed from its files after the run
             (:meth:`umvs.io.labelset.LabelSet.checksum`), not copied from the manifest.
+        placement: where each actor of this run ran, read inside it
+            (:func:`umvs.train.ray_instance.placement`: node, resources, device).
     """
 
     root: Path
@@ -106,6 +115,7 @@ class LabelJobResult:
     manifest: dict
     damaged: dict[str, str] = dataclasses.field(default_factory=dict)
     content_checksum: str | None = None
+    placement: list[dict] = dataclasses.field(default_factory=list)
 
     def summary(self) -> dict[str, Any]:
         """Plain figures for a CLI to print (no manifest)."""
@@ -191,7 +201,7 @@ def run_label_job(
     dataset_config = label_dataset_config(data, label_model, dataset_overrides)
     dataset = MVSDataset(dataset_config)  # raises naming a missing image / cam file
     dataset.check_images()  # an empty or odd-sized view fails here, not in an actor
-    identity = label_identity(label_model, dataset_config, label_config, device="cuda" if config.gpus_per_worker > 0 else "cpu")
+    identity = label_identity(label_model, dataset_config, label_config, device=expected_device_type(config.gpus_per_worker))
     root = Path(out).resolve()
     manifest = labelset.open_label_set(
         root,
@@ -338,6 +348,7 @@ class _Job:
         self.damaged = dict(damaged)
         self.views = 0
         self.workers: set[str] = set()
+        self.placements: dict[str, dict] = {}  # worker (host:pid) -> where it ran, read inside it
         self.wall_s = self.first_row_s = self.startup_s = 0.0
         self.tracker = None
         self.run_id: str | None = None
@@ -382,6 +393,10 @@ class _Job:
 
         workers, gpus_per_worker = config.workers, config.gpus_per_worker
         cpus = _cpus_per_worker(ray.cluster_resources(), workers, gpus_per_worker, config.cpus_per_worker, config.threads_per_worker)
+        ray_instance.check_fits("label.gpus_per_worker / cpus_per_worker", cpus, gpus_per_worker, "the labelling actors")
+        # each scene's file is written on a worker once its views are staged (I/O only: no CPU reserved)
+        finalize = ray.remote(finalize_scene).options(num_cpus=0, max_retries=3, name="umvs.label.finalize_scene")
+        write_args = (to_dict(self.label_config), self.label_model.checkpoint_hash, {})
         pending = set(self.pending_scenes)
         items = [
             {
@@ -398,8 +413,14 @@ class _Job:
         context.enable_progress_bars = False  # the job's own bar counts scenes
         original = context.raise_original_map_exception
         context.raise_original_map_exception = True  # an actor's UMVSError, not Ray's wrapper
+        wait = context.wait_for_min_actors_s
+        # every actor up (model loaded) before the first batch: the views spread over all
+        # of them, and a pool the cluster cannot place fails instead of waiting forever
+        context.wait_for_min_actors_s = ACTOR_START_TIMEOUT_S
         try:
-            pipeline = ray.data.from_items(items).map_batches(
+            # one block a call: Ray hands out blocks, so the calls spread over the actors
+            blocks = max(1, -(-len(items) // config.batch_size))
+            pipeline = ray.data.from_items(items, override_num_blocks=blocks).map_batches(
                 MCLabeler,
                 fn_constructor_kwargs={
                     "model_name": self.label_model.name,
@@ -407,8 +428,9 @@ class _Job:
                     "state_dict": self.label_model.state_dict,
                     "dataset_config": to_dict(self.dataset.config),
                     "label_config": to_dict(self.label_config),
-                    "use_gpu": gpus_per_worker > 0,
+                    "gpus": gpus_per_worker,
                     "threads": config.threads_per_worker,
+                    "staging_root": str(self.root),
                 },
                 compute=ray.data.ActorPoolStrategy(size=workers),
                 batch_size=config.batch_size,
@@ -419,6 +441,7 @@ class _Job:
         finally:
             context.enable_progress_bars = bars
             context.raise_original_map_exception = original
+            context.wait_for_min_actors_s = wait
         buffers: dict[str, dict[int, dict]] = collections.defaultdict(dict)
         started, started_clock = time.perf_counter(), time.time()
         ready_at = float("inf")
@@ -426,6 +449,16 @@ class _Job:
         with tqdm(
             total=total, initial=len(self.skipped), desc="label scenes", unit="scene", disable=not self.progress, file=sys.stderr
         ) as bar:
+            writes: dict[Any, tuple[str, list[dict]]] = {}  # finalize_scene task -> (scene, its rows)
+
+            def commit_written(timeout: float | None) -> None:
+                done, _ = ray.wait(list(writes), num_returns=len(writes) if timeout is None else 1, timeout=timeout)
+                for ref in done:
+                    scene, rows = writes.pop(ref)
+                    self._commit(scene, ray.get(ref), rows)
+                    self.wall_s = time.perf_counter() - started
+                    bar.update(1)
+
             try:
                 for batch in pipeline.iter_batches(batch_size=None, batch_format="numpy"):
                     if not self.first_row_s:
@@ -436,9 +469,23 @@ class _Job:
                         scene = str(row["scene"])
                         buffers[scene][int(row["ref_view"])] = row
                         if len(buffers[scene]) == self.expected[scene]:
-                            self._commit(scene, list(buffers.pop(scene).values()))
-                            self.wall_s = time.perf_counter() - started
-                            bar.update(1)
+                            rows = list(buffers.pop(scene).values())
+                            writes[finalize.remote(str(self.root), scene, sorted(int(r["ref_view"]) for r in rows), *write_args)] = (
+                                scene,
+                                rows,
+                            )
+                    if writes:
+                        commit_written(timeout=0)
+                if writes:
+                    commit_written(timeout=None)
+            except ray.exceptions.GetTimeoutError as exc:
+                if "starting actors" not in str(exc):
+                    raise
+                raise ConfigError(
+                    "label.workers / gpus_per_worker / cpus_per_worker",
+                    f"a pool the cluster can start within {ACTOR_START_TIMEOUT_S} s",
+                    f"{workers} actors x ({cpus:g} CPU + {gpus_per_worker:g} GPU) not all started",
+                ) from None
             except Exception as exc:
                 cause = ray_instance.project_error(exc)
                 if cause is not None and cause is not exc:
@@ -448,48 +495,43 @@ class _Job:
             incomplete = ", ".join(f"{s} ({len(rows)}/{self.expected[s]} views)" for s, rows in sorted(buffers.items()))
             raise DatasetFormatError(self.root, "every view of every scene labelled", found=f"incomplete scenes {incomplete}")
 
-    def _commit(self, scene: str, rows: list[dict]) -> None:
-        labels = rows_to_scene_labels(scene, rows, self.label_config, self.label_model.checkpoint_hash)
+    def _commit(self, scene: str, written: dict, rows: list[dict]) -> None:
+        """Record a scene whose file a worker wrote (``written``: its record and
+        figures, from :func:`labeling.staging.finalize_scene`)."""
         seconds = float(sum(float(row["seconds"]) for row in rows))
         workers = sorted({str(row["worker"]) for row in rows})
         image_size = (int(rows[0]["image_height"]), int(rows[0]["image_width"]))
-        self.manifest = labelset.commit_scene(
+        record = written["record"]
+        self.manifest = labelset.record_scene(
             self.root,
             self.manifest,
-            labels,
+            scene,
+            record,
             compute_s=seconds,
             workers=workers,
             image_size=list(image_size),
-            depth_scale=labels.height / image_size[0],
-            u_hist=uncertainty_histogram(labels.uncertainty),
+            depth_scale=record["height"] / image_size[0],
             committed_at=time.time(),
         )
         self.labelled.append(scene)
-        self.views += len(labels)
+        self.views += int(record["rows"])
         self.workers.update(workers)
-        self._log_scene(labels, seconds)
+        for row in rows:
+            self.placements.setdefault(str(row["worker"]), json.loads(str(row["placement"])))
+        self._log_scene(scene, written["stats"], seconds)
         if self.crash_after_scenes is not None and len(self.labelled) >= self.crash_after_scenes:
             sys.stdout.flush()
             sys.stderr.flush()
             os._exit(CRASH_EXIT_CODE)  # a real abrupt exit: no cleanup, no atexit, like a kill
 
-    def _log_scene(self, labels: labelset.SceneLabels, seconds: float) -> None:
+    def _log_scene(self, scene: str, stats: dict[str, float], seconds: float) -> None:
         if self.tracker is None:
             return
-        finite = np.isfinite(labels.uncertainty)
         step = len(self.manifest["scenes"])
-        self.tracker.log_metrics(
-            {
-                "scene_compute_s": seconds,
-                "scene_views": len(labels),
-                "scene_s_per_view": seconds / max(len(labels), 1),
-                "scene_mean_uncertainty": float(labels.uncertainty[finite].mean()) if finite.any() else float("nan"),
-                "scene_certain_fraction": float(labels.certain_mask.mean()),
-                "scene_mean_aleatoric_var": float(labels.aleatoric_var.mean()),
-            },
-            step=step,
-        )
-        if len(self.labelled) <= self.sample_images:
+        views = max(int(stats["scene_views"]), 1)
+        self.tracker.log_metrics({"scene_compute_s": seconds, "scene_s_per_view": seconds / views, **stats}, step=step)
+        if len(self.labelled) <= self.sample_images:  # read back from the file a worker wrote
+            labels = labelset.read_scene(self.root, scene, verify_sha256=self.manifest["scenes"][scene]["sha256"])
             row = labels.row(int(labels.ref_view[0]))
             images = map_images(row["depth"], row["uncertainty"], row["certain_mask"], (row["depth_min"], row["depth_max"]))
             for name, image in images.items():
@@ -501,12 +543,14 @@ class _Job:
         expected = self.manifest.get("expected_scenes", {})
         self.manifest["complete"] = all(scene in self.manifest["scenes"] for scene in expected)
         labelset.write_manifest(self.root, self.manifest)
+        clear_staging(self.root)
         self.manifest = labelset.read_manifest(self.root)
         checksum = labelset.LabelSet(self.root).checksum()  # raises if a file changed during the run
         views_per_s = self.views / self.wall_s if self.wall_s > 0 else 0.0
         steady_s = self.wall_s - self.startup_s
         steady = self.views / steady_s if self.views and steady_s > 0 else 0.0
         if self.tracker is not None:
+            self.tracker.log_dict({"actors": [self.placements[w] for w in sorted(self.placements)]}, "placement.json")
             counts = total_histogram(self.manifest["scenes"])
             self.tracker.log_metrics(
                 {
@@ -554,6 +598,7 @@ class _Job:
             manifest=self.manifest,
             damaged=dict(self.damaged),
             content_checksum=checksum,
+            placement=[self.placements[worker] for worker in sorted(self.placements)],
         )
 
 
@@ -564,6 +609,8 @@ def _clean_partial(root: Path, manifest: dict) -> tuple[dict, dict[str, str]]:
     """Drop what a killed run left, and the files of recorded scenes that are not the
     ones committed (forgetting their records); returns the manifest and those damaged
     scenes with what was wrong. Records from before SHA-256s were kept gain one."""
+    if clear_staging(root):
+        log.info("label set %s: removed the staged views of a stopped run", root)
     damaged = labelset.check_committed(root, manifest)
     committed = set(manifest["scenes"]) - set(damaged)
     for scene, problem in damaged.items():

@@ -17,6 +17,13 @@ REPO = Path(__file__).resolve().parents[1]
 
 #: Object store of the test session's Ray: small, the tests move little data.
 RAY_OBJECT_STORE_BYTES = 200 * 1024**2
+#: Logical GPUs (declared, not present) of the session's Ray and of each node of its
+#: cluster: the GPU paths are scheduled as on a GPU cluster. In the cluster they run
+#: on the CPU (``UMVS_LOGICAL_GPUS=1`` in the nodes' environment); in the session's
+#: Ray, a worker given one fails as on a GPU node without CUDA.
+LOGICAL_GPUS = 1
+#: GPUs the chain asks for per training worker, labelling actor and task.
+CHAIN_GPUS = 0.5
 
 #: Helper modules the tests import by name (pythonpath = ["tests"]). --doctest-modules
 #: would otherwise import each a second time, as ``tests.<name>``; they hold no doctests.
@@ -53,7 +60,9 @@ def ray_session():
     from umvs.train import ray_instance
 
     if not ray.is_initialized():  # private: its own temp folder and token
-        ray_instance.start_private(num_cpus=2, object_store_memory=RAY_OBJECT_STORE_BYTES, include_dashboard=False, log_to_driver=False)
+        ray_instance.start_private(
+            num_cpus=2, num_gpus=LOGICAL_GPUS, object_store_memory=RAY_OBJECT_STORE_BYTES, include_dashboard=False, log_to_driver=False
+        )
     yield ray
     ray.shutdown()
 
@@ -70,9 +79,11 @@ def micro_data(tmp_path_factory):
 
 @pytest.fixture(scope="session")
 def chain(cluster, tmp_path_factory):
-    """``umvs demo --preset micro`` submitted once to the session's two-node cluster
-    through the Jobs API: every step of ``jobs/configs/micro.yaml`` (2 Ray Train
-    workers per stage, one per node; labels on 2 Ray Data actors) on its own micro
+    """``umvs demo --preset micro --set gpus_per_worker=0.5`` submitted once to the
+    session's two-node cluster through the Jobs API: every step of
+    ``jobs/configs/micro.yaml`` with half a (logical) GPU and one CPU per worker,
+    actor and task (2 Ray Train workers per stage, one per node; labels on 2 Ray Data
+    actors; flow cache, prediction and fusion one task per scan) on its own micro
     dataset. The pipeline's outcome (``pipeline.json``: ``steps`` with each step's
     ``checkpoint``, ``run_id``, ``metrics``, the label step's ``label_set``, the flow
     step's ``flow_cache``; ``evaluation``, ``tracking_uri``, ``parent_run_id``), plus
@@ -90,7 +101,7 @@ def chain(cluster, tmp_path_factory):
     started_at = time.time()
     job = submit(
         cluster.dashboard_url,
-        ["python", "-m", "jobs.cli", "demo", "--preset", "micro", "--out", str(root)],
+        ["python", "-m", "jobs.cli", "demo", "--preset", "micro", "--out", str(root), "--set", f"gpus_per_worker={CHAIN_GPUS}"],
         working_dir=str(REPO),
         token=cluster.token,
         timeout_s=900,
@@ -105,12 +116,15 @@ def chain(cluster, tmp_path_factory):
 @pytest.fixture(scope="session")
 def cluster(tmp_path_factory):
     """A local two-node cluster (a head and a worker node with resource ``node_b``,
-    each its own ``ray start`` on loopback), started once and stopped at the end.
+    each its own ``ray start`` on loopback, each with :data:`LOGICAL_GPUS` logical
+    GPUs), started once and stopped at the end.
     Tests talk to it through driver subprocesses and the Jobs API only: the test
     process may hold the session's other Ray."""
     from cluster.local import LocalCluster
+    from umvs.devices import LOGICAL_GPUS_ENV
 
-    with LocalCluster(tmp_path_factory.mktemp("cluster")) as running:
+    root = tmp_path_factory.mktemp("cluster")
+    with LocalCluster(root, num_gpus_head=LOGICAL_GPUS, num_gpus_worker=LOGICAL_GPUS, env={LOGICAL_GPUS_ENV: "1"}) as running:
         yield running
 
 

@@ -34,6 +34,7 @@ from labeling import (
     view_seed,
 )
 from labeling.model import parse_run_spec
+from labeling.staging import STAGING_DIR
 from umvs.config import to_dict
 from umvs.data.datasets import DatasetConfig, MVSDataset
 from umvs.data.labels import WithPseudoLabels
@@ -142,6 +143,16 @@ def test_job_writes_one_parquet_file_per_scene_readable_by_plain_pyarrow(uninter
     assert labelset.LabelSet(root).verify() == {s: manifest["scenes"][s]["checksum"] for s in SCENES}
 
 
+def test_scene_files_are_written_on_workers_not_by_the_driver(uninterrupted):
+    driver = f"{os.uname().nodename}:{os.getpid()}"
+    writers = {scene: record["written_by"] for scene, record in uninterrupted.manifest["scenes"].items()}
+    assert set(writers) == set(SCENES) and driver not in writers.values()
+    assert not (uninterrupted.root / STAGING_DIR).exists()  # the staged views are gone once committed
+    actors = {record["pid"] for record in uninterrupted.placement}
+    assert len(actors) == 2 and os.getpid() not in actors
+    assert all(record["resources"] == {"CPU": 1.0} and record["node_id"] for record in uninterrupted.placement)
+
+
 def test_labels_equal_the_mc_sampler_run_directly(uninterrupted, data, checkpoint):
     model = build_model("mvsnet", MVSNetConfig(num_depths=NUM_DEPTHS))
     model.load_state_dict(torch.load(checkpoint, weights_only=True)["model"])
@@ -194,9 +205,11 @@ def test_killed_job_resumes_with_every_view_once_and_identical_content(ray_sessi
     (done,) = first["scenes"]
     pending = [s for s in SCENES if s != done]
     # debris of a harder kill: a half-written temp file, and a whole file never recorded
+    # (a worker may also have written a pending scene's file, or staged some of its views)
     temp = labelset.scene_dir(out, pending[0]) / ".part-0.deadbeef.tmp.parquet"
-    temp.parent.mkdir()
+    temp.parent.mkdir(exist_ok=True)
     temp.write_bytes(b"half a file")
+    shutil.rmtree(labelset.scene_dir(out, pending[1]), ignore_errors=True)
     shutil.copytree(labelset.scene_dir(out, done), labelset.scene_dir(out, pending[1]))
     done_bytes = labelset.scene_file(out, done).read_bytes()
 
@@ -205,7 +218,7 @@ def test_killed_job_resumes_with_every_view_once_and_identical_content(ray_sessi
     assert resumed.skipped == [done] and sorted(resumed.labelled) == pending
     assert resumed.views == len(pending) * VIEWS_PER_SCENE
     assert labelset.scene_file(out, done).read_bytes() == done_bytes  # committed scene untouched
-    assert not temp.exists()
+    assert not temp.exists() and not (out / STAGING_DIR).exists()
     table = pq.read_table(out)  # the whole set, plain pyarrow
     pairs = collections.Counter(zip(table["scene"].to_pylist(), table["ref_view"].to_pylist()))
     assert pairs == collections.Counter({(s, v): 1 for s in SCENES for v in range(VIEWS_PER_SCENE)})

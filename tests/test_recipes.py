@@ -17,7 +17,7 @@ import yaml
 
 from jobs import pipeline as pipeline_job
 from jobs.common import flow_cache_changes, stage_config
-from jobs.config import CONFIG_DIR, PipelineConfig, load_pipeline_config
+from jobs.config import CONFIG_DIR, PipelineConfig, Resources, load_pipeline_config
 from jobs.stage import run_stage
 from umvs.config import from_dict, to_dict
 from umvs.data.datasets import DTU_LISTS, build_dataset
@@ -59,7 +59,7 @@ def micro_recipe(path: Path, backbone: str, data: Path, out: Path) -> dict:
         val_list=str(out / "test.txt"),
         test_list=str(out / "test.txt"),
         stages=stages,
-        label={**(recipe.get("label") or {}), "T": 2, "workers": 1},
+        label={**(recipe.get("label") or {}), "T": 2},  # one actor: resources.label.workers follows workers: 0
         # MC-Dropout's U for AUSE once per backbone (the session chain has it too)
         evaluate={
             "num_views": 3,
@@ -144,6 +144,10 @@ def test_a_scan_list_naming_a_missing_scan_names_the_list(micro_data, tmp_path):
         ({"stages": {"posttrain": {"schedule": {"epochs": "two"}}}}, "stages.posttrain.schedule.epochs"),
         ({"label": {"cascade": "stage2"}}, "label.cascade"),
         ({"label": {"cascade": "stage1"}}, "label.cascade"),  # MVSNet has no later stages
+        ({"label": {"workers": 4}}, "label.workers"),  # resources live under resources:
+        ({"stages": {"pretrain": {"runtime": {"gpus_per_worker": 1.0}}}}, "stages.pretrain.runtime.gpus_per_worker"),
+        ({"resources": {"label": {"gpus": -1}}}, "resources.label.gpus"),
+        ({"resources": {"evaluat": {"gpus": 1}}}, "resources.evaluat"),
         ({"steps": ["label", "posttrain"]}, "steps"),  # no pretrain to label with
         ({"steps": ["pretrain", "evaluate"]}, "steps"),  # L_fc without the flow step
         ({"stages": {"posttrain": {"model": {"name": "casmvsnet"}}}}, "stages.posttrain.model.name"),
@@ -159,6 +163,27 @@ def test_a_config_is_checked_whole_when_it_is_read(change, field, tmp_path):
     with pytest.raises(ConfigError) as error:
         load_pipeline_config(path)
     assert error.value.field == field and str(path) in str(error.value)
+
+
+def test_one_place_sets_every_steps_resources_with_per_step_overrides(micro_data):
+    pipeline = from_dict(
+        PipelineConfig,
+        {
+            "preset": "tiny_cpu",
+            "data": str(micro_data),
+            "workers": 4,
+            "gpus_per_worker": 1.0,
+            "cpus_per_worker": 4.0,
+            "resources": {"label": {"workers": 8}, "evaluate": {"gpus": 0.0, "cpus": 2.0}, "posttrain": {"workers": 2}},
+        },
+    )
+    runtime = stage_config(pipeline, "pretrain").runtime
+    assert (runtime.workers, runtime.gpus_per_worker, runtime.cpus_per_worker) == (4, 1.0, 4.0)
+    assert stage_config(pipeline, "posttrain").runtime.workers == 2
+    label = pipeline.label_job_config()
+    assert (label.workers, label.gpus_per_worker, label.cpus_per_worker) == (8, 1.0, 4.0)
+    assert pipeline.resources_for("evaluate") == Resources(workers=4, gpus=0.0, cpus=2.0)
+    assert pipeline.resources_for("flow_cache") == Resources(workers=4, gpus=1.0, cpus=4.0)
 
 
 def test_lambda_fc_zero_trains_without_the_flow_step():

@@ -75,6 +75,9 @@ def test_pretrain_with_on_the_fly_flows_and_mlflow(pretrained):
     assert result.metrics["ddp/params_in_sync"] == 1.0
     assert np.isfinite(result.metrics["train/fc/total"])  # L_fc ran, with RGB2Flow's flows
     assert "val/mean_abs" in result.metrics
+    # where each Ray Train worker ran, read inside it: two processes, 1 CPU each
+    workers = result.metrics["placement"]
+    assert len({w["pid"] for w in workers}) == 2 and all(w["resources"] == {"CPU": 1.0} and w["device"] == "cpu" for w in workers)
 
     client = MlflowClient(config.runtime.mlflow_uri)
     run = client.get_run(result.run_id)

@@ -10,9 +10,11 @@ name: casmvsnet-dtu
 workers: 4
 gpus_per_worker: 1.0
 cpus_per_worker: 4.0
+# Those are the resources of every step: each training worker, labelling actor,
+# flow-cache task and evaluation task asks for 1 GPU + 4 CPUs (fusion: the CPUs).
+# Change one step under resources:, e.g.  resources: {label: {workers: 8}}
 label:
   T: 20
-  workers: 4
 evaluate:
   num_views: 5
   mc_samples: 20

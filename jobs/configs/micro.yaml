@@ -30,7 +30,6 @@ stages:
     model: {mvsnet: {num_depths: 16}}
 label:
   T: 4
-  workers: 2
 evaluate:
   num_views: 3
   mc_samples: 4

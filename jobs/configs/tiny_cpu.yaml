@@ -20,7 +20,6 @@ stages:
     schedule: {epochs: 3}
 label:
   T: 20
-  workers: 2
 evaluate:
   num_views: 3
   mc_samples: 20

@@ -688,10 +688,18 @@ def commit_scene(root: str | os.PathLike, manifest: dict[str, Any], labels: Scen
     """Write ``labels``' file atomically, then record it in the manifest (rewritten
     atomically); ``extra`` goes into the scene's record (e.g. timing). Returns the
     updated manifest."""
-    record = write_scene(root, labels)
-    record.update(json.loads(json.dumps(extra, default=str)))
+    return record_scene(root, manifest, labels.scene, write_scene(root, labels), **extra)
+
+
+def record_scene(
+    root: str | os.PathLike, manifest: Mapping[str, Any], scene: str, record: Mapping[str, Any], **extra: Any
+) -> dict[str, Any]:
+    """Record a scene file already in place (``record`` from :func:`write_scene`, on
+    any process) in the manifest, rewritten atomically; ``extra`` goes into the
+    record. Returns the updated manifest."""
+    record = {**record, **json.loads(json.dumps(extra, default=str))}
     manifest = dict(manifest)
-    manifest["scenes"] = {**manifest["scenes"], labels.scene: record}
+    manifest["scenes"] = {**manifest["scenes"], scene: record}
     write_manifest(root, manifest)
     return read_manifest(root)
 

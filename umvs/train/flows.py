@@ -42,10 +42,14 @@ def downscale_flow(flow: torch.Tensor, scale: float) -> torch.Tensor:
     return flow[:, :, ::step, ::step] * scale
 
 
-def build_flow_cache(flow_model: PWCLite, dataset, root: str, scale: float, *, model_hash: str = "", progress: bool = True) -> dict:
+def build_flow_cache(
+    flow_model: PWCLite, dataset, root: str, scale: float, *, model_hash: str = "", progress: bool = True, manifest: bool = True
+) -> dict:
     """Estimate and store the flows of every (reference, source) pair of ``dataset``
     (an :class:`~umvs.data.datasets.MVSDataset`); pairs already cached are skipped, so
-    an interrupted build resumes. Returns a summary (pairs written, skipped, seconds)."""
+    an interrupted build resumes. Returns a summary (pairs written, skipped, seconds).
+    ``manifest=False``: one shard of a cache built by several workers; the caller
+    writes the manifest once every shard is done."""
     cache = FlowCache(root)
     started = time.perf_counter()
     written = skipped = 0
@@ -65,6 +69,12 @@ def build_flow_cache(flow_model: PWCLite, dataset, root: str, scale: float, *, m
             else:
                 skipped += 1
     summary = {"pairs_written": written, "pairs_skipped": skipped, "seconds": round(time.perf_counter() - started, 3)}
-    cache.write_manifest(scale=scale, dtype="float16", model_hash=model_hash, pairs=written + skipped)
+    if manifest:
+        write_flow_manifest(root, scale, model_hash, written + skipped)
     log.info("flow cache %s: %s", root, summary)
     return summary
+
+
+def write_flow_manifest(root: str, scale: float, model_hash: str, pairs: int) -> None:
+    """Mark the flow cache at ``root`` complete: ``pairs`` flows of model ``model_hash``."""
+    FlowCache(root).write_manifest(scale=scale, dtype="float16", model_hash=model_hash, pairs=pairs)

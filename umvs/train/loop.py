@@ -8,6 +8,7 @@ scheduler, epoch, step and config.
 
 from __future__ import annotations
 
+import json
 import logging
 import os
 import random
@@ -64,6 +65,8 @@ def run_training(config: TrainConfig, runtime: LocalRuntime, tracker: NullTracke
             start_epoch, global_step = state["epoch"] + 1, state["step"]
             log.info("rank %d resumed from %s at epoch %d, step %d", runtime.rank, folder, start_epoch, global_step)
     model = runtime.prepare_model(model, find_unused_parameters=task.find_unused_parameters)
+    placement = runtime.placements(device)  # where every worker runs, read inside each (a collective)
+    tracker.log_dict({"workers": placement}, "placement.json")
 
     train_set = task.train_dataset()
     loader = runtime.loader(
@@ -86,8 +89,10 @@ def run_training(config: TrainConfig, runtime: LocalRuntime, tracker: NullTracke
         metrics.update(epoch=epoch, step=global_step, lr=optimizer.param_groups[0]["lr"])
         metrics["ddp/params_in_sync"] = float(runtime.params_in_sync(model))  # a collective: every rank
         tracker.log_metrics({f"epoch/{k}": v for k, v in metrics.items() if k not in ("epoch", "step")}, step=epoch)
-        report_epoch(runtime, tracker, metrics, model, optimizer, scheduler, scaler, epoch, global_step, config, task.network_spec(model))
-    return metrics
+        report_epoch(
+            runtime, tracker, metrics, model, optimizer, scheduler, scaler, epoch, global_step, config, task.network_spec(model), placement
+        )
+    return {**metrics, "placement": placement}
 
 
 def train_epoch(
@@ -171,9 +176,21 @@ def validate(task: Task, model, dataset, config: TrainConfig, device, tracker, e
 
 
 def report_epoch(
-    runtime, tracker, metrics, model, optimizer, scheduler, scaler, epoch, step, config: TrainConfig, network: dict | None = None
+    runtime,
+    tracker,
+    metrics,
+    model,
+    optimizer,
+    scheduler,
+    scaler,
+    epoch,
+    step,
+    config: TrainConfig,
+    network: dict | None = None,
+    placement: list[dict] | None = None,
 ) -> None:
-    """Rank 0 writes the checkpoint and logs it; every rank calls ``report`` (a barrier)."""
+    """Rank 0 writes the checkpoint and logs it; every rank calls ``report`` (a
+    barrier). Rank 0's report also carries ``placement`` (JSON) to the driver."""
     scalar_metrics = {k: v for k, v in metrics.items() if isinstance(v, (int, float))}
     if runtime.rank != 0:
         runtime.report(scalar_metrics, None, epoch)
@@ -192,7 +209,7 @@ def report_epoch(
             network=network,
         )
         tracker.log_artifact(Path(folder) / CHECKPOINT_FILE, "checkpoint")
-        runtime.report(scalar_metrics, Path(folder), epoch)
+        runtime.report({**scalar_metrics, "placement": json.dumps(placement or [])}, Path(folder), epoch)
 
 
 def maybe_crash(config: TrainConfig, runtime, global_step: int) -> None:

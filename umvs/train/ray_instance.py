@@ -30,7 +30,7 @@ import tempfile
 from pathlib import Path
 from typing import Any, Iterator
 
-from umvs.errors import UMVSError
+from umvs.errors import ConfigError, UMVSError
 
 log = logging.getLogger(__name__)
 
@@ -153,6 +153,35 @@ def project_error(exc: BaseException) -> UMVSError | None:
             stack += [getattr(current, "cause", None), getattr(current, "controller_failure", None), current.__cause__, current.__context__]
             stack += list((getattr(current, "worker_failures", None) or {}).values())
     return None
+
+
+def placement(device: Any = None) -> dict[str, Any]:
+    """Where the calling worker, actor or task runs, read from inside it: its node id,
+    the resources Ray assigned to it (``{"CPU": 1.0, "GPU": 0.5}``), host, pid and the
+    torch device it computes on. Outside Ray: node ``None``, no resources."""
+    record: dict[str, Any] = {"node_id": None, "resources": {}, "host": socket.gethostname(), "pid": os.getpid()}
+    import ray
+
+    if ray.is_initialized():
+        context = ray.get_runtime_context()
+        record["node_id"] = context.get_node_id()
+        if context.worker.mode == ray.WORKER_MODE:  # a driver has no assigned resources
+            record["resources"] = {name: float(amount) for name, amount in sorted(context.get_assigned_resources().items())}
+    record["device"] = None if device is None else str(device)
+    return record
+
+
+def check_fits(field: str, cpus: float, gpus: float, what: str) -> None:
+    """Raise :class:`~umvs.errors.ConfigError` naming ``field`` when no node of the
+    connected cluster has ``cpus`` CPUs and ``gpus`` GPUs in all (a request Ray would
+    wait for forever); a fit on some node is left to Ray's scheduler."""
+    import ray
+
+    nodes = [node.get("Resources", {}) for node in ray.nodes() if node.get("Alive")]
+    if any(float(r.get("CPU", 0.0)) >= cpus and float(r.get("GPU", 0.0)) >= gpus for r in nodes):
+        return
+    have = "; ".join(f"{r.get('CPU', 0.0):g} CPU + {r.get('GPU', 0.0):g} GPU" for r in nodes) or "no live nodes"
+    raise ConfigError(field, f"what one node of the cluster has ({have})", f"{cpus:g} CPU + {gpus:g} GPU per worker of {what}")
 
 
 def foreign_env_removed(env: dict[str, str]) -> dict[str, str]:

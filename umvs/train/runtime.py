@@ -9,13 +9,16 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import logging
+import os
 import shutil
+import socket
 from pathlib import Path
 from typing import Iterator
 
 import torch
 from torch.utils.data import DataLoader, Dataset, DistributedSampler, RandomSampler
 
+from umvs.devices import worker_device
 from umvs.errors import DatasetFormatError
 from umvs.train.checkpoint import (
     CHECKPOINT_FILE,
@@ -72,11 +75,15 @@ class LocalRuntime:
     def params_in_sync(self, model: torch.nn.Module) -> bool:
         return True
 
+    def placements(self, device: torch.device) -> list[dict]:
+        """Where every worker runs (:func:`umvs.train.ray_instance.placement`), rank order."""
+        return [{"node_id": None, "resources": {}, "host": socket.gethostname(), "pid": os.getpid(), "device": str(device)}]
+
 
 class RayRuntime(LocalRuntime):
     """A Ray Train worker (``TorchTrainer``'s ``train_loop_per_worker``)."""
 
-    def __init__(self):
+    def __init__(self, gpus: float = 0.0):
         import ray.train
         import ray.train.torch
 
@@ -84,7 +91,8 @@ class RayRuntime(LocalRuntime):
         context = ray.train.get_context()
         self.rank = context.get_world_rank()
         self.world_size = context.get_world_size()
-        self.device = ray.train.torch.get_device()
+        device = worker_device(gpus, f"Ray Train worker {self.rank}")  # raises where GPUs were given but CUDA is missing
+        self.device = ray.train.torch.get_device() if device.type == "cuda" else device
 
     @contextlib.contextmanager
     def latest_checkpoint(self) -> Iterator[Path | None]:
@@ -104,7 +112,19 @@ class RayRuntime(LocalRuntime):
 
         # Stages whose loss leaves a head unused (the supervised reference ignores the
         # aleatoric head) need DDP's extra autograd traversal.
-        return ray.train.torch.prepare_model(model, parallel_strategy_kwargs={"find_unused_parameters": find_unused_parameters})
+        return ray.train.torch.prepare_model(
+            model, move_to_device=self.device, parallel_strategy_kwargs={"find_unused_parameters": find_unused_parameters}
+        )
+
+    def placements(self, device: torch.device) -> list[dict]:
+        from umvs.train.ray_instance import placement
+
+        here = placement(device)
+        if self.world_size == 1 or not torch.distributed.is_initialized():
+            return [here]
+        gathered: list = [None] * self.world_size
+        torch.distributed.all_gather_object(gathered, here)  # a collective: every rank
+        return gathered
 
     def loader(self, dataset: Dataset, batch_size: int, shuffle: bool, seed: int, workers: int = 0) -> DataLoader:
         sampler: DistributedSampler = DistributedSampler(

@@ -9,12 +9,14 @@ continue from the last checkpoint in the same MLflow run.
 from __future__ import annotations
 
 import dataclasses
+import json
 import logging
 import os
 from pathlib import Path
 from typing import Any, Mapping
 
 from umvs.config import from_dict, to_dict
+from umvs.devices import expected_device_type
 from umvs.errors import MissingFileError, UMVSError
 from umvs.train import ray_instance
 from umvs.train.config import TrainConfig
@@ -163,10 +165,14 @@ def _train_ray(config: TrainConfig, run_id: str | None, address: str | None) -> 
     resources = {"CPU": config.runtime.cpus_per_worker}
     if use_gpu:
         resources["GPU"] = config.runtime.gpus_per_worker
+    ray_instance.check_fits(
+        "runtime.gpus_per_worker / cpus_per_worker", resources["CPU"], resources.get("GPU", 0.0), f"stage {config.stage}"
+    )
     trainer = TorchTrainer(
         _worker_entry,
         train_loop_config={"config": to_dict(config), "run_id": run_id},
-        torch_config=TorchConfig(backend=None),  # NCCL with GPUs, gloo without
+        # NCCL on CUDA, gloo on CPU (logical GPUs included: umvs.devices)
+        torch_config=TorchConfig(backend="nccl" if expected_device_type(config.runtime.gpus_per_worker) == "cuda" else "gloo"),
         scaling_config=ray.train.ScalingConfig(num_workers=config.runtime.workers, use_gpu=use_gpu, resources_per_worker=resources),
         run_config=ray.train.RunConfig(
             name=config.runtime.name,
@@ -183,7 +189,10 @@ def _train_ray(config: TrainConfig, run_id: str | None, address: str | None) -> 
             raise
         raise cause from None
     checkpoint = Path(result.checkpoint.path) if result.checkpoint is not None else None
-    return TrainResult(dict(result.metrics or {}), checkpoint, run_id, config)
+    metrics = dict(result.metrics or {})
+    if isinstance(metrics.get("placement"), str):  # rank 0's report: where every worker ran
+        metrics["placement"] = json.loads(metrics["placement"])
+    return TrainResult(metrics, checkpoint, run_id, config)
 
 
 def _worker_entry(loop_config: dict) -> None:
@@ -191,7 +200,7 @@ def _worker_entry(loop_config: dict) -> None:
     from umvs.train.runtime import RayRuntime
 
     config = from_dict(TrainConfig, loop_config["config"])
-    runtime = RayRuntime()
+    runtime = RayRuntime(config.runtime.gpus_per_worker)
     run_id = loop_config.get("run_id")
     uri = config.runtime.mlflow_uri
     tracker = MLflowTracker(uri, run_id) if (run_id and uri and runtime.rank == 0) else NullTracker()
