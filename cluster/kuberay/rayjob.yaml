@@ -52,12 +52,29 @@ spec:
           containers:
             - name: ray-head
               image: umvs:0.1.0-gpu
+              # The MLflow tracking server starts before Ray (KubeRay runs these args, then `&&`
+              # its own `ray start`): cluster/tracking_server.py, its SQLite store on the pod's disk
+              # (mount a volume at /home/ray/umvs-tracking to keep runs across pod restarts), its
+              # artifacts on the shared volume. Every pod reaches it at the head Service's port 5000
+              # (MLFLOW_TRACKING_URI below); it has no authentication: nothing outside the cluster
+              # can reach it. 0.0.0.0 is intended: inside the pod, so that the head Service routes to it.
+              args:
+                - >-
+                  python -m cluster.tracking_server start --host 0.0.0.0 --port 5000 --root /home/ray/umvs-tracking
+                  --artifact-root /shared/umvs/mlartifacts --allowed-hosts "${UMVS_RAY_CLUSTER}-head-svc*,localhost:*,127.0.0.1:*"
+              env:
+                # The cluster's tracking server (on the head, port 5000) for every job and worker.
+                - name: UMVS_RAY_CLUSTER
+                  valueFrom: {fieldRef: {fieldPath: "metadata.labels['ray.io/cluster']"}}
+                - name: MLFLOW_TRACKING_URI
+                  value: "http://$(UMVS_RAY_CLUSTER)-head-svc:5000"
               resources:
                 limits: {cpu: "8", memory: 32Gi}
                 requests: {cpu: "8", memory: 32Gi}
               ports:
                 - {containerPort: 6379, name: gcs-server}
                 - {containerPort: 8265, name: dashboard}
+                - {containerPort: 5000, name: mlflow}
               volumeMounts:
                 - {name: shared, mountPath: /shared}
                 - {name: data, mountPath: /data, readOnly: true}
@@ -78,6 +95,12 @@ spec:
             containers:
               - name: ray-worker
                 image: umvs:0.1.0-gpu
+                env:
+                  # The cluster's tracking server (on the head, port 5000) for every job and worker.
+                  - name: UMVS_RAY_CLUSTER
+                    valueFrom: {fieldRef: {fieldPath: "metadata.labels['ray.io/cluster']"}}
+                  - name: MLFLOW_TRACKING_URI
+                    value: "http://$(UMVS_RAY_CLUSTER)-head-svc:5000"
                 # 4 GPUs of the 2080Ti class per pod: the paper's set-up.
                 resources:
                   limits: {cpu: "32", memory: 128Gi, nvidia.com/gpu: 4}

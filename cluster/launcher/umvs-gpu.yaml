@@ -109,10 +109,21 @@ worker_setup_commands: []
 # The dashboard (Jobs API) binds the head's loopback only; reach it through
 # `ray dashboard` (an SSH tunnel). The GCS port 6379 and the object manager port 8076
 # are for the nodes of the cluster; keep them inside its security group.
+#
+# The MLflow tracking server starts on the head before Ray (cluster/tracking_server.py:
+# `mlflow server` of the .venv, waited for until it answers), bound to the head's private
+# address, port 5000: its SQLite store on the head's disk (~/umvs-tracking), artifacts on
+# the shared storage (/shared/umvs/mlartifacts, or an object-store URI). Every node's Ray
+# gets its URI as MLFLOW_TRACKING_URI, so every job and worker logs there. The server has
+# no authentication: keep port 5000 inside the security group too; reach its UI through
+# an SSH tunnel (ssh -L 5000:HEAD_PRIVATE_IP:5000 ubuntu@HEAD).
 head_start_ray_commands:
-  - export PATH="$HOME/umvs/.venv/bin:$PATH"; ray stop
+  - export PATH="$HOME/umvs/.venv/bin:$PATH"; ray stop; python -m cluster.tracking_server stop --root ~/umvs-tracking
   - >-
     export PATH="$HOME/umvs/.venv/bin:$PATH"; ulimit -n 65536;
+    MLFLOW_TRACKING_URI="$(python -m cluster.tracking_server start --root ~/umvs-tracking
+    --artifact-root /shared/umvs/mlartifacts --host "$(hostname -I | cut -d' ' -f1)" --port 5000)" &&
+    export MLFLOW_TRACKING_URI &&
     ray start --head --port=6379 --object-manager-port=8076
     --autoscaling-config=~/ray_bootstrap_config.yaml
     --dashboard-host=127.0.0.1 --dashboard-port=8265
@@ -122,5 +133,6 @@ worker_start_ray_commands:
   - export PATH="$HOME/umvs/.venv/bin:$PATH"; ray stop
   - >-
     export PATH="$HOME/umvs/.venv/bin:$PATH"; ulimit -n 65536;
+    export MLFLOW_TRACKING_URI="$(python -m cluster.tracking_server uri --host $RAY_HEAD_IP --port 5000)";
     ray start --address=$RAY_HEAD_IP:6379 --object-manager-port=8076
     --disable-usage-stats
