@@ -4,6 +4,7 @@ at 160x128 and at 640x512. Prints one JSON line.
 
     python bench/label_throughput.py --quick        # about 2-3 minutes on 2 CPU cores
     python bench/label_throughput.py                # the fuller figures (T = 20, 48 planes)
+    python bench/label_throughput.py --quick --cluster   # on a local head + worker cluster
 
 Per resolution, over the same synthetic views (test layout, MVSNet with random
 weights -- throughput does not depend on them):
@@ -18,6 +19,10 @@ weights -- throughput does not depend on them):
   the Parquet commits); ``steady_views_per_s`` = views / (wall - start-up), start-up
   ending when the first actor has loaded model and data. ``call_s`` is the whole
   call (also the driver's checks: strict checkpoint load, dataset scan, hashing).
+
+With ``--cluster`` the Ray configs run on a local two-node cluster (one CPU a node:
+``ray_1x1`` and ``ray_2x1``, one actor a node), as a driver that only commits the
+manifest: the actors stage the views and a worker writes each scene's file.
 
 Ratios: ``ray_vs_plain`` -- Ray configs over the plain loop with the same total
 threads (target >= 0.9 at steady state); ``actors_2_vs_1`` -- 2 actors of 1 thread
@@ -55,6 +60,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--sizes", nargs="*", default=None, help="subset of 160x128 640x512")
     parser.add_argument("--work", default=None, help="folder for data and label sets (default: a temp folder)")
     parser.add_argument("--batch-size", type=int, default=None, help="items per actor call (default: per resolution, see QUICK)")
+    parser.add_argument("--cluster", action="store_true", help="run the Ray configs on a local head + worker cluster (1 CPU a node)")
     parser.add_argument(
         "--omp-wait-policy",
         default="PASSIVE",
@@ -74,7 +80,16 @@ def main(argv: list[str] | None = None) -> int:
     settings = QUICK if args.quick else FULL
     sizes = args.sizes or list(settings)
     work = Path(args.work or tempfile.mkdtemp(prefix="umvs-bench-label-"))
-    ray.init(num_cpus=threads, include_dashboard=False, log_to_driver=False, object_store_memory=256 * 1024**2)
+    cluster = None
+    if args.cluster:
+        from cluster.local import LocalCluster
+
+        cluster = LocalCluster(work / "cluster", num_cpus_head=1, num_cpus_worker=1, include_dashboard=False).start()
+        os.environ.update(cluster.driver_env())
+        ray.init(address=cluster.address, log_to_driver=False)
+        threads = 2
+    else:
+        ray.init(num_cpus=threads, include_dashboard=False, log_to_driver=False, object_store_memory=256 * 1024**2)
     figures = {
         "bench": "labeling",
         "quick": bool(args.quick),
@@ -85,19 +100,33 @@ def main(argv: list[str] | None = None) -> int:
         "torch": torch.__version__,
         "ray": ray.__version__,
         "sizes": {},
+        "cluster": bool(args.cluster),
     }
     try:
         for size in sizes:
             *shape, batch_size = settings[size]
-            figures["sizes"][size] = bench_size(work / size, *shape, threads=threads, batch_size=args.batch_size or batch_size)
+            figures["sizes"][size] = bench_size(
+                work / size, *shape, threads=threads, batch_size=args.batch_size or batch_size, one_cpu_nodes=cluster is not None
+            )
     finally:
         ray.shutdown()
+        if cluster is not None:
+            cluster.stop()
     print(json.dumps(figures, sort_keys=True))
     return 0
 
 
 def bench_size(
-    folder: Path, width: int, height: int, num_depths: int, T: int, views: int, scenes: int, threads: int, batch_size: int | None = None
+    folder: Path,
+    width: int,
+    height: int,
+    num_depths: int,
+    T: int,
+    views: int,
+    scenes: int,
+    threads: int,
+    batch_size: int | None = None,
+    one_cpu_nodes: bool = False,
 ) -> dict:
     data, checkpoint = make_inputs(folder, width, height, num_depths, views, scenes)
     out = {
@@ -112,7 +141,8 @@ def bench_size(
         key = f"plain_{count}t"
         out[key] = plain_loop(data, checkpoint, num_depths, T, count)
         print(f"{width}x{height} {key}: {out[key]}", file=sys.stderr)
-    for actors, actor_threads in dict.fromkeys(((1, 1), (1, threads), (threads, 1))):
+    configs = ((1, 1), (threads, 1)) if one_cpu_nodes else ((1, 1), (1, threads), (threads, 1))  # an actor fits one node
+    for actors, actor_threads in dict.fromkeys(configs):
         key = f"ray_{actors}x{actor_threads}"
         out[key] = ray_job(data, checkpoint, num_depths, T, actors, actor_threads, folder / f"labels_{actors}x{actor_threads}", batch_size)
         print(f"{width}x{height} {key}: {out[key]}", file=sys.stderr)

@@ -307,6 +307,26 @@ class LocalCluster:
         self.record_path.unlink(missing_ok=True)
         return ended
 
+    def kill_worker_node(self) -> list[int]:
+        """Kill the worker node as a lost machine dies: SIGKILL to its raylet and every
+        other process of its ``ray start`` (Ray workers included), no shutdown. For
+        fault tests; :meth:`restart_worker_node` brings it back. Returns the pids."""
+        session = self.sessions.get("worker")
+        if self.temp_dir is None or session is None:
+            raise UMVSError("the local cluster has no running worker node to kill")
+        procs = [p for p in _cluster_processes({session}, str(self.temp_dir)) if _session_of(p) == session]
+        _signal_all(procs, signal.SIGKILL)
+        _wait_gone(procs, 5.0)
+        return sorted(p.pid for p in procs)
+
+    def restart_worker_node(self) -> None:
+        """Start the worker node again (a new node, on fresh ports) after
+        :meth:`kill_worker_node`; returns once both nodes are alive."""
+        fresh = [f"worker-{name}" for name in _NODE_PORTS]
+        self.ports.update(zip(fresh, _free_ports(len(fresh)), strict=True))
+        self._ray_start("worker", self._worker_args())
+        self.nodes(want=2, timeout_s=self.start_timeout_s)
+
     def processes(self) -> list[int]:
         """Pids of this cluster's live processes, its tracking server's included (none
         after :meth:`stop`)."""
@@ -568,6 +588,13 @@ def _end_processes(sessions: set[int], marker: str, grace_s: float) -> int:
     _signal_all(stragglers, signal.SIGKILL)
     _wait_gone(stragglers, 2.0)
     return len(procs) + len(stragglers)
+
+
+def _session_of(proc) -> int | None:
+    try:
+        return os.getsid(proc.pid)
+    except OSError:
+        return None
 
 
 def _signal_all(procs, signum: int) -> None:

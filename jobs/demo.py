@@ -23,6 +23,7 @@ from jobs.config import load_pipeline_config, parse_settings
 from umvs.config import replace, to_dict
 from umvs.data import synthetic
 from umvs.train.config import STAGES
+from umvs.train.tracking import viewing_hint
 
 #: The file ``synthetic.generate`` writes beside the layouts, with its config inside.
 SUMMARY_FILE = "synthetic.json"
@@ -74,7 +75,7 @@ def run(
     print(table)
     print()
     print(f"demo finished in {outcome['seconds']:.0f}s. Compare the runs in MLflow:")
-    print(f"  mlflow ui --backend-store-uri {outcome['tracking_uri']} --host 127.0.0.1")
+    print(f"  {viewing_hint(outcome['tracking_uri'])}")
     return {**outcome, "table": table}
 
 

@@ -26,7 +26,7 @@ from jobs.common import (
 )
 from jobs.config import PipelineConfig
 from jobs.stage import run_stage
-from umvs.train.tracking import closing_run, open_run
+from umvs.train.tracking import closing_run, open_run, viewing_hint
 
 #: Rows of the final table: the model of each step that is evaluated.
 EVALUATED = {"pretrain": "after pre-training (L'_ssp)", "posttrain": "after post-training (U-MVS)", "supervised": "supervised reference"}
@@ -124,7 +124,7 @@ def main(argv=None) -> int:
     pipeline = pipeline_from_args(args)
     outcome = run(pipeline, address=args.address)
     print(final_table(outcome))
-    print(f"pipeline finished in {outcome['seconds']:.0f}s; compare runs with: mlflow ui --backend-store-uri {outcome['tracking_uri']}")
+    print(f"pipeline finished in {outcome['seconds']:.0f}s; compare runs with: {viewing_hint(outcome['tracking_uri'])}")
     return 0
 
 

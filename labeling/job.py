@@ -69,6 +69,11 @@ INHERITED_DATA_FIELDS = (
 NON_CONTENT_DATA_FIELDS = ("root", "scans", "scan_list", "seed", "load_gt")
 #: Seconds for every actor of the pool to start (load model and data) before labelling.
 ACTOR_START_TIMEOUT_S = 600
+#: Calls queued at one actor. Ray Data prefers the actor beside a call's input block,
+#: and every block is made on the driver's node: with more than one call in flight the
+#: actor on that node would take the calls of the others. (A call is one block of
+#: ``batch_size`` views, seconds of work: the wait for the next one is small.)
+MAX_CALLS_IN_FLIGHT = 1
 #: Exit status of the injected crash (``crash_after_scenes``).
 CRASH_EXIT_CODE = 17
 
@@ -432,7 +437,7 @@ class _Job:
                     "threads": config.threads_per_worker,
                     "staging_root": str(self.root),
                 },
-                compute=ray.data.ActorPoolStrategy(size=workers),
+                compute=ray.data.ActorPoolStrategy(size=workers, max_tasks_in_flight_per_actor=MAX_CALLS_IN_FLIGHT),
                 batch_size=config.batch_size,
                 batch_format="numpy",
                 num_cpus=cpus,

@@ -12,6 +12,10 @@ from pathlib import Path
 
 import pytest
 
+# MLflow's telemetry thread, where its endpoint does not answer, deletes a variable
+# from os.environ while a request may be reading it: off before anything imports mlflow.
+os.environ.setdefault("MLFLOW_DISABLE_TELEMETRY", "true")
+
 #: The repository: the working folder a submitted job uploads.
 REPO = Path(__file__).resolve().parents[1]
 
@@ -89,7 +93,7 @@ def chain(cluster, tmp_path_factory):
     step's ``flow_cache``; ``evaluation``, ``tracking_uri``, ``parent_run_id``), plus
     ``table`` (the final table), ``root`` (the demo's folder), ``printed`` (the job's
     log), ``job`` (what :func:`cluster.submit.submit` returned), ``started_at`` and
-    ``finished_at`` (epoch seconds)."""
+    ``finished_at`` (epoch seconds), ``nodes`` (the cluster's node ids it ran on)."""
     import io
     import json
 
@@ -98,6 +102,7 @@ def chain(cluster, tmp_path_factory):
 
     root = tmp_path_factory.mktemp("chain") / "demo"
     log = io.StringIO()
+    nodes = sorted(node["node_id"] for node in cluster.nodes(want=2))  # a node-loss test replaces one later
     started_at = time.time()
     job = submit(
         cluster.dashboard_url,
@@ -109,7 +114,7 @@ def chain(cluster, tmp_path_factory):
     )
     assert job["status"] == "SUCCEEDED", job["logs_tail"]
     outcome = json.loads((root / "pipeline" / "pipeline.json").read_text())
-    times = {"started_at": started_at, "finished_at": time.time()}
+    times = {"started_at": started_at, "finished_at": time.time(), "nodes": nodes}
     return {**outcome, **times, "table": final_table(outcome), "root": root, "printed": log.getvalue(), "job": job}
 
 
@@ -117,14 +122,17 @@ def chain(cluster, tmp_path_factory):
 def cluster(tmp_path_factory):
     """A local two-node cluster (a head and a worker node with resource ``node_b``,
     each its own ``ray start`` on loopback, each with :data:`LOGICAL_GPUS` logical
-    GPUs), started once and stopped at the end.
+    GPUs) and its MLflow tracking server, which every job finds through the nodes'
+    ``MLFLOW_TRACKING_URI``; started once and stopped at the end.
     Tests talk to it through driver subprocesses and the Jobs API only: the test
     process may hold the session's other Ray."""
     from cluster.local import LocalCluster
     from umvs.devices import LOGICAL_GPUS_ENV
 
     root = tmp_path_factory.mktemp("cluster")
-    with LocalCluster(root, num_gpus_head=LOGICAL_GPUS, num_gpus_worker=LOGICAL_GPUS, env={LOGICAL_GPUS_ENV: "1"}) as running:
+    with LocalCluster(
+        root, num_gpus_head=LOGICAL_GPUS, num_gpus_worker=LOGICAL_GPUS, env={LOGICAL_GPUS_ENV: "1"}, tracking_server=True
+    ) as running:
         yield running
 
 

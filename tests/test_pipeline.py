@@ -56,7 +56,7 @@ def test_two_pipelines_on_one_machine_at_once_both_finish(request, tmp_path):
         assert chain["finished_at"] > started_at and finished_at > chain["started_at"]
 
 
-def test_demo_micro_runs_the_whole_chain_on_two_nodes(chain, ray_session, capsys):
+def test_demo_micro_runs_the_whole_chain_on_two_nodes(chain, cluster, ray_session, capsys):
     steps = chain["steps"]
     assert set(steps) == {"flow", "pretrain", "label", "posttrain", "supervised", "evaluate"}
     for name in ("flow", "pretrain", "posttrain", "supervised"):
@@ -66,7 +66,9 @@ def test_demo_micro_runs_the_whole_chain_on_two_nodes(chain, ray_session, capsys
     assert table[0].split()[:3] == ["model", "depth", "MAE"]
     rows = {line.split("  ")[0].strip() for line in table[1:]}
     assert rows == {"after pre-training (L'_ssp)", "after post-training (U-MVS)", "supervised reference"}
-    assert chain["table"] in chain["printed"] and "mlflow ui --backend-store-uri sqlite:///" in chain["printed"]
+    # the runs went to the cluster's tracking server, found through the cluster
+    assert chain["tracking_uri"].startswith("http://127.0.0.1:") and chain["tracking_uri"] == cluster.tracking_uri
+    assert chain["table"] in chain["printed"] and f"open {chain['tracking_uri']}" in chain["printed"]
 
     for name in ("pretrain", "posttrain", "supervised"):
         metrics = chain["evaluation"][name]

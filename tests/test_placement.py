@@ -37,8 +37,8 @@ def chain_placements(chain) -> dict[str, tuple[list[dict], dict]]:
     return found
 
 
-def test_every_step_ran_with_its_resources_on_both_nodes(chain, cluster):
-    nodes = {node["node_id"] for node in cluster.nodes(want=2)}
+def test_every_step_ran_with_its_resources_on_both_nodes(chain):
+    nodes = set(chain["nodes"])
     placements = chain_placements(chain)
     assert {"flow", "pretrain", "posttrain", "flow_cache", "label"} <= set(placements)
     assert any(step.startswith("evaluate") for step in placements)

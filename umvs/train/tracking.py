@@ -112,6 +112,13 @@ def check_tracking_server(tracking_uri: str, timeout_s: float = PROBE_TIMEOUT_S)
         raise TrackingUnavailableError(tracking_uri, f"no answer from {url} within {timeout_s:g} s ({reason})") from None
 
 
+def viewing_hint(tracking_uri: str) -> str:
+    """How a user opens the runs of ``tracking_uri`` in MLflow's UI."""
+    if is_remote(tracking_uri):
+        return f"open {tracking_uri} in a browser (the tracking server's UI)"
+    return f"mlflow ui --backend-store-uri {tracking_uri} --host 127.0.0.1"
+
+
 def local_tracking_uri(folder: str | os.PathLike) -> str:
     """``sqlite:////abs/folder/mlflow.db`` — absolute, so Ray workers (which chdir)
     reach the same store."""
