@@ -34,7 +34,7 @@ import time
 from pathlib import Path
 
 from cluster.address import AUTH_MODE_ENV, TOKEN_ENV, TOKEN_PATH_ENV, ClusterAuthError, ClusterUnreachableError, check_address
-from cluster.tracking_server import TrackingServer
+from cluster.tracking_server import TrackingServer, refuse_running_record
 from umvs.errors import ConfigError, MissingFileError, UMVSError
 
 logger = logging.getLogger(__name__)
@@ -438,19 +438,15 @@ class LocalCluster:
         atomic_write_text(self.record_path, json.dumps(record, indent=2, sort_keys=True) + "\n")
 
     def _refuse_running_record(self) -> None:
-        if not self.record_path.is_file():
-            return
-        try:
-            previous = LocalCluster.load(self.root_dir)
-        except UMVSError:
-            self.record_path.unlink(missing_ok=True)
-            return
-        if previous.processes():
-            raise UMVSError(
+        refuse_running_record(
+            self.record_path,
+            lambda: LocalCluster.load(self.root_dir),
+            lambda previous: UMVSError(
                 f"{self.record_path}: a cluster started from this root still runs at {previous.address}; "
                 f"run `python -m cluster.local down --root {self.root_dir}` first"
-            )
-        previous.stop()  # a stale record: clean its temp folder
+            ),
+            clean_stale=lambda previous: previous.stop(),  # its temp folder too
+        )
 
     # -- starting ----------------------------------------------------------------------
 

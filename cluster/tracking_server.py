@@ -38,6 +38,7 @@ import time
 import urllib.error
 import urllib.request
 from pathlib import Path
+from typing import Any, Callable
 
 from umvs.errors import ConfigError, MissingFileError, UMVSError
 
@@ -341,19 +342,14 @@ class TrackingServer:
             self.record_path.unlink(missing_ok=True)
 
     def _refuse_running_record(self) -> None:
-        if not self.record_path.is_file():
-            return
-        try:
-            previous = TrackingServer.load(self.root)
-        except UMVSError:
-            self.record_path.unlink(missing_ok=True)
-            return
-        if previous.processes():
-            raise TrackingServerError(
+        refuse_running_record(
+            self.record_path,
+            lambda: TrackingServer.load(self.root),
+            lambda previous: TrackingServerError(
                 f"{self.record_path}: a tracking server on this store still runs at {previous.uri}; "
                 f"run `python -m cluster.tracking_server stop --root {self.root}` first"
-            )
-        self.record_path.unlink(missing_ok=True)
+            ),
+        )
 
     # -- helpers -----------------------------------------------------------------------
 
@@ -508,3 +504,26 @@ def _run(args: argparse.Namespace) -> int:
 
 if __name__ == "__main__":
     sys.exit(main())
+
+
+def refuse_running_record(
+    record_path: Path,
+    load: Callable[[], Any],
+    running_error: Callable[[Any], Exception],
+    clean_stale: Callable[[Any], Any] | None = None,
+) -> None:
+    """Before a start: raise ``running_error(previous)`` when what the record at
+    ``record_path`` describes (``load()``) still has live processes; else remove the
+    stale record (``clean_stale(previous)`` where given: it removes the record too)."""
+    if not record_path.is_file():
+        return
+    try:
+        previous = load()
+    except UMVSError:
+        record_path.unlink(missing_ok=True)
+        return
+    if previous.processes():
+        raise running_error(previous)
+    if clean_stale is not None:
+        clean_stale(previous)
+    record_path.unlink(missing_ok=True)
