@@ -158,6 +158,48 @@ def test_radius_downsampling_is_dtus_greedy_thinning():
     assert len(downsample(dense, 0.2, "none")) == len(dense)
 
 
+def _sequential_thinning(points, radius, seed):
+    """DTU's reducePts as written: one point at a time, in the seeded random order."""
+    order = np.random.default_rng(seed).permutation(len(points))
+    tree = cKDTree(points)
+    alive = np.ones(len(points), dtype=bool)
+    kept = []
+    for index in order:
+        if alive[index]:
+            kept.append(index)
+            alive[tree.query_ball_point(points[index], radius)] = False
+    return np.sort(kept)
+
+
+@pytest.mark.parametrize("batches", ["one", "many"])
+def test_thinning_equals_the_sequential_visit(batches, monkeypatch):
+    from umvs.eval import pointcloud
+
+    if batches == "many":  # tiny budgets: the batched path, with the kept-point queries
+        monkeypatch.setattr(pointcloud, "_THIN_PROBE", 64)
+        monkeypatch.setattr(pointcloud, "_THIN_PAIR_BUDGET", 256)
+        monkeypatch.setattr(pointcloud, "_THIN_QUERY_CHUNK", 100)
+    rng = np.random.default_rng(4)
+    clouds = {
+        "uniform": rng.uniform(0, 2.0, (3000, 3)),
+        "clustered": np.repeat(rng.uniform(0, 3.0, (400, 3)), 6, axis=0) + rng.normal(0, 0.01, (2400, 3)),
+        "line": np.stack([np.linspace(0, 3.0, 2000), np.zeros(2000), np.zeros(2000)], axis=1),
+    }
+    for name, cloud in clouds.items():
+        for seed in (0, 1):
+            expected = _sequential_thinning(cloud, 0.2, seed)
+            np.testing.assert_array_equal(pointcloud._radius_thinning(cloud, 0.2, seed), expected, err_msg=name)
+
+
+def test_nearest_distances_keep_the_query_order():
+    rng = np.random.default_rng(2)
+    query, reference = rng.uniform(0, 10, (500, 3)), rng.uniform(0, 10, (300, 3))
+    brute = np.linalg.norm(query[:, None] - reference[None], axis=2).min(axis=1)
+    np.testing.assert_allclose(nearest_distances(query, reference), brute, rtol=1e-12)
+    bounded = nearest_distances(query, reference, max_dist=0.5)
+    np.testing.assert_array_equal(np.isinf(bounded), brute >= 0.5)
+
+
 def test_sparse_clouds_are_not_thinned(eval_root):
     # a cloud already sparser than 0.2 is left alone by either method
     cloud = _grid() + [0, 0, 1.0]

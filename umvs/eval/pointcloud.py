@@ -19,7 +19,9 @@ What DTU's evaluation (the official MATLAB code and its Python ports) computes:
 4. **Overall** = (accuracy + completeness) / 2.
 
 Nearest neighbours come from scipy's ``cKDTree``: exact, and it stops searching at
-``max_dist``.
+``max_dist``; queries go in a spatial order. The thinning is DTU's greedy one, exactly,
+computed in rounds over the pairs of points closer than ``downsample_density``
+(:func:`_radius_thinning`); a seed makes it repeatable.
 
 Example:
     >>> import numpy as np
@@ -35,7 +37,6 @@ import os
 from typing import Any
 
 import numpy as np
-import open3d as o3d
 from scipy.spatial import cKDTree
 
 from umvs.errors import ConfigError, DatasetFormatError, ShapeError, UMVSError
@@ -63,8 +64,17 @@ __all__ = [
     "nearest_distances",
 ]
 
-#: Points of the cloud queried per batch while thinning (bounds the neighbour lists in memory).
-_THIN_BATCH = 65536
+#: Thinning batches (see :func:`_radius_thinning`): the points whose pairs size the first
+#: batch, the pairs a batch's survivors may have (2^22 pairs: 64 MB as scipy returns
+#: them), how much and how far a batch may grow.
+_THIN_PROBE = 1 << 14
+_THIN_PAIR_BUDGET = 1 << 22
+_THIN_GROWTH = 64
+_THIN_MAX_BATCH = 1 << 22
+#: Points queried at once against the points kept so far.
+_THIN_QUERY_CHUNK = 1 << 18
+#: Grid cells along the longest side of the box that orders nearest-neighbour queries.
+_ORDER_CELLS = 1024
 
 
 def dtu_metrics(
@@ -94,7 +104,6 @@ def dtu_metrics(
         UMVSError: an empty cloud, or one with no point in the observation mask.
         MissingFileError / DatasetFormatError: the evaluation files.
     """
-    estimated = _check_points(points, name)
     number = scan if isinstance(scan, int) else scan_number(scan)
     layout = DTUEvalLayout(eval_root)
     obs = read_obs_mask(layout.obs_mask(number))
@@ -102,7 +111,40 @@ def dtu_metrics(
     stl = read_stl(layout.stl(number)).astype(np.float64)
     if len(stl) == 0:
         raise DatasetFormatError(layout.stl(number), "at least one stl point", found="0 points")
-    return _metrics(estimated, obs, plane, stl, config, name)
+    estimated = _check_points(points, name)
+    counts = {"num_points": len(estimated), "num_stl_points": len(stl)}
+    thinned = downsample(estimated, config.downsample_density, config.downsample, config.seed)
+    del estimated  # each big array goes as soon as it is used: the peak is the stl and its tree
+    in_mask = _spatially_ordered(thinned[obs.contains(thinned)])
+    if len(in_mask) == 0:
+        low, high = obs.bounds
+        raise UMVSError(
+            f"{name}: none of its {len(thinned)} points lies in the observation mask "
+            f"(bounds {low.round(1).tolist()} .. {high.round(1).tolist()}); is the cloud in the scan's world frame?"
+        )
+    counts.update(num_points_downsampled=len(thinned), num_points_in_mask=len(in_mask))
+    to_stl = _distances_to(stl, in_mask, config.max_dist)  # accuracy side
+    del in_mask
+    evaluated_stl = _evaluated_stl(stl, plane, obs, config)
+    del stl
+    near_bbox = np.all((thinned >= obs.bounds[0] - config.bbox_margin) & (thinned < obs.bounds[1] + config.bbox_margin), axis=1)
+    near = thinned if near_bbox.all() else thinned[near_bbox]
+    del thinned
+    counts["num_stl_evaluated"] = len(evaluated_stl)
+    if len(evaluated_stl) and len(near):
+        to_estimate = _distances_to(near, evaluated_stl, config.max_dist)  # completeness side
+    else:
+        to_estimate = np.full(len(evaluated_stl), np.inf)
+    accuracy = _mean_below(to_stl, config.max_dist)
+    completeness = _mean_below(to_estimate, config.max_dist)
+    return {
+        "accuracy": accuracy,
+        "completeness": completeness,
+        "overall": 0.5 * (accuracy + completeness),
+        "accuracy_median": _median_below(to_stl, config.max_dist),
+        "completeness_median": _median_below(to_estimate, config.max_dist),
+        **counts,
+    }
 
 
 def evaluate_ply(
@@ -118,12 +160,7 @@ def evaluate_ply(
 def nearest_distances(query: Any, reference: Any, max_dist: float = math.inf) -> np.ndarray:
     """Distance from each ``query (N, 3)`` point to its nearest ``reference (M, 3)``
     point; ``inf`` where none lies within ``max_dist``. ``(N,)`` float64."""
-    query_np = _check_points(query, "query points")
-    reference_np = _check_points(reference, "reference points")
-    tree = cKDTree(reference_np)
-    bound = max_dist if math.isfinite(max_dist) else np.inf
-    distances, _ = tree.query(query_np, k=1, distance_upper_bound=bound, workers=-1)
-    return np.asarray(distances, dtype=np.float64)
+    return _nearest(_check_points(query, "query points"), _check_points(reference, "reference points"), max_dist)
 
 
 def cloud_to_cloud(points_a: Any, points_b: Any, max_dist: float = DTU_MAX_DIST) -> float:
@@ -142,6 +179,8 @@ def downsample(points: Any, density: float, method: str = "radius", seed: int = 
     if method == "none":
         return cloud
     if method == "voxel":
+        import open3d as o3d  # imported here: it is slow to import, and only this method needs it
+
         pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(cloud))
         return np.asarray(pcd.voxel_down_sample(density).points, dtype=np.float64)
     if method == "radius":
@@ -152,57 +191,142 @@ def downsample(points: Any, density: float, method: str = "radius", seed: int = 
 # --------------------------------------------------------------------------- helpers
 
 
-def _metrics(estimated: np.ndarray, obs: ObsMask, plane: np.ndarray, stl: np.ndarray, config: DTUMetricConfig, name: str) -> dict:
-    thinned = downsample(estimated, config.downsample_density, config.downsample, config.seed)
-    in_mask = thinned[obs.contains(thinned)]
-    if len(in_mask) == 0:
-        low, high = obs.bounds
-        raise UMVSError(
-            f"{name}: none of its {len(thinned)} points lies in the observation mask "
-            f"(bounds {low.round(1).tolist()} .. {high.round(1).tolist()}); is the cloud in the scan's world frame?"
-        )
-    near_bbox = np.all((thinned >= obs.bounds[0] - config.bbox_margin) & (thinned < obs.bounds[1] + config.bbox_margin), axis=1)
-    evaluated_stl = stl[above_plane(stl, plane)]
+def _evaluated_stl(stl: np.ndarray, plane: np.ndarray, obs: ObsMask, config: DTUMetricConfig) -> np.ndarray:
+    """The stl points completeness is measured from (above the ground plane; in the
+    observation mask if ``stl_in_obs_mask``), spatially ordered: ``(M, 3)``."""
+    keep = above_plane(stl, plane)
     if config.stl_in_obs_mask:
-        evaluated_stl = evaluated_stl[obs.contains(evaluated_stl)]
+        keep &= obs.contains(stl)
+    return _spatially_ordered(stl[keep])
 
-    to_stl = nearest_distances(in_mask, stl, config.max_dist)  # accuracy side
-    if len(evaluated_stl) and near_bbox.any():
-        to_estimate = nearest_distances(evaluated_stl, thinned[near_bbox], config.max_dist)  # completeness side
-    else:
-        to_estimate = np.full(len(evaluated_stl), np.inf)
-    accuracy = _mean_below(to_stl, config.max_dist)
-    completeness = _mean_below(to_estimate, config.max_dist)
-    return {
-        "accuracy": accuracy,
-        "completeness": completeness,
-        "overall": 0.5 * (accuracy + completeness),
-        "accuracy_median": _median_below(to_stl, config.max_dist),
-        "completeness_median": _median_below(to_estimate, config.max_dist),
-        "num_points": len(estimated),
-        "num_points_downsampled": len(thinned),
-        "num_points_in_mask": len(in_mask),
-        "num_stl_points": len(stl),
-        "num_stl_evaluated": len(evaluated_stl),
-    }
+
+def _nearest(query: np.ndarray, reference: np.ndarray, max_dist: float) -> np.ndarray:
+    """:func:`nearest_distances` of checked float64 arrays, in the order of ``query``."""
+    order = _spatial_order(query)
+    distances = np.empty(len(query), dtype=np.float64)
+    distances[order] = _distances_to(reference, query[order], max_dist)
+    return distances
+
+
+def _distances_to(reference: np.ndarray, query: np.ndarray, max_dist: float) -> np.ndarray:
+    """Distance ``(N,)`` from each ``query (N, 3)`` point to its nearest ``reference (M, 3)``
+    point, ``inf`` from ``max_dist`` on. Queries in a spatial order
+    (:func:`_spatially_ordered`) visit the same tree nodes one after another: several
+    times faster than a shuffled cloud's."""
+    bound = max_dist if math.isfinite(max_dist) else np.inf
+    return _tree(reference).query(query, k=1, distance_upper_bound=bound, workers=-1)[0]
+
+
+def _spatially_ordered(points: np.ndarray) -> np.ndarray:
+    """``points (N, 3)`` sorted by :func:`_spatial_order` (a copy)."""
+    return points[_spatial_order(points)] if len(points) else points
+
+
+def _spatial_order(points: np.ndarray) -> np.ndarray:
+    """Indices ``(N,)`` sorting ``points (N, 3)`` by :func:`_spatial_key`."""
+    return np.argsort(_spatial_key(points))
+
+
+def _spatial_key(points: np.ndarray) -> np.ndarray:
+    """``(N,)`` int64: the cell of each of ``points (N, 3)`` in a grid of
+    ``_ORDER_CELLS`` cells along their bounding box's longest side, numbered row-major."""
+    low = points.min(axis=0)
+    extent = float((points.max(axis=0) - low).max())
+    scale = (_ORDER_CELLS - 1) / extent if extent > 0 else 0.0
+    key = np.zeros(len(points), dtype=np.int64)
+    for axis in range(3):
+        key *= _ORDER_CELLS
+        key += ((points[:, axis] - low[axis]) * scale).astype(np.int64)
+    return key
 
 
 def _radius_thinning(points: np.ndarray, radius: float, seed: int) -> np.ndarray:
-    """Indices kept by DTU's greedy thinning: visit points in a seeded random order;
-    a point not yet removed is kept and removes its neighbours within ``radius``."""
+    """Sorted indices kept by DTU's greedy thinning: visit the points in a seeded random
+    order; a point with no kept point within ``radius`` is kept.
+
+    Exact, in batches of that order: a batch's points within ``radius`` of a point kept
+    by an earlier batch go (one bounded nearest-neighbour query each), and the rest are
+    thinned among themselves by :func:`_greedy_in_order`. A batch is a uniform sample,
+    so its pairs grow with the square of its survivors: each batch is as large as its
+    survivors' pairs, predicted from the last batch's (the first from the pairs of the
+    first ``_THIN_PROBE`` points), stay within ``_THIN_PAIR_BUDGET``. A sparse cloud is
+    thinned in one batch; a dense one in several, in bounded memory.
+    """
     order = np.random.default_rng(seed).permutation(len(points))
-    tree = cKDTree(points)
-    alive = np.ones(len(points), dtype=bool)
+    key = _spatial_key(points)
+    bound = np.nextafter(radius, np.inf)  # cKDTree's bound is exclusive; DTU's radius is not
+    kept: list[np.ndarray] = []
+    kept_tree = None
+    probe = order[:_THIN_PROBE]
+    probe_pairs = len(_tree(points[probe]).query_pairs(radius, output_type="ndarray"))
+    begin, size = 0, _next_batch_size(len(probe), len(probe), probe_pairs, growth=math.inf)
+    while begin < len(order):
+        batch = order[begin : begin + size]
+        if kept_tree is not None:
+            batch = batch[~_has_neighbour(kept_tree, points, batch, key, bound)]
+        keep, pairs = _greedy_in_order(points[batch], radius)
+        kept.append(batch[keep])
+        begin += size
+        size = _next_batch_size(size, len(batch), pairs)
+        if begin < len(order):
+            kept_tree = None  # the old tree goes before the new one is built
+            kept_tree = _tree(points[np.concatenate(kept)])
+    return np.sort(np.concatenate(kept))
+
+
+def _next_batch_size(size: int, survivors: int, pairs: int, growth: float = _THIN_GROWTH) -> int:
+    """Points of the next thinning batch after one of ``size`` points whose
+    ``survivors`` had ``pairs`` pairs, at most ``growth`` times ``size`` (see
+    :func:`_radius_thinning`)."""
+    if pairs == 0:
+        return int(min(growth * size, _THIN_MAX_BATCH))
+    survivors_allowed = survivors * math.sqrt(_THIN_PAIR_BUDGET / pairs)
+    return max(1, int(min(survivors_allowed * size / max(survivors, 1), growth * size, _THIN_MAX_BATCH)))
+
+
+def _has_neighbour(tree: cKDTree, points: np.ndarray, indices: np.ndarray, key: np.ndarray, bound: float) -> np.ndarray:
+    """Boolean ``(len(indices),)``: whether ``points[indices]`` have a tree point closer
+    than ``bound``; queried in spatial order (``key``: :func:`_spatial_key` of every
+    point), ``_THIN_QUERY_CHUNK`` at a time."""
+    order = np.argsort(key[indices])
+    found = np.empty(len(indices), dtype=bool)
+    for begin in range(0, len(indices), _THIN_QUERY_CHUNK):
+        chunk = order[begin : begin + _THIN_QUERY_CHUNK]
+        distances, _ = tree.query(points[indices[chunk]], k=1, distance_upper_bound=bound, workers=-1)
+        found[chunk] = np.isfinite(distances)
+    return found
+
+
+def _greedy_in_order(points: np.ndarray, radius: float) -> tuple[np.ndarray, int]:
+    """Boolean ``(N,)``: the greedy thinning of ``points (N, 3)`` visited in their
+    order, and the number of pairs closer than ``radius``.
+
+    In rounds over those pairs: a point whose earlier neighbours are all gone is kept,
+    and its later neighbours go. Each round keeps exactly what the sequential visit
+    keeps, so the result is the same.
+    """
+    pairs = _tree(points).query_pairs(radius, output_type="ndarray")  # rows (i, j), i < j
+    count = len(pairs)
+    earlier, later = pairs[:, 0].astype(np.int32), pairs[:, 1].astype(np.int32)
+    del pairs
+    open_ = np.ones(len(points), dtype=bool)  # neither kept nor removed yet
     kept = np.zeros(len(points), dtype=bool)
-    for begin in range(0, len(order), _THIN_BATCH):
-        batch = order[begin : begin + _THIN_BATCH]
-        batch = batch[alive[batch]]
-        neighbours = tree.query_ball_point(points[batch], r=radius, workers=-1, return_sorted=False)
-        for index, near in zip(batch.tolist(), neighbours):
-            if alive[index]:
-                alive[near] = False
-                kept[index] = True
-    return np.flatnonzero(kept)
+    while len(earlier):
+        waiting = np.zeros(len(points), dtype=bool)
+        waiting[later] = True  # an open earlier neighbour decides first
+        chosen = open_ & ~waiting
+        kept |= chosen
+        open_ &= ~chosen
+        open_[later[chosen[earlier]]] = False
+        live = open_[earlier] & open_[later]
+        earlier, later = earlier[live], later[live]
+    return kept | open_, count
+
+
+def _tree(points: np.ndarray) -> cKDTree:
+    """A k-d tree of ``points (N, 3)`` that builds fast (sliding-midpoint splits, boxes
+    not shrunk to the data); its queries are as exact as any."""
+    return cKDTree(points, balanced_tree=False, compact_nodes=False)
 
 
 def _mean_below(distances: np.ndarray, max_dist: float) -> float:
