@@ -10,7 +10,7 @@ files are DTU's (``ObsMask/ObsMask1_10.mat``, ``ObsMask/Plane1.mat``,
 
 Each run is a fresh process, ours then the reference, ``--repeats`` times, interleaved,
 so that both see the same load on a shared machine; each run's wall time (start-up,
-reading and every step included) and peak resident set (``ru_maxrss`` of the child),
+reading and every step included) and peak resident set (the child's own ``VmHWM``),
 its CPU time, accuracy and completeness are printed, then the medians' ratios and one
 JSON line.
 The reference, DTUeval-python's ``eval.py --mode pcd`` (``--reference DIR``, a checkout
@@ -30,9 +30,7 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import statistics
-import subprocess
 import sys
 import tempfile
 import time
@@ -43,6 +41,7 @@ sys.path.insert(0, str(REPO))
 
 import numpy as np  # noqa: E402
 from benchcase import loadavg  # noqa: E402
+from childrun import measured_run  # noqa: E402
 
 from umvs.io.dtu_eval import DTUEvalLayout, ObsMask, result_ply_name, write_obs_mask, write_plane, write_stl  # noqa: E402
 from umvs.io.ply import write_ply  # noqa: E402
@@ -157,35 +156,17 @@ def _obs_mask() -> ObsMask:
 
 
 def _run_ours(cloud: Path, eval_root: Path) -> dict:
-    command = [sys.executable, "-m", "jobs.cli", "eval", "--ply", str(cloud), "--scan", str(SCAN), "--eval-root", str(eval_root)]
-    run = _timed(command, cwd=REPO)
+    run = measured_run("jobs.cli", ["eval", "--ply", str(cloud), "--scan", str(SCAN), "--eval-root", str(eval_root)], REPO, module=True)
     metrics = json.loads(run.pop("stdout"))
     return {**run, "accuracy": metrics["accuracy"], "completeness": metrics["completeness"]}
 
 
 def _run_reference(checkout: Path, cloud: Path, eval_root: Path) -> dict:
     with tempfile.TemporaryDirectory() as vis:
-        command = [sys.executable, str(checkout / "eval.py"), "--data", str(cloud), "--scan", str(SCAN), "--mode", "pcd"]
-        command += ["--dataset_dir", str(eval_root), "--vis_out_dir", vis]
-        run = _timed(command, cwd=checkout)
+        args = ["--data", str(cloud), "--scan", str(SCAN), "--mode", "pcd", "--dataset_dir", str(eval_root), "--vis_out_dir", vis]
+        run = measured_run(str(checkout / "eval.py"), args, checkout)
     accuracy, completeness, _ = (float(v) for v in run.pop("stdout").split()[-3:])
     return {**run, "accuracy": accuracy, "completeness": completeness}
-
-
-def _timed(command: list[str], cwd: Path) -> dict:
-    """Run ``command``; its wall time, CPU time (user + system, all threads), peak RSS
-    (MB) and stdout. Fails on a non-zero exit."""
-    with tempfile.TemporaryFile("w+") as out, tempfile.TemporaryFile("w+") as err:
-        started = time.perf_counter()
-        process = subprocess.Popen(command, cwd=cwd, stdout=out, stderr=err)
-        _, status, usage = os.wait4(process.pid, 0)
-        wall = time.perf_counter() - started
-        process.returncode = os.waitstatus_to_exitcode(status)
-        out.seek(0), err.seek(0)
-        if process.returncode != 0:
-            raise SystemExit(f"{' '.join(command)} exited {process.returncode}:\n{err.read()[-3000:]}")
-        cpu = usage.ru_utime + usage.ru_stime
-        return {"wall_s": round(wall, 2), "cpu_s": round(cpu, 2), "peak_rss_mb": round(usage.ru_maxrss / 1024, 1), "stdout": out.read()}
 
 
 def _show(who: str, repeat: int, run: dict) -> None:

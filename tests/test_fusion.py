@@ -12,6 +12,7 @@ from __future__ import annotations
 import logging
 from pathlib import Path
 
+import cv2
 import numpy as np
 import open3d as o3d
 import pytest
@@ -208,14 +209,15 @@ def test_quarter_resolution_depth_scales_K_and_samples_colours(scene, tmp_path):
     accuracy = cloud_to_cloud(result["points"], scene["stl"])
     print(f"GT fusion at 1/4 resolution: accuracy {accuracy:.4f}, {result['num_points']} points")
     assert accuracy < 0.003 * SCENE_SIZE
-    # the colour of depth pixel (u, v) is the image at (4u, 4v)
+    # the colour of depth pixel (u, v) is the image at (4u, 4v), as the PLY's uint8
     u, v = result["pixels"][:, 0], result["pixels"][:, 1]
     images = np.stack(scene["images"])
-    np.testing.assert_allclose(result["colors"], images[result["views"], 4 * v, 4 * u], atol=1e-5)
+    assert result["colors"].dtype == np.uint8
+    np.testing.assert_array_equal(result["colors"], (images[result["views"], 4 * v, 4 * u] * 255 + 0.5).astype(np.uint8))
     # and the PLY holds the same points and colours, as xyz float32 + rgb uint8
     xyz, rgb = read_ply(result["ply_path"])
     np.testing.assert_allclose(xyz, result["points"], atol=1e-4)
-    np.testing.assert_array_equal(rgb, (np.clip(result["colors"], 0, 1) * 255 + 0.5).astype(np.uint8))
+    np.testing.assert_array_equal(rgb, result["colors"])
     header = result["ply_path"].read_bytes()[:400]
     assert b"binary_little_endian" in header and b"property float x" in header and b"property uchar red" in header
     cloud = o3d.io.read_point_cloud(str(result["ply_path"]))  # what open3d-based DTU tools read
@@ -269,6 +271,39 @@ def test_round_trip_of_exact_depth_is_exact_where_covisible(scene):
     # no reference depth -> never consistent, error inf
     assert not consistent[depth_ref[0] == 0].any()
     assert torch.isinf(check["reproj_error"][0][depth_ref[0] == 0]).all()
+
+
+def test_closed_form_round_trip_equals_the_explicit_one(scene):
+    """d' and |p' - p| against the round trip written out: lift, project, sample, lift, project."""
+    ref, src = 1, 3
+    depth_ref, K_ref, depth_src, K_src, ref_to_src = _pair_tensors(scene, ref, src)
+    noisy = depth_src * (1 + 0.003 * torch.sin(torch.arange(depth_src.numel(), dtype=torch.float64)).reshape(depth_src.shape))
+    check = geometric_consistency(depth_ref, K_ref, noisy, K_src, ref_to_src)
+    K_r, K_s, T = K_ref[0].numpy(), K_src[0].numpy(), ref_to_src[0].numpy()
+    v, u = np.nonzero(np.isfinite(check["reproj_error"][0].numpy()))
+    z = depth_ref[0].numpy()[v, u]
+    points = T[:3, :3] @ (np.linalg.inv(K_r) @ np.stack([u, v, np.ones_like(u)]) * z) + T[:3, 3:]
+    pixels = (K_s @ points)[:2] / points[2]
+    sampled = cv2.remap(noisy[0].numpy().astype(np.float32), *pixels[:, None].astype(np.float32), cv2.INTER_LINEAR)[0]
+    lifted = np.linalg.inv(K_s) @ np.vstack([pixels, np.ones(len(u))]) * sampled
+    back = np.linalg.inv(T)[:3, :3] @ lifted + np.linalg.inv(T)[:3, 3:]
+    projected = (K_r @ back)[:2] / back[2]
+    # within 1 % of the thresholds (0.01 relative, 1 px): float32, and cv2.remap's 1/32 px
+    # sampling grid, which a position's last bits can move to the next step
+    np.testing.assert_allclose(check["depth_reprojected"][0].numpy()[v, u], back[2], rtol=1e-4)
+    error = np.hypot(projected[0] - u, projected[1] - v)
+    np.testing.assert_allclose(check["reproj_error"][0].numpy()[v, u], error, atol=1e-2)
+
+
+def test_streamed_fusion_does_not_depend_on_the_cache(scene, tmp_path, monkeypatch):
+    from umvs.eval import fusion
+
+    out = _write_gt_predictions(tmp_path / "pred", scene, scale=2)
+    cached = fuse_scene(scene["root"] / "test", SCAN, out, write=False)
+    monkeypatch.setattr(fusion, "_SOURCE_CACHE_VIEWS", 1)  # every source view read again
+    reread = fuse_scene(scene["root"] / "test", SCAN, out, write=False)
+    np.testing.assert_array_equal(cached["points"], reread["points"])
+    np.testing.assert_array_equal(cached["colors"], reread["colors"])
 
 
 def _twin_views(scale_src):

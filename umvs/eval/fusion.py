@@ -5,7 +5,7 @@ For every reference view and each of its first ``num_sources`` source views in
 reprojection, ref -> src -> ref:
 
 1. a reference pixel ``p`` with depth ``D_r(p)`` lands at ``p_s`` in the source view
-   (Eq. 1, :func:`umvs.geometry.project_to_source`);
+   (Eq. 1);
 2. the source depth is sampled there (bilinearly) and ``p_s`` is lifted with it and
    projected back into the reference view, at ``p'`` with depth ``d'``;
 3. the pixel is *consistent* with that source where ``|p' - p| < max_reproj_error_px``
@@ -17,38 +17,42 @@ exceeds ``min_certainty`` (Eq. 12's filter; 0 turns a test off). Its depth is th
 of the reference and consistent ``d'``, coloured by the reference image; all views'
 points go to one binary PLY (``xyz float32, rgb uint8``, what DTU's evaluation reads).
 
+Step 2 needs no matrix per pixel: with ``X`` the reference point in the reference
+camera, ``c`` the source camera's centre there and ``z_s`` the depth of ``X`` in the
+source camera, the lifted point is ``c + a (X - c)`` with ``a = D_s(p_s) / z_s``, so
+``d' = c_z + a (D_r(p) - c_z)`` and ``|p' - p| = |1 - a| |K c - c_z p~| / d'``
+(``p~ = (u, v, 1)``).
+
+:func:`fuse_scene` streams a scan from disk: one reference view's image and maps, and a
+bounded cache of source depth maps, are held at a time, so memory does not grow with
+the number of views; only the kept points do.
+
 Depth maps may be smaller than the images: ``K`` is scaled by rows, so depth pixel
 ``(u, v)`` takes its colour at image position ``(u / s_x, v / s_y)``.
 """
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import logging
 import os
 from pathlib import Path
 from typing import Any
 
+import cv2
 import numpy as np
 import torch
 from tqdm import tqdm
 
-from umvs.errors import ShapeError, UMVSError
+from umvs.errors import MissingFileError, ShapeError, UMVSError
 from umvs.eval.config import FusionConfig
-from umvs.geometry import (
-    MIN_DEPTH,
-    pixel_grid,
-    project,
-    project_to_source,
-    relative_transform,
-    sample,
-    scale_intrinsics,
-    transform_points,
-)
+from umvs.geometry import MIN_DEPTH, pixel_grid, sample, scale_intrinsics
 from umvs.io.cams import Camera, read_cam
-from umvs.io.images import read_image
+from umvs.io.images import header_size, read_image
 from umvs.io.layouts import TestLayout
 from umvs.io.pairs import ViewPairs, read_pairs
+from umvs.io.pfm import read_pfm
 from umvs.io.ply import write_ply
 from umvs.io.predictions import DepthPrediction, PredictionLayout, as_map, read_depth_prediction
 
@@ -68,6 +72,11 @@ _EDGE_TOLERANCE_PX = 1e-4
 #: Depth maps whose x and y scale to the image differ by more than this (relative) are
 #: probably crops, not resizes, of the image: fusion warns.
 _ANISOTROPY_WARNING = 0.01
+
+#: Source depth maps :func:`fuse_scene` keeps in memory (least recently used first out):
+#: more than ``num_sources`` so that the neighbours shared by consecutive reference views
+#: of ``pair.txt`` are read once.
+_SOURCE_CACHE_VIEWS = 16
 
 
 # --------------------------------------------------------------------------- data
@@ -130,9 +139,19 @@ class FusionView:
                 scale_x,
                 scale_y,
             )
-        K = scale_intrinsics(torch.from_numpy(camera.K), scale_x, scale_y).numpy()
+        K = _scaled_K(camera, scale_x, scale_y)
         colors = _colors_at_depth_pixels(image, height, width, scale_x, scale_y)
         return cls(camera.world_to_cam, K, depth, colors, prediction.confidence, prediction.uncertainty)
+
+
+@dataclasses.dataclass
+class _DepthView:
+    """What a source view contributes: ``world_to_cam (4, 4)``, ``K (3, 3)`` at the
+    depth map's resolution, ``depth (h, w)`` float32 with 0 = none."""
+
+    world_to_cam: np.ndarray
+    K: np.ndarray
+    depth: np.ndarray
 
 
 # --------------------------------------------------------------------------- fusion
@@ -147,7 +166,8 @@ def fuse_scene(
     *,
     write: bool = True,
 ) -> dict[str, Any]:
-    """Fuse the predicted depth maps of one scan of a test-layout dataset.
+    """Fuse the predicted depth maps of one scan of a test-layout dataset, streaming
+    the views from disk.
 
     Args:
         test_root: the dataset in :class:`umvs.io.layouts.TestLayout` (images, cams, pair.txt).
@@ -160,29 +180,16 @@ def fuse_scene(
 
     Raises:
         MissingFileError: a view of ``pair.txt`` without its cam, image, depth map or a
-            needed confidence / uncertainty map (the message names the file and view).
+            needed confidence / uncertainty map (the message names the file and view),
+            raised before any view is fused.
     """
-    layout = TestLayout(test_root)
-    pair_path = layout.pair_file(scan)
+    pair_path = TestLayout(test_root).pair_file(scan)
     pairs = read_pairs(pair_path)
-    needed = sorted(set(pairs) | {src for ref in pairs for src, _ in pairs[ref][: config.num_sources]})
-    prediction_layout = PredictionLayout(predictions_root)
-    views = {}
-    for view in needed:
-        prediction = read_depth_prediction(
-            predictions_root,
-            scan,
-            view,
-            require_confidence=config.confidence_threshold > 0,
-            require_uncertainty=config.min_certainty > 0,
-            referenced_by=pair_path,
-        )
-        camera = read_cam(layout.cam(scan, view))
-        views[view] = FusionView.from_image(camera, read_image(layout.image(scan, view)), prediction)
-    result = fuse_views(views, pairs, config, name=scan)
+    reader = _SceneReader(test_root, scan, predictions_root, config, pair_path, _needed_views(pairs, config.num_sources))
+    result = _fuse(pairs, reader.reference, reader.source, config, scan)
     result["ply_path"] = None
     if write:
-        target = Path(ply_path) if ply_path is not None else prediction_layout.point_cloud(scan)
+        target = Path(ply_path) if ply_path is not None else PredictionLayout(predictions_root).point_cloud(scan)
         result["ply_path"] = write_ply(target, result["points"], result["colors"])
         log.info("fusion %s: %d points written to %s", scan, len(result["points"]), target)
     return result
@@ -201,48 +208,16 @@ def fuse_views(
         name: names the scene in log lines and errors.
 
     Returns:
-        ``points (N, 3)`` float32 world coordinates, ``colors (N, 3)`` float32 in [0, 1],
-        ``views (N,)`` int32 and ``pixels (N, 2)`` int32 ``(u, v)`` (which depth pixel
-        each point came from), ``kept_per_view`` ``{view: count}``, ``stats_per_view``
-        ``{view: {valid, photometric, geometric, kept}}`` pixel counts, ``num_points``.
+        ``points (N, 3)`` float32 world coordinates, ``colors (N, 3)`` uint8 (what the
+        PLY stores), ``views (N,)`` int32 and ``pixels (N, 2)`` int32 ``(u, v)`` (which
+        depth pixel each point came from), ``kept_per_view`` ``{view: count}``,
+        ``stats_per_view`` ``{view: {valid, photometric, geometric, kept}}`` pixel
+        counts, ``num_points``.
     """
-    needed = set(pairs) | {src for ref in pairs for src, _ in pairs[ref][: config.num_sources]}
-    missing = sorted(needed - set(views))
+    missing = sorted(_needed_views(pairs, config.num_sources) - set(views))
     if missing:
         raise UMVSError(f"fusion of {name}: pair.txt lists views {missing} that have no depth prediction")
-    points, colors, view_ids, pixels, stats = [], [], [], [], {}
-    refs = sorted(pairs)
-    for ref in tqdm(refs, desc=f"fusion {name}", unit="view", disable=not config.progress):
-        sources = [src for src, _ in pairs[ref][: config.num_sources]]
-        kept, depth, view_stats = _filter_view(views[ref], [views[s] for s in sources], config)
-        v, u = np.nonzero(kept)
-        points.append(_lift(views[ref], u, v, depth[v, u]))
-        colors.append(views[ref].colors[v, u].astype(np.float32))
-        view_ids.append(np.full(len(u), ref, dtype=np.int32))
-        pixels.append(np.stack([u, v], axis=1).astype(np.int32))
-        stats[ref] = view_stats
-        log.info(
-            "fusion %s view %d: %d of %d pixels kept (photometric %d, geometric %d, %d sources)",
-            name,
-            ref,
-            view_stats["kept"],
-            view_stats["valid"],
-            view_stats["photometric"],
-            view_stats["geometric"],
-            len(sources),
-        )
-    all_points = np.concatenate(points) if points else np.zeros((0, 3), np.float32)
-    if len(all_points) == 0:
-        log.warning("fusion %s kept no points: check confidence_threshold and min_consistent_views", name)
-    return {
-        "points": all_points.astype(np.float32),
-        "colors": np.concatenate(colors) if colors else np.zeros((0, 3), np.float32),
-        "views": np.concatenate(view_ids) if view_ids else np.zeros(0, np.int32),
-        "pixels": np.concatenate(pixels) if pixels else np.zeros((0, 2), np.int32),
-        "kept_per_view": {ref: s["kept"] for ref, s in stats.items()},
-        "stats_per_view": stats,
-        "num_points": len(all_points),
-    }
+    return _fuse(pairs, views.__getitem__, views.__getitem__, config, name)
 
 
 def geometric_consistency(
@@ -266,68 +241,157 @@ def geometric_consistency(
         depth brought back to the reference, ``d'``), ``reproj_error (B, H, W)`` in
         pixels and ``rel_depth_diff (B, H, W)``; the last three are ``inf`` where the
         round trip is impossible (no reference depth, or the pixel leaves the source
-        image or lands on no source depth).
+        image or lands on no source depth). Computed in float32.
     """
-    batch, height, width = depth_ref.shape
-    height_src, width_src = depth_src.shape[-2:]
-    pixels_src, z_src = project_to_source(depth_ref, K_ref, K_src, ref_to_src)  # Eq. 1
-    u_src, v_src = pixels_src[:, 0], pixels_src[:, 1]
-    tol = _EDGE_TOLERANCE_PX
-    inside = (u_src >= -tol) & (u_src <= width_src - 1 + tol) & (v_src >= -tol) & (v_src <= height_src - 1 + tol)
-    in_front = z_src > MIN_DEPTH
-    depth_sampled = sample(depth_src.unsqueeze(1), pixels_src, in_front=in_front)[:, 0]
+    fields: dict[str, list[np.ndarray]] = collections.defaultdict(list)
+    for item in range(depth_ref.shape[0]):
+        trip = _round_trip(
+            _clean_depth(depth_ref[item]),
+            _as_numpy(K_ref[item]),
+            _clean_depth(depth_src[item]),
+            _as_numpy(K_src[item]),
+            _as_numpy(ref_to_src[item]),
+        )
+        for key, value in (
+            ("depth_reprojected", trip.depth_back),
+            ("reproj_error", trip.reproj_error),
+            ("rel_depth_diff", trip.rel_depth_diff),
+        ):
+            fields[key].append(np.where(trip.possible, value, np.float32(np.inf)))
+    dtype = depth_ref.dtype if depth_ref.is_floating_point() else torch.float32
+    out = {key: torch.from_numpy(np.stack(values)).to(device=depth_ref.device, dtype=dtype) for key, values in fields.items()}
+    out["consistent"] = (out["reproj_error"] < max_reproj_error_px) & (out["rel_depth_diff"] < max_rel_depth_diff)
+    return out
 
-    # Lift p_s with the sampled source depth, back into the reference camera.
-    homogeneous = torch.cat([pixels_src, torch.ones_like(pixels_src[:, :1])], dim=1).reshape(batch, 3, -1)
-    points_src = (torch.linalg.inv(K_src) @ homogeneous) * depth_sampled.reshape(batch, 1, -1)
-    points_ref = transform_points(torch.linalg.inv(ref_to_src), points_src)
-    pixels_back, depth_back = project(points_ref, K_ref)
-    grid = pixel_grid(height, width, device=depth_ref.device, dtype=depth_ref.dtype)[:2].unsqueeze(0)
-    reproj_error = (pixels_back - grid).norm(dim=1).reshape(batch, height, width)
-    depth_back = depth_back.reshape(batch, height, width)
-    rel_depth_diff = (depth_back - depth_ref).abs() / depth_ref.clamp(min=MIN_DEPTH)
 
-    possible = (depth_ref > 0) & inside & in_front & (depth_sampled > 0) & (depth_back > MIN_DEPTH)
-    infinity = torch.full_like(reproj_error, float("inf"))
-    reproj_error = torch.where(possible, reproj_error, infinity)
-    rel_depth_diff = torch.where(possible, rel_depth_diff, infinity)
-    consistent = (reproj_error < max_reproj_error_px) & (rel_depth_diff < max_rel_depth_diff)
-    return {
-        "consistent": consistent,
-        "depth_reprojected": torch.where(possible, depth_back, infinity),
-        "reproj_error": reproj_error,
-        "rel_depth_diff": rel_depth_diff,
-    }
+# --------------------------------------------------------------------------- the round trip
+
+
+@dataclasses.dataclass
+class _RoundTrip:
+    """One source's verdict on every reference pixel, ``(h, w)`` float32 maps:
+    ``possible`` (bool), ``depth_back`` (``d'``), ``reproj_error`` (pixels),
+    ``rel_depth_diff``; the last three mean nothing where ``possible`` is False."""
+
+    possible: np.ndarray
+    depth_back: np.ndarray
+    reproj_error: np.ndarray
+    rel_depth_diff: np.ndarray
+
+    def consistent(self, max_reproj_error_px: float, max_rel_depth_diff: float) -> np.ndarray:
+        return self.possible & (self.reproj_error < max_reproj_error_px) & (self.rel_depth_diff < max_rel_depth_diff)
+
+
+def _round_trip(depth_ref: np.ndarray, K_ref: np.ndarray, depth_src: np.ndarray, K_src: np.ndarray, ref_to_src: np.ndarray) -> _RoundTrip:
+    """The ref -> src -> ref round trip of ``depth_ref (h, w)`` against ``depth_src
+    (hs, ws)`` (float32, 0 = none) in closed form (see the module docstring).
+
+    ``K_ref``, ``K_src``: ``(3, 3)`` at their depth maps' resolutions; ``ref_to_src (4, 4)``.
+    """
+    height, width = depth_ref.shape
+    height_src, width_src = depth_src.shape
+    rotation, translation = ref_to_src[:3, :3], ref_to_src[:3, 3]
+    # Eq. 1 per pixel: homogeneous source pixel = z * (M p~) + m
+    pixel_to_src = K_src @ rotation @ np.linalg.inv(K_ref)
+    offset = K_src @ translation
+    center = -rotation.T @ translation  # the source camera's centre, reference camera frame
+    center_px = K_ref @ center  # K c
+    u = np.arange(width, dtype=np.float64)
+    v = np.arange(height, dtype=np.float64)
+    z = depth_ref
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        projected = [z * _plane(pixel_to_src[row], u, v) + np.float32(offset[row]) for row in range(3)]
+        z_src = projected[2]
+        in_front = z_src > MIN_DEPTH
+        inverse_z_src = np.float32(1.0) / z_src
+        u_src = projected[0] * inverse_z_src
+        v_src = projected[1] * inverse_z_src
+        tol = _EDGE_TOLERANCE_PX
+        inside = (np.abs(u_src - np.float32((width_src - 1) / 2)) <= (width_src - 1) / 2 + tol) & (
+            np.abs(v_src - np.float32((height_src - 1) / 2)) <= (height_src - 1) / 2 + tol
+        )
+        possible = (z > 0) & in_front & inside
+        # cv2.remap: bilinear with pixel centres at integers, 0 outside the map
+        map_x = np.where(possible, u_src, np.float32(-2.0))
+        map_y = np.where(possible, v_src, np.float32(-2.0))
+        depth_sampled = cv2.remap(depth_src, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
+        ratio = depth_sampled * inverse_z_src  # a
+        shrink = np.float32(1.0) - ratio  # 1 - a
+        to_center = np.float32(center[2]) - z  # c_z - D_r
+        depth_back = z + shrink * to_center
+        possible &= (depth_sampled > 0) & (depth_back > MIN_DEPTH)
+        offset_x = (center_px[0] - u * center[2]).astype(np.float32)  # (K c - c_z p~), per column / row
+        offset_y = (center_px[1] - v * center[2]).astype(np.float32)
+        lever = np.sqrt(offset_x[None, :] ** 2 + offset_y[:, None] ** 2)
+        reproj_error = np.abs(shrink) * lever / depth_back
+        rel_depth_diff = np.abs(shrink * to_center) / z
+    return _RoundTrip(possible, depth_back, reproj_error, rel_depth_diff)
+
+
+def _plane(row: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """``row · (u, v, 1)`` for every pixel: ``(h, w)`` float32 from ``u (w,)``, ``v (h,)``."""
+    return (row[0] * u).astype(np.float32)[None, :] + (row[1] * v + row[2]).astype(np.float32)[:, None]
 
 
 # --------------------------------------------------------------------------- helpers
 
 
-def _filter_view(ref: FusionView, sources: list[FusionView], config: FusionConfig) -> tuple[np.ndarray, np.ndarray, dict]:
-    """Kept mask ``(h, w)``, averaged depth ``(h, w)`` and pixel counts of one reference view."""
-    depth_ref = torch.from_numpy(ref.depth.astype(np.float64))[None]
-    K_ref = torch.from_numpy(ref.K.astype(np.float64))[None]
-    ref_w2c = torch.from_numpy(ref.world_to_cam.astype(np.float64))[None]
-    depth_sum = depth_ref.clone()
-    count = torch.zeros_like(depth_ref, dtype=torch.int64)
-    for src in sources:
-        check = geometric_consistency(
-            depth_ref,
-            K_ref,
-            torch.from_numpy(src.depth.astype(np.float64))[None],
-            torch.from_numpy(src.K.astype(np.float64))[None],
-            relative_transform(ref_w2c, torch.from_numpy(src.world_to_cam.astype(np.float64))[None]),
-            config.max_reproj_error_px,
-            config.max_rel_depth_diff,
+def _fuse(pairs: ViewPairs, reference, source, config: FusionConfig, name: str) -> dict[str, Any]:
+    """Fuse every reference view of ``pairs``: ``reference(view)`` gives a
+    :class:`FusionView`, ``source(view)`` anything with ``world_to_cam``, ``K`` and
+    ``depth``. See :func:`fuse_views` for the result."""
+    points, colors, view_ids, pixels, stats = [], [], [], [], {}
+    for ref in tqdm(sorted(pairs), desc=f"fusion {name}", unit="view", disable=not config.progress):
+        sources = [src for src, _ in pairs[ref][: config.num_sources]]
+        view = reference(ref)
+        kept, depth, view_stats = _filter_view(view, [source(s) for s in sources], config)
+        v, u = np.nonzero(kept)
+        points.append(_lift(view, u, v, depth[v, u]).astype(np.float32))
+        colors.append(_to_uint8(view.colors[v, u]))
+        view_ids.append(np.full(len(u), ref, dtype=np.int32))
+        pixels.append(np.stack([u, v], axis=1).astype(np.int32))
+        stats[ref] = view_stats
+        log.info(
+            "fusion %s view %d: %d of %d pixels kept (photometric %d, geometric %d, %d sources)",
+            name,
+            ref,
+            view_stats["kept"],
+            view_stats["valid"],
+            view_stats["photometric"],
+            view_stats["geometric"],
+            len(sources),
         )
-        consistent = check["consistent"]
-        depth_sum += torch.where(consistent, check["depth_reprojected"], torch.zeros_like(depth_sum))
-        count += consistent.long()
+        del view, kept, depth
+    all_points = np.concatenate(points) if points else np.zeros((0, 3), np.float32)
+    del points
+    if len(all_points) == 0:
+        log.warning("fusion %s kept no points: check confidence_threshold and min_consistent_views", name)
+    return {
+        "points": all_points,
+        "colors": np.concatenate(colors) if colors else np.zeros((0, 3), np.uint8),
+        "views": np.concatenate(view_ids) if view_ids else np.zeros(0, np.int32),
+        "pixels": np.concatenate(pixels) if pixels else np.zeros((0, 2), np.int32),
+        "kept_per_view": {ref: s["kept"] for ref, s in stats.items()},
+        "stats_per_view": stats,
+        "num_points": len(all_points),
+    }
+
+
+def _filter_view(ref: FusionView, sources: list, config: FusionConfig) -> tuple[np.ndarray, np.ndarray, dict]:
+    """Kept mask ``(h, w)``, averaged depth ``(h, w)`` and pixel counts of one reference view."""
+    depth_sum = ref.depth.copy()
+    count = np.zeros(ref.depth.shape, dtype=np.int32)
+    ref_cam_to_world = np.linalg.inv(ref.world_to_cam)
+    for src in sources:
+        trip = _round_trip(ref.depth, ref.K, src.depth, src.K, src.world_to_cam @ ref_cam_to_world)
+        consistent = trip.consistent(config.max_reproj_error_px, config.max_rel_depth_diff)
+        np.add(depth_sum, trip.depth_back, out=depth_sum, where=consistent)
+        count += consistent
     valid = ref.depth > 0
     photometric = valid & _photometric_mask(ref, config)
-    geometric = valid & (count[0] >= config.min_consistent_views).numpy()
+    geometric = valid & (count >= config.min_consistent_views)
     kept = photometric & geometric
-    averaged = (depth_sum / (count + 1))[0].numpy()  # mean of the reference and consistent sources
+    averaged = depth_sum / (count + 1).astype(np.float32)  # mean of the reference and consistent sources
     stats = {"valid": int(valid.sum()), "photometric": int(photometric.sum()), "geometric": int(geometric.sum()), "kept": int(kept.sum())}
     return kept, averaged, stats
 
@@ -345,12 +409,87 @@ def _photometric_mask(view: FusionView, config: FusionConfig) -> np.ndarray:
     return mask
 
 
+class _SceneReader:
+    """One scan's views from disk, for :func:`_fuse`: a reference view whole, a source
+    view's depth map from a cache of :data:`_SOURCE_CACHE_VIEWS`.
+
+    Every file a view needs is looked for, and every cam file read, when the reader is
+    made, so a missing file fails before any view is fused.
+    """
+
+    def __init__(self, test_root, scan: str, predictions_root, config: FusionConfig, pair_path: Path, views: set[int]):
+        self.layout = TestLayout(test_root)
+        self.predictions = PredictionLayout(predictions_root)
+        self.predictions_root = predictions_root
+        self.scan, self.config, self.pair_path = scan, config, pair_path
+        self.cameras = {view: read_cam(self.layout.cam(scan, view)) for view in sorted(views)}
+        self.images = {view: self.layout.image(scan, view) for view in sorted(views)}
+        for view in sorted(views):
+            self._check_files(view)
+        self.cache: collections.OrderedDict[int, _DepthView] = collections.OrderedDict()
+
+    def reference(self, view: int) -> FusionView:
+        prediction = read_depth_prediction(
+            self.predictions_root,
+            self.scan,
+            view,
+            require_confidence=self.config.confidence_threshold > 0,
+            require_uncertainty=self.config.min_certainty > 0,
+            referenced_by=self.pair_path,
+        )
+        fused = FusionView.from_image(self.cameras[view], read_image(self.images[view]), prediction)
+        self._remember(view, _DepthView(fused.world_to_cam, fused.K, fused.depth))
+        return fused
+
+    def source(self, view: int) -> _DepthView:
+        if view in self.cache:
+            self.cache.move_to_end(view)
+            return self.cache[view]
+        depth = _clean_depth(read_pfm(self.predictions.depth(self.scan, view)))
+        height, width = header_size(self.images[view])
+        camera = self.cameras[view]
+        return self._remember(
+            view, _DepthView(camera.world_to_cam, _scaled_K(camera, depth.shape[1] / width, depth.shape[0] / height), depth)
+        )
+
+    def _remember(self, view: int, depth_view: _DepthView) -> _DepthView:
+        self.cache[view] = depth_view
+        self.cache.move_to_end(view)
+        while len(self.cache) > _SOURCE_CACHE_VIEWS:
+            self.cache.popitem(last=False)
+        return depth_view
+
+    def _check_files(self, view: int) -> None:
+        why = f" ({self.pair_path} lists view {view})"
+        required = [(self.predictions.depth(self.scan, view), "the predicted depth map"), (self.images[view], "the image")]
+        if self.config.confidence_threshold > 0:
+            required.append((self.predictions.confidence(self.scan, view), "the confidence map"))
+        if self.config.min_certainty > 0:
+            required.append((self.predictions.uncertainty(self.scan, view), "the uncertainty map"))
+        for path, what in required:
+            if not path.is_file():
+                raise MissingFileError(path, f"{what} of view {view} of {self.scan}{why}")
+
+
+def _needed_views(pairs: ViewPairs, num_sources: int) -> set[int]:
+    return set(pairs) | {src for ref in pairs for src, _ in pairs[ref][:num_sources]}
+
+
 def _lift(view: FusionView, u: np.ndarray, v: np.ndarray, depth: np.ndarray) -> np.ndarray:
     """World points ``(N, 3)`` of depth pixels ``(u, v)`` with ``depth``."""
     rays = np.linalg.inv(view.K) @ np.stack([u, v, np.ones_like(u)]).astype(np.float64)
     camera_points = rays * depth[None]
     cam_to_world = np.linalg.inv(view.world_to_cam)
     return (cam_to_world[:3, :3] @ camera_points + cam_to_world[:3, 3:4]).T
+
+
+def _scaled_K(camera: Camera, scale_x: float, scale_y: float) -> np.ndarray:
+    return scale_intrinsics(torch.from_numpy(camera.K), scale_x, scale_y).numpy()
+
+
+def _to_uint8(colors: np.ndarray) -> np.ndarray:
+    """Float colours in [0, 1] ``(N, 3)`` as the PLY's uint8 (rounded, as :func:`write_ply` does)."""
+    return (np.clip(colors, 0.0, 1.0) * 255 + 0.5).astype(np.uint8)
 
 
 def _colors_at_depth_pixels(image: np.ndarray, height: int, width: int, scale_x: float, scale_y: float) -> np.ndarray:
@@ -361,6 +500,12 @@ def _colors_at_depth_pixels(image: np.ndarray, height: int, width: int, scale_x:
     positions = (grid / torch.tensor([[scale_x], [scale_y]], dtype=torch.float64)).reshape(1, 2, height, width)
     tensor = torch.from_numpy(np.ascontiguousarray(image.transpose(2, 0, 1)).astype(np.float64))[None]
     return sample(tensor, positions)[0].permute(1, 2, 0).numpy().astype(np.float32)
+
+
+def _as_numpy(value: Any) -> np.ndarray:
+    if hasattr(value, "detach"):
+        value = value.detach().cpu().numpy()
+    return np.asarray(value, dtype=np.float64)
 
 
 def _clean_depth(depth: Any) -> np.ndarray:
