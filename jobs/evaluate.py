@@ -255,7 +255,7 @@ def fuse_scan(test_root: str, scan: str, predictions: str, fusion: dict, eval_ro
         "ply_path": None if fused["ply_path"] is None else str(fused["ply_path"]),
         "scores": {},
         "unscored": None,
-        "placement": placement(),
+        "placement": placement("cpu"),  # fusion and scoring: numpy and open3d on the CPU
     }
     if eval_root is not None and fused["num_points"]:
         try:

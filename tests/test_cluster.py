@@ -21,6 +21,7 @@ import time
 from pathlib import Path
 
 import pytest
+from conftest import LOGICAL_GPUS
 
 from cluster.address import ClusterAuthError, ClusterUnreachableError, check_address, resolve_address, resolve_token
 from cluster.local import ClusterStartError, LocalCluster, _cluster_processes, _free_ports, jobs_api_available
@@ -246,7 +247,8 @@ def test_cluster_has_a_head_and_a_worker_with_node_b(cluster):
     (head,) = [n for n in nodes if n["is_head"]]
     (worker,) = [n for n in nodes if not n["is_head"]]
     assert worker["resources"].get("node_b") == 1 and "node_b" not in head["resources"]
-    assert head["resources"].get("GPU", 0) == 0
+    # the session's cluster declares LOGICAL_GPUS on each node (a LocalCluster's head has none by default)
+    assert head["resources"].get("GPU", 0) == LOGICAL_GPUS and worker["resources"].get("GPU", 0) == LOGICAL_GPUS
     assert Path(info["shared_storage"]).is_dir()
 
 
