@@ -49,7 +49,7 @@ from umvs.errors import MissingFileError, ShapeError, UMVSError
 from umvs.eval.config import FusionConfig
 from umvs.geometry import MIN_DEPTH, pixel_grid, sample, scale_intrinsics
 from umvs.io.cams import Camera, read_cam
-from umvs.io.images import header_size, read_image
+from umvs.io.images import header_size, load_image
 from umvs.io.layouts import TestLayout
 from umvs.io.pairs import ViewPairs, read_pairs
 from umvs.io.pfm import read_pfm
@@ -127,21 +127,33 @@ class FusionView:
             image = image.astype(np.float32) / 255.0
         depth = _clean_depth(prediction.depth)
         height, width = depth.shape
-        scale_x, scale_y = width / image.shape[1], height / image.shape[0]
-        if abs(scale_x - scale_y) > _ANISOTROPY_WARNING * scale_x:
-            log.warning(
-                "depth map %dx%d and image %dx%d have different x/y scales (%.4f, %.4f): "
-                "fusion is right only if the depth map is a resize, not a crop, of the image",
-                width,
-                height,
-                image.shape[1],
-                image.shape[0],
-                scale_x,
-                scale_y,
-            )
+        scale_x, scale_y = _depth_scale(depth.shape, image.shape[:2])
         K = _scaled_K(camera, scale_x, scale_y)
         colors = _colors_at_depth_pixels(image, height, width, scale_x, scale_y)
         return cls(camera.world_to_cam, K, depth, colors, prediction.confidence, prediction.uncertainty)
+
+    def colors_at(self, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """The PLY's uint8 colours ``(N, 3)`` of depth pixels ``(u, v)``."""
+        return _to_uint8(self.colors[v, u])
+
+
+@dataclasses.dataclass
+class _StreamedView:
+    """A reference view as :func:`fuse_scene` reads it: :class:`FusionView`'s fields at
+    the depth map's resolution but the image itself, ``image (H, W, 3)`` uint8 BGR as
+    OpenCV decodes it, sampled only where a point is kept."""
+
+    world_to_cam: np.ndarray
+    K: np.ndarray
+    depth: np.ndarray
+    image: np.ndarray
+    confidence: np.ndarray | None
+    uncertainty: np.ndarray | None
+
+    def colors_at(self, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """Bilinear at image position ``(u / s_x, v / s_y)``, as uint8 RGB ``(N, 3)``."""
+        scale_x, scale_y = _depth_scale(self.depth.shape, self.image.shape[:2], warn=False)
+        return _bilinear_uint8(self.image, u / scale_x, v / scale_y)[:, ::-1]
 
 
 @dataclasses.dataclass
@@ -347,7 +359,7 @@ def _fuse(pairs: ViewPairs, reference, source, config: FusionConfig, name: str) 
         kept, depth, view_stats = _filter_view(view, [source(s) for s in sources], config)
         v, u = np.nonzero(kept)
         points.append(_lift(view, u, v, depth[v, u]).astype(np.float32))
-        colors.append(_to_uint8(view.colors[v, u]))
+        colors.append(view.colors_at(u, v))
         view_ids.append(np.full(len(u), ref, dtype=np.int32))
         pixels.append(np.stack([u, v], axis=1).astype(np.int32))
         stats[ref] = view_stats
@@ -377,7 +389,7 @@ def _fuse(pairs: ViewPairs, reference, source, config: FusionConfig, name: str) 
     }
 
 
-def _filter_view(ref: FusionView, sources: list, config: FusionConfig) -> tuple[np.ndarray, np.ndarray, dict]:
+def _filter_view(ref: FusionView | _StreamedView, sources: list, config: FusionConfig) -> tuple[np.ndarray, np.ndarray, dict]:
     """Kept mask ``(h, w)``, averaged depth ``(h, w)`` and pixel counts of one reference view."""
     depth_sum = ref.depth.copy()
     count = np.zeros(ref.depth.shape, dtype=np.int32)
@@ -396,7 +408,7 @@ def _filter_view(ref: FusionView, sources: list, config: FusionConfig) -> tuple[
     return kept, averaged, stats
 
 
-def _photometric_mask(view: FusionView, config: FusionConfig) -> np.ndarray:
+def _photometric_mask(view: FusionView | _StreamedView, config: FusionConfig) -> np.ndarray:
     mask = np.ones(view.depth.shape, dtype=bool)
     if config.confidence_threshold > 0:
         if view.confidence is None:
@@ -428,7 +440,7 @@ class _SceneReader:
             self._check_files(view)
         self.cache: collections.OrderedDict[int, _DepthView] = collections.OrderedDict()
 
-    def reference(self, view: int) -> FusionView:
+    def reference(self, view: int) -> _StreamedView:
         prediction = read_depth_prediction(
             self.predictions_root,
             self.scan,
@@ -437,9 +449,12 @@ class _SceneReader:
             require_uncertainty=self.config.min_certainty > 0,
             referenced_by=self.pair_path,
         )
-        fused = FusionView.from_image(self.cameras[view], read_image(self.images[view]), prediction)
-        self._remember(view, _DepthView(fused.world_to_cam, fused.K, fused.depth))
-        return fused
+        image = load_image(self.images[view], cv2.IMREAD_COLOR)
+        depth = _clean_depth(prediction.depth)
+        camera = self.cameras[view]
+        K = _scaled_K(camera, *_depth_scale(depth.shape, image.shape[:2]))
+        self._remember(view, _DepthView(camera.world_to_cam, K, depth))
+        return _StreamedView(camera.world_to_cam, K, depth, image, prediction.confidence, prediction.uncertainty)
 
     def source(self, view: int) -> _DepthView:
         if view in self.cache:
@@ -485,6 +500,37 @@ def _lift(view: FusionView, u: np.ndarray, v: np.ndarray, depth: np.ndarray) -> 
 
 def _scaled_K(camera: Camera, scale_x: float, scale_y: float) -> np.ndarray:
     return scale_intrinsics(torch.from_numpy(camera.K), scale_x, scale_y).numpy()
+
+
+def _depth_scale(depth_shape: tuple[int, ...], image_shape: tuple[int, ...], warn: bool = True) -> tuple[float, float]:
+    """``(s_x, s_y)``: depth map size over image size; warns where they differ (a crop?)."""
+    (height, width), (image_height, image_width) = depth_shape[:2], image_shape[:2]
+    scale_x, scale_y = width / image_width, height / image_height
+    if warn and abs(scale_x - scale_y) > _ANISOTROPY_WARNING * scale_x:
+        log.warning(
+            "depth map %dx%d and image %dx%d have different x/y scales (%.4f, %.4f): "
+            "fusion is right only if the depth map is a resize, not a crop, of the image",
+            width,
+            height,
+            image_width,
+            image_height,
+            scale_x,
+            scale_y,
+        )
+    return scale_x, scale_y
+
+
+def _bilinear_uint8(image: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """``image (H, W, C)`` uint8 sampled bilinearly at ``(x, y) (N,)`` (inside the image),
+    rounded to uint8 ``(N, C)``."""
+    height, width = image.shape[:2]
+    x0 = np.clip(np.floor(x).astype(np.intp), 0, width - 1)
+    y0 = np.clip(np.floor(y).astype(np.intp), 0, height - 1)
+    x1, y1 = np.minimum(x0 + 1, width - 1), np.minimum(y0 + 1, height - 1)
+    wx, wy = (x - x0)[:, None], (y - y0)[:, None]
+    top = image[y0, x0] * (1.0 - wx) + image[y0, x1] * wx
+    bottom = image[y1, x0] * (1.0 - wx) + image[y1, x1] * wx
+    return np.clip(top * (1.0 - wy) + bottom * wy + 0.5, 0, 255).astype(np.uint8)
 
 
 def _to_uint8(colors: np.ndarray) -> np.ndarray:
