@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Set up the project's virtual environment from nothing: the system library open3d
-# needs, a torch build that fits the machine, then the package with its test extras.
+# needs, a torch build that fits the machine, then the package with its test extras,
+# every dependency at the exact version of requirements/cpu.lock (no resolution).
 # Idempotent; `make` calls it whenever pyproject.toml or this file changes.
 #
 #   VENV=.venv              where the environment goes
@@ -9,12 +10,17 @@
 #   TORCH_INDEX_URL=        a wheel index for torch, e.g. PyTorch's CUDA index from
 #                           the install selector on pytorch.org (GPU users), or its
 #                           CPU index on machines that have no local CPU wheel
+#   UMVS_UNLOCKED=1         resolve the dependencies afresh from pyproject.toml's
+#                           ranges (newer versions) instead of installing the lock
+#   UMVS_LOCK=requirements/cpu.lock
 set -euo pipefail
 
 VENV=${VENV:-.venv}
 PYTHON=${PYTHON:-python3}
 TORCH_SPEC=${TORCH_SPEC:-torch==2.13.0}
 TORCH_INDEX_URL=${TORCH_INDEX_URL:-}
+UMVS_UNLOCKED=${UMVS_UNLOCKED:-}
+UMVS_LOCK=${UMVS_LOCK:-requirements/cpu.lock}
 
 say() { printf '[bootstrap] %s\n' "$*"; }
 
@@ -56,10 +62,43 @@ install_torch() {
     "$VENV/bin/pip" install "${args[@]}"
 }
 
+# The lock applies where it was made: its "# python:" line against this venv's Python.
+lock_fits() {
+    [ -z "$UMVS_UNLOCKED" ] && [ -f "$UMVS_LOCK" ] || return 1
+    local made here
+    made=$(sed -n 's/^# python: //p' "$UMVS_LOCK")
+    here=$("$VENV/bin/python" -c 'import sys; print("%d.%d" % sys.version_info[:2])')
+    [ "$made" = "$here" ] && return 0
+    say "$UMVS_LOCK was made with Python $made, this venv has $here: resolving afresh instead"
+    return 1
+}
+
+quiet_pip() {
+    "$VENV/bin/pip" "$@" 2> >(grep -v "is ignored: it is neither a file nor a directory" >&2)
+}
+
+install_locked() {
+    say "installing the exact versions of $UMVS_LOCK (UMVS_UNLOCKED=1 resolves afresh)"
+    # --no-deps: the lock lists every package, so pip resolves nothing; no byte-compiling
+    # of whole packages at install time (Python compiles what it imports, once)
+    quiet_pip install -q --no-deps --no-compile -r "$UMVS_LOCK"
+    quiet_pip install -q --no-deps --no-build-isolation -e .
+    # a venv may hold more than the lock (packages installed by hand): report, go on;
+    # the imports below fail if the lock itself lacks something
+    if ! "$VENV/bin/pip" check >/dev/null 2>&1; then
+        say "pip check reports unmet requirements (from packages outside $UMVS_LOCK, or a stale lock: scripts/lock.sh):"
+        "$VENV/bin/pip" check >&2 || true
+    fi
+}
+
+install_unlocked() {
+    say "installing umvs and its dependencies (resolved afresh)"
+    quiet_pip install -q -e '.[test]'
+}
+
 ensure_libusb
 ensure_venv
 install_torch
-say "installing umvs and its dependencies"
-"$VENV/bin/pip" install -q -e '.[test]' 2> >(grep -v "is ignored: it is neither a file nor a directory" >&2)
+if lock_fits; then install_locked; else install_unlocked; fi
 "$VENV/bin/python" -c "import torch, ray, mlflow, open3d, cv2, pyarrow; print('[bootstrap] ready: torch', torch.__version__, '| cuda', torch.cuda.is_available(), '| ray', ray.__version__, '| mlflow', mlflow.__version__, '| open3d', open3d.__version__)"
 touch "$VENV/.installed"
