@@ -502,10 +502,6 @@ def _run(args: argparse.Namespace) -> int:
     return 0 if up else 1
 
 
-if __name__ == "__main__":
-    sys.exit(main())
-
-
 def refuse_running_record(
     record_path: Path,
     load: Callable[[], Any],
@@ -527,3 +523,7 @@ def refuse_running_record(
     if clean_stale is not None:
         clean_stale(previous)
     record_path.unlink(missing_ok=True)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
