@@ -34,7 +34,7 @@ import time
 from pathlib import Path
 
 from cluster.address import AUTH_MODE_ENV, TOKEN_ENV, TOKEN_PATH_ENV, ClusterAuthError, ClusterUnreachableError, check_address
-from cluster.tracking_server import TrackingServer, refuse_running_record
+from cluster.tracking_server import StartError, TrackingServer, refuse_running_record
 from umvs.errors import ConfigError, MissingFileError, UMVSError
 
 logger = logging.getLogger(__name__)
@@ -99,25 +99,8 @@ ray.shutdown()
 """
 
 
-class ClusterStartError(UMVSError, RuntimeError):
-    """A node of the local cluster did not start.
-
-    Args:
-        what: which step failed, in words.
-        log: the log file of that step.
-    """
-
-    def __init__(self, what: str, log: str | os.PathLike | None = None, tail: str = ""):
-        self.what = what
-        self.log = None if log is None else str(log)
-        self.tail = tail
-        message = what if log is None else f"{what} (log: {log})"
-        if tail:
-            message += "\n" + tail
-        super().__init__(message)
-
-    def __reduce__(self):
-        return (type(self), (self.what, self.log, self.tail))
+class ClusterStartError(StartError):
+    """A node of the local cluster did not start (``what``: which step; ``log``: its log file)."""
 
 
 def jobs_api_available() -> bool:

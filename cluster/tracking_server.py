@@ -64,12 +64,12 @@ SERVER_ENV = {"MLFLOW_SERVER_ENABLE_JOB_EXECUTION": "false", "MLFLOW_DISABLE_TEL
 _WILDCARD_HOSTS = ("0.0.0.0", "::", "")
 
 
-class TrackingServerError(UMVSError, RuntimeError):
-    """The tracking server did not start, or a record does not describe one.
+class StartError(UMVSError, RuntimeError):
+    """A process of the dev cluster did not start.
 
     Args:
         what: what failed, in words.
-        log: the server's log file.
+        log: its log file.
         tail: the end of that log.
     """
 
@@ -84,6 +84,10 @@ class TrackingServerError(UMVSError, RuntimeError):
 
     def __reduce__(self):
         return (type(self), (self.what, self.log, self.tail))
+
+
+class TrackingServerError(StartError):
+    """The tracking server did not start, or a record does not describe one."""
 
 
 class TrackingServer:

@@ -97,10 +97,9 @@ class ResourcesSection:
     evaluate: Resources = field(default_factory=Resources)
 
 
-#: The ``label:`` fields that are resources (set in ``resources.label``).
-LABEL_RESOURCE_FIELDS = {"workers": "workers", "gpus_per_worker": "gpus", "cpus_per_worker": "cpus"}
-#: The ``stages.<stage>.runtime`` fields that are resources (set in ``resources.<stage>``).
-RUNTIME_RESOURCE_FIELDS = {"workers": "workers", "gpus_per_worker": "gpus", "cpus_per_worker": "cpus"}
+#: The fields of ``label:`` and ``stages.<stage>.runtime`` that are resources, and
+#: their names in ``resources.<step>`` (where they are set).
+RESOURCE_FIELDS = {"workers": "workers", "gpus_per_worker": "gpus", "cpus_per_worker": "cpus"}
 
 
 #: ``train_list: all``: every scan on disk, whatever the preset's list.
@@ -208,14 +207,14 @@ class PipelineConfig:
         """Resources live under ``resources:`` only: the same setting under ``label:``
         or ``stages.<stage>.runtime`` is refused, naming where it goes."""
         defaults = LabelJobConfig()
-        for name, target in LABEL_RESOURCE_FIELDS.items():
+        for name, target in RESOURCE_FIELDS.items():
             if getattr(self.label, name) != getattr(defaults, name):
                 raise ConfigError(
                     f"label.{name}", f"resources.label.{target} (every step's resources are under resources:)", getattr(self.label, name)
                 )
         for stage in STAGES:
             runtime = getattr(self.stages, stage).get("runtime") or {}
-            for name, target in RUNTIME_RESOURCE_FIELDS.items():
+            for name, target in RESOURCE_FIELDS.items():
                 if name in runtime:
                     raise ConfigError(
                         f"stages.{stage}.runtime.{name}",

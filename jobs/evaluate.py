@@ -65,7 +65,7 @@ def evaluate_model(
     settings = pipeline.evaluate
     uri = tracking_uri(pipeline)
     loaded = load_model(checkpoint, tracking_uri=uri)  # here too: a bad checkpoint fails before any task starts
-    train_config = replace(from_dict(TrainConfig, loaded.train_config), model={"name": loaded.name})  # the scales of the network loaded
+    train_config = network_train_config(loaded)
     # the model's data settings (hypotheses, sizes), the pipeline's evaluation scans
     scans = stage_config(pipeline, "pretrain").data.test
     data = train_config.data
@@ -96,7 +96,6 @@ def evaluate_model(
     )
     tracker = MLflowTracker(uri, run_id)
     resources = pipeline.resources_for("evaluate")
-    use_ray = bool(resources.workers)
     with closing_run(uri, run_id):
         predict_calls = [
             {
@@ -111,15 +110,13 @@ def evaluate_model(
             }
             for index, scan in enumerate(dataset.scans)
         ]
-        per_scan = run_calls(
-            predict_scan, predict_calls, resources, use_ray=use_ray, what=f"predict {name}", field="resources.evaluate", address=address
-        )
+        per_scan = run_calls(predict_scan, predict_calls, resources, what=f"predict {name}", field="resources.evaluate", address=address)
         scored = pool_scores(per_scan)
         for scan_result in per_scan:
             if scan_result["panel"] is not None:
                 tracker.log_image(scan_result["panel"], scan_result["panel_name"])
         metrics = summarise_depth(scored)
-        fused = fuse_and_score(pipeline, dataset.scans, predictions, paths, tracker, use_ray=use_ray, address=address)
+        fused = fuse_and_score(pipeline, dataset.scans, predictions, paths, tracker, resources, address=address)
         metrics.update(fused["metrics"])
         if scored["errors"] and settings.mc_samples:
             curve = sparsification(np.concatenate(scored["errors"]), np.concatenate(scored["uncertainty"]))
@@ -130,13 +127,13 @@ def evaluate_model(
                 )
                 tracker.log_artifact(plot, "plots")
         metrics["seconds"] = round(time.perf_counter() - started, 1)
-        placement = {"predict": [r["placement"] for r in per_scan], "fuse": fused["placement"]}
+        where = {"predict": [r["placement"] for r in per_scan], "fuse": fused["placement"]}
         tracker.log_metrics({k: v for k, v in metrics.items() if isinstance(v, (int, float))}, step=0)
         tracker.log_dict(metrics, "metrics.json")
-        tracker.log_dict(placement, "placement.json")
+        tracker.log_dict(where, "placement.json")
     metrics["run_id"] = run_id
     print(f"[evaluate] {name}: " + ", ".join(f"{k} {v:.4g}" for k, v in metrics.items() if isinstance(v, float)), flush=True)
-    return {**metrics, "placement": placement}
+    return {**metrics, "placement": where}
 
 
 @torch.no_grad()
@@ -150,7 +147,7 @@ def predict_scan(
     device = worker_device(gpus, "an evaluation task")
     loaded = load_model(checkpoint, tracking_uri=tracking_uri)
     model = loaded.model.to(device).eval()
-    task = make_task(replace(from_dict(TrainConfig, loaded.train_config), model={"name": loaded.name}))
+    task = make_task(network_train_config(loaded))
     scan_set = build_dataset(from_dict(DatasetConfig, dataset))
     scored: dict = defaultdict(list)
     scored.update(panel=None, panel_name=None, placement=placement(device))
@@ -188,6 +185,11 @@ def predict_scan(
     return dict(scored)
 
 
+def network_train_config(loaded) -> TrainConfig:
+    """A loaded checkpoint's training config, with the network it holds (its scales)."""
+    return replace(from_dict(TrainConfig, loaded.train_config), model={"name": loaded.name})
+
+
 def pool_scores(per_scan: list[dict]) -> dict:
     """The scans' per-view errors and (error, U) pairs, pooled in scan order."""
     pooled: dict[str, list] = defaultdict(list)
@@ -210,12 +212,11 @@ def summarise_depth(scored: dict) -> dict:
 
 
 def fuse_and_score(
-    pipeline: PipelineConfig, scans, predictions: Path, paths, tracker, *, use_ray: bool, address: str | None = None
+    pipeline: PipelineConfig, scans, predictions: Path, paths, tracker, resources: Resources, *, address: str | None = None
 ) -> dict:
     """Fuse every scan into a PLY and score it where DTU's evaluation files exist:
     one task per scan with the ``evaluate`` step's CPUs. Returns ``metrics`` and
     ``placement``."""
-    resources = pipeline.resources_for("evaluate")
     cpu_only = Resources(workers=resources.workers, gpus=0.0, cpus=resources.cpus)
     calls = [
         {
@@ -228,7 +229,7 @@ def fuse_and_score(
         }
         for scan in scans
     ]
-    fused = run_calls(fuse_scan, calls, cpu_only, use_ray=use_ray, what="fuse", field="resources.evaluate", address=address)
+    fused = run_calls(fuse_scan, calls, cpu_only, what="fuse", field="resources.evaluate", address=address)
     per_scan = defaultdict(list)
     for scan, result in zip(scans, fused):
         per_scan["points"].append(result["num_points"])

@@ -62,9 +62,7 @@ def ensure_flow_cache(pipeline: PipelineConfig, checkpoint: str, *, address: str
         }
         for scene in scenes
     ]
-    shards = run_calls(
-        cache_scene, calls, resources, use_ray=bool(resources.workers), what="flow cache", field="resources.flow_cache", address=address
-    )
+    shards = run_calls(cache_scene, calls, resources, what="flow cache", field="resources.flow_cache", address=address)
     write_flow_manifest(str(root), scale, model_hash, sum(s["pairs_written"] + s["pairs_skipped"] for s in shards))
     return root, [shard["placement"] for shard in shards]
 

@@ -26,21 +26,20 @@ def run_calls(
     calls: Sequence[dict[str, Any]],
     resources: Resources,
     *,
-    use_ray: bool,
     what: str,
     field: str,
     address: str | None = None,
 ) -> list[Any]:
-    """``[fn(**call) for call in calls]``, as Ray tasks (``use_ray``) or here; results
-    in the order of ``calls``. Each finished call prints a progress line
-    (``[what] 3/8 done, 12 s``).
+    """``[fn(**call) for call in calls]``, as Ray tasks, or here where
+    ``resources.workers`` is 0; results in the order of ``calls``. Each finished call
+    prints a progress line (``[what] 3/8 done, 12 s``).
 
     Raises:
         the project's error a task raised (not Ray's wrapper);
         ConfigError: naming ``field`` when no node can ever run one task.
     """
     started = time.perf_counter()
-    if not use_ray:
+    if not resources.workers:
         results = []
         for index, call in enumerate(calls):
             results.append(fn(**call))

@@ -18,7 +18,6 @@ import dataclasses
 import hashlib
 import json
 import os
-import sys
 import time
 from typing import Any, Mapping, Sequence
 
@@ -30,12 +29,13 @@ from umvs.config import from_dict
 from umvs.data.datasets import DatasetConfig, MVSDataset
 from umvs.devices import worker_device
 from umvs.errors import ConfigError, DatasetFormatError
-from umvs.io.labelset import TENSOR_COLUMNS, SceneLabels
+from umvs.io.labelset import TENSOR_COLUMNS
 from umvs.losses.self_training import SelfTrainingConfig, uncertainty_mask
 from umvs.models import build_model, mc_sample
 from umvs.models.mc_dropout import CASCADE_MODES, DEFAULT_MEMORY_BUDGET, DEFAULT_SAMPLES
+from umvs.train.ray_instance import placement
 
-__all__ = ["LabelConfig", "MCLabeler", "label_sample", "rows_to_scene_labels", "split_rows", "view_seed"]
+__all__ = ["LabelConfig", "MCLabeler", "label_sample", "split_rows", "view_seed"]
 
 #: The 2-D maps travel from the actors as raw bytes of these dtypes (shape in
 #: ``height`` / ``width``): scenes of different sizes may share a Ray batch.
@@ -155,7 +155,7 @@ class MCLabeler:
         self.dataset = MVSDataset(from_dict(DatasetConfig, dict(dataset_config), prefix="dataset."))
         self.config = from_dict(LabelConfig, dict(label_config), prefix="label.")
         self.worker = f"{os.uname().nodename}:{os.getpid()}"
-        self.placement = json.dumps(_placement(self.device), sort_keys=True)
+        self.placement = json.dumps(placement(self.device), sort_keys=True)
         self.ready_at = time.time()  # wall clock: when this worker could start labelling
 
     def __call__(self, batch: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
@@ -200,16 +200,6 @@ class MCLabeler:
         return row
 
 
-def _placement(device: torch.device) -> dict[str, Any]:
-    """Where this worker runs (:func:`umvs.train.ray_instance.placement`); Ray is
-    asked only in a process that already imported it (an actor)."""
-    if "ray" not in sys.modules:
-        return {"node_id": None, "resources": {}, "host": os.uname().nodename, "pid": os.getpid(), "device": str(device)}
-    from umvs.train.ray_instance import placement
-
-    return placement(device)
-
-
 def _columns(rows: Sequence[Mapping[str, Any]]) -> dict[str, np.ndarray]:
     """Rows → numpy columns (bytes and strings as object arrays)."""
     out = {}
@@ -227,32 +217,3 @@ def split_rows(batch: Mapping[str, np.ndarray]) -> list[dict[str, Any]]:
     keys = list(batch)
     count = len(batch[keys[0]])
     return [{key: batch[key][i] for key in keys} for i in range(count)]
-
-
-def rows_to_scene_labels(scene: str, rows: Sequence[Mapping[str, Any]], config: LabelConfig, checkpoint_hash: str) -> SceneLabels:
-    """The rows of one scene (any order) → :class:`~umvs.io.labelset.SceneLabels`."""
-
-    def maps(name: str) -> np.ndarray:
-        return np.stack(
-            [np.frombuffer(row[name], dtype=TENSOR_COLUMNS[name]).reshape(int(row["height"]), int(row["width"])) for row in rows]
-        )
-
-    shapes = {(int(row["height"]), int(row["width"])) for row in rows}
-    if len(shapes) != 1:
-        raise DatasetFormatError(f"scene {scene}", "images of one size in a scene (label maps share one (h, w))", found=sorted(shapes))
-    return SceneLabels.from_maps(
-        scene,
-        ref_view=[int(row["ref_view"]) for row in rows],
-        src_views=np.stack([np.asarray(row["src_views"], dtype=np.int64) for row in rows]),
-        depth=maps("depth"),
-        uncertainty=maps("uncertainty"),
-        aleatoric_var=maps("aleatoric_var"),
-        certain_mask=maps("certain_mask").astype(bool),
-        xi=config.xi,
-        depth_min=[float(row["depth_min"]) for row in rows],
-        depth_max=[float(row["depth_max"]) for row in rows],
-        T=config.T,
-        seed=config.seed,
-        view_seed=[int(row["view_seed"]) for row in rows],
-        checkpoint_hash=checkpoint_hash,
-    )

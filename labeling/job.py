@@ -352,7 +352,6 @@ class _Job:
         self.labelled: list[str] = []
         self.damaged = dict(damaged)
         self.views = 0
-        self.workers: set[str] = set()
         self.placements: dict[str, dict] = {}  # worker (host:pid) -> where it ran, read inside it
         self.wall_s = self.first_row_s = self.startup_s = 0.0
         self.tracker = None
@@ -401,7 +400,7 @@ class _Job:
         ray_instance.check_fits("label.gpus_per_worker / cpus_per_worker", cpus, gpus_per_worker, "the labelling actors")
         # each scene's file is written on a worker once its views are staged (I/O only: no CPU reserved)
         finalize = ray.remote(finalize_scene).options(num_cpus=0, max_retries=3, name="umvs.label.finalize_scene")
-        write_args = (to_dict(self.label_config), self.label_model.checkpoint_hash, {})
+        write_args = (to_dict(self.label_config), self.label_model.checkpoint_hash)
         pending = set(self.pending_scenes)
         items = [
             {
@@ -520,9 +519,9 @@ class _Job:
         )
         self.labelled.append(scene)
         self.views += int(record["rows"])
-        self.workers.update(workers)
-        for row in rows:
-            self.placements.setdefault(str(row["worker"]), json.loads(str(row["placement"])))
+        for row in rows:  # one record per actor process (host:pid)
+            if str(row["worker"]) not in self.placements:
+                self.placements[str(row["worker"])] = json.loads(str(row["placement"]))
         self._log_scene(scene, written["stats"], seconds)
         if self.crash_after_scenes is not None and len(self.labelled) >= self.crash_after_scenes:
             sys.stdout.flush()
@@ -569,7 +568,7 @@ class _Job:
                     "scenes_skipped": len(self.skipped),
                     "scenes_damaged": len(self.damaged),
                     "label_set_rows": self.manifest["num_rows"],
-                    "workers_seen": len(self.workers),
+                    "workers_seen": len(self.placements),
                 },
                 step=len(self.manifest["scenes"]),
             )
@@ -599,7 +598,7 @@ class _Job:
             startup_s=self.startup_s,
             views_per_s=views_per_s,
             steady_views_per_s=steady,
-            workers=len(self.workers),
+            workers=len(self.placements),
             manifest=self.manifest,
             damaged=dict(self.damaged),
             content_checksum=checksum,

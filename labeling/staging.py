@@ -53,11 +53,11 @@ def stage_view(root: str | Path, scene: str, row: Mapping[str, Any]) -> Path:
 
 
 def finalize_scene(
-    root: str, scene: str, ref_views: list[int], label: Mapping[str, Any], checkpoint_hash: str, extra: Mapping[str, Any]
+    root: str, scene: str, ref_views: list[int], label: Mapping[str, Any], checkpoint_hash: str
 ) -> dict[str, Any]:
     """Write scene ``scene``'s Parquet file from its staged views ``ref_views`` and
-    return ``{"record": its manifest record (``extra`` added, with the uncertainty
-    histogram), "stats": figures for tracking}``. Runs on a worker; the staged views
+    return ``{"record": its manifest record (with the uncertainty histogram and
+    the writer), "stats": figures for tracking}``. Runs on a worker; the staged views
     are removed once the file is in place.
 
     Raises:
@@ -85,7 +85,7 @@ def finalize_scene(
         checkpoint_hash=checkpoint_hash,
     )
     record = labelset.write_scene(root, labels)
-    record.update(dict(extra), u_hist=uncertainty_histogram(labels.uncertainty), written_by=f"{socket.gethostname()}:{os.getpid()}")
+    record.update(u_hist=uncertainty_histogram(labels.uncertainty), written_by=f"{socket.gethostname()}:{os.getpid()}")
     shutil.rmtree(staged_view_path(root, scene, 0).parent, ignore_errors=True)
     finite = np.isfinite(labels.uncertainty)
     stats = {

@@ -69,11 +69,15 @@ def test_a_worker_given_a_gpu_computes_on_cuda_or_fails_clearly(monkeypatch):
     assert str(worker_device(0.5)) == "cpu" and expected_device_type(0.5) == "cpu"
 
 
-@pytest.mark.skipif(torch.cuda.is_available(), reason="checks the error of a GPU worker on a node without CUDA")
-def test_a_ray_task_given_a_gpu_without_cuda_fails_with_the_projects_error(ray_session):
-    # the session's Ray declares one logical GPU, without UMVS_LOGICAL_GPUS: as a GPU node whose torch has no CUDA
+def test_a_ray_task_given_a_gpu_computes_on_cuda_or_fails_with_the_projects_error(ray_session):
+    # the session's Ray declares one logical GPU, without UMVS_LOGICAL_GPUS: as a GPU node
+    call = [{"gpus": 0.5, "what": "an evaluation task"}]
+    if torch.cuda.is_available():
+        (device,) = run_calls(worker_device, call, Resources(1, 0.5, 1.0), what="t", field="f")
+        assert device.type == "cuda"
+        return
     with pytest.raises(DeviceUnavailableError, match="an evaluation task was given 0.5 GPU"):
-        run_calls(worker_device, [{"gpus": 0.5, "what": "an evaluation task"}], Resources(1, 0.5, 1.0), use_ray=True, what="t", field="f")
+        run_calls(worker_device, call, Resources(1, 0.5, 1.0), what="t", field="f")
 
 
 def test_a_request_no_node_can_meet_fails_at_once(ray_session):
@@ -81,5 +85,5 @@ def test_a_request_no_node_can_meet_fails_at_once(ray_session):
     with pytest.raises(
         ConfigError, match=r"resources\.evaluate: expected what one node of the cluster has \(2 CPU \+ 1 GPU\), got 1 CPU \+ 4 GPU"
     ):
-        run_calls(worker_device, [{"gpus": 4.0}], Resources(1, 4.0, 1.0), use_ray=True, what="predict", field="resources.evaluate")
+        run_calls(worker_device, [{"gpus": 4.0}], Resources(1, 4.0, 1.0), what="predict", field="resources.evaluate")
     assert time.monotonic() - started < 5.0

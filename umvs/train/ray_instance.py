@@ -26,6 +26,7 @@ import logging
 import os
 import secrets
 import socket
+import sys
 import tempfile
 from pathlib import Path
 from typing import Any, Iterator
@@ -158,11 +159,11 @@ def project_error(exc: BaseException) -> UMVSError | None:
 def placement(device: Any = None) -> dict[str, Any]:
     """Where the calling worker, actor or task runs, read from inside it: its node id,
     the resources Ray assigned to it (``{"CPU": 1.0, "GPU": 0.5}``), host, pid and the
-    torch device it computes on. Outside Ray: node ``None``, no resources."""
+    torch device it computes on. Outside Ray: node ``None``, no resources (Ray is
+    asked only in a process that already imported it)."""
     record: dict[str, Any] = {"node_id": None, "resources": {}, "host": socket.gethostname(), "pid": os.getpid()}
-    import ray
-
-    if ray.is_initialized():
+    ray = sys.modules.get("ray")
+    if ray is not None and ray.is_initialized():
         context = ray.get_runtime_context()
         record["node_id"] = context.get_node_id()
         if context.worker.mode == ray.WORKER_MODE:  # a driver has no assigned resources

@@ -9,9 +9,7 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import logging
-import os
 import shutil
-import socket
 from pathlib import Path
 from typing import Iterator
 
@@ -28,6 +26,7 @@ from umvs.train.checkpoint import (
     newest_intact,
     remove_uncommitted,
 )
+from umvs.train.ray_instance import placement
 
 log = logging.getLogger(__name__)
 
@@ -77,7 +76,7 @@ class LocalRuntime:
 
     def placements(self, device: torch.device) -> list[dict]:
         """Where every worker runs (:func:`umvs.train.ray_instance.placement`), rank order."""
-        return [{"node_id": None, "resources": {}, "host": socket.gethostname(), "pid": os.getpid(), "device": str(device)}]
+        return [placement(device)]
 
 
 class RayRuntime(LocalRuntime):
@@ -117,8 +116,6 @@ class RayRuntime(LocalRuntime):
         )
 
     def placements(self, device: torch.device) -> list[dict]:
-        from umvs.train.ray_instance import placement
-
         here = placement(device)
         if self.world_size == 1 or not torch.distributed.is_initialized():
             return [here]
