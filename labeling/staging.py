@@ -52,9 +52,7 @@ def stage_view(root: str | Path, scene: str, row: Mapping[str, Any]) -> Path:
     return atomic_write_bytes(staged_view_path(root, scene, int(row["ref_view"])), buffer.getvalue())
 
 
-def finalize_scene(
-    root: str, scene: str, ref_views: list[int], label: Mapping[str, Any], checkpoint_hash: str
-) -> dict[str, Any]:
+def finalize_scene(root: str, scene: str, ref_views: list[int], label: Mapping[str, Any], checkpoint_hash: str) -> dict[str, Any]:
     """Write scene ``scene``'s Parquet file from its staged views ``ref_views`` and
     return ``{"record": its manifest record (with the uncertainty histogram and
     the writer), "stats": figures for tracking}``. Runs on a worker; the staged views
