@@ -114,7 +114,7 @@ def evaluate_model(
         scored = pool_scores(per_scan)
         for scan_result in per_scan:
             if scan_result["panel"] is not None:
-                tracker.log_image(scan_result["panel"], scan_result["panel_name"])
+                tracker.log_image(scan_result["panel"], key=f"depth_panel/{Path(scan_result['panel_name']).stem}", step=0)
         metrics = summarise_depth(scored)
         fused = fuse_and_score(pipeline, dataset.scans, predictions, paths, tracker, resources, address=address)
         metrics.update(fused["metrics"])

@@ -539,7 +539,7 @@ class _Job:
             row = labels.row(int(labels.ref_view[0]))
             images = map_images(row["depth"], row["uncertainty"], row["certain_mask"], (row["depth_min"], row["depth_max"]))
             for name, image in images.items():
-                self.tracker.log_image(image, f"samples/{labels.scene}_{row['ref_view']:08d}_{name}.png")
+                self.tracker.log_image(image, key=f"labels/{name}", step=step)
 
     # ----------------------------------------------------------------- the end
 
@@ -580,7 +580,8 @@ class _Job:
                 },
                 "histograms/uncertainty.json",
             )
-            self.tracker.log_image(histogram_figure(counts, f"label set {self.manifest['label_set_id']}"), "histograms/uncertainty.png")
+            histogram = histogram_figure(counts, f"label set {self.manifest['label_set_id']}")
+            self.tracker.log_image_artifact(histogram, "histograms/uncertainty.png")
             self.tracker.log_artifact(self.root / labelset.MANIFEST_FILE, "label_set")
             self.tracker.set_tags({"umvs.label_set.complete": self.manifest["complete"], "umvs.label_set.checksum": checksum})
             from umvs.train.tracking import close_run

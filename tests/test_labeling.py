@@ -289,7 +289,10 @@ def test_mlflow_run_has_params_metrics_images_and_manifest_linked_to_model_run(u
     artifacts = set(files())
     assert f"label_set/{labelset.MANIFEST_FILE}" in artifacts
     assert {"histograms/uncertainty.json", "histograms/uncertainty.png"} <= artifacts
-    assert sum(a.startswith("samples/") and a.endswith(".png") for a in artifacts) == 3 * 3  # 3 scenes x depth/U/mask
+    # 3 scenes x depth/U/mask as MLflow images: one key per map, one step per scene
+    samples = [Path(a).name.split("+") for a in artifacts if a.startswith("images/") and a.endswith(".png")]
+    assert sorted({key for key, *_ in samples}) == ["labels~certain_mask", "labels~depth", "labels~uncertainty"]
+    assert len(samples) == 3 * 3 and len({step for _, _, step, *_ in samples}) == 3
     manifest = uninterrupted.manifest
     assert manifest["mlflow"]["run_id"] == uninterrupted.run_id
     assert manifest["checkpoint"]["run_id"] == model_run and manifest["checkpoint"]["spec"] == f"runs:/{model_run}"

@@ -113,7 +113,8 @@ def test_a_run_logged_to_the_server_reads_back(server, tmp_path):
     client = MlflowClient(server.uri)
     run = client.get_run(run_id)
     assert run.info.status == "FINISHED" and run.data.params["optim.lr"] == "0.5"
-    assert run.data.metrics == {"train/total": 1.5, "val/mae": 0.25}
+    assert {k: v for k, v in run.data.metrics.items() if not k.startswith("system/")} == {"train/total": 1.5, "val/mae": 0.25}
+    assert "system/cpu_utilization_percentage" in run.data.metrics  # open_run's system metrics, through the server
     assert run.data.tags["umvs.label_set.complete"] == "True"
     assert sorted(a.path for a in client.list_artifacts(run_id)) == ["checkpoint", "summary.json"]
     # The artifacts land under the artifact root: <root>/<experiment>/<run>/artifacts/...

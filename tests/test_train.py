@@ -87,8 +87,10 @@ def test_pretrain_with_on_the_fly_flows_and_mlflow(pretrained):
     assert len(client.get_metric_history(result.run_id, "step/total")) == 6
     artifacts = {a.path for a in client.list_artifacts(result.run_id)}
     assert {"checkpoint", "images"} <= artifacts
-    images = [a.path for a in client.list_artifacts(result.run_id, "images")]
-    assert len(images) == 2 and all(p.endswith(".png") for p in images)
+    # one validation panel per epoch, logged as MLflow images of one key (the UI's step slider)
+    panels = sorted(Path(a.path).name.split("+")[:3] for a in client.list_artifacts(result.run_id, "images") if a.path.endswith(".png"))
+    assert [step for _, _, step in panels] == ["0", "1"] and len({key for key, _, _ in panels}) == 1
+    assert panels[0][0].startswith("val~")
     local = client.download_artifacts(result.run_id, "checkpoint/checkpoint.pt")
     state = torch.load(local, weights_only=True)
     assert set(state) >= {"model", "optimizer", "scheduler", "epoch", "step", "config"}

@@ -6,13 +6,18 @@ public MVSNet_pytorch / cascade-stereo checkpoint has no config: the caller name
 backbone (``expect``) and gives its config.
 
 Specs: a ``checkpoint.pt`` file, a folder holding one, ``runs:/<run_id>[/<artifact
-path>]``, or a bare MLflow run id.
+path>]``, a bare MLflow run id, or a registered model's version
+``models:/<name>/<version>`` (also ``models:/<name>@<alias>`` and
+``models:/<name>/latest``): the checkpoint file the MLflow model carries
+(:func:`umvs.train.tracking.register_model`).
 
 Example:
     >>> parse_run_spec("runs:/0123456789abcdef0123456789abcdef")
     ('0123456789abcdef0123456789abcdef', 'checkpoint/checkpoint.pt')
     >>> parse_run_spec("/data/ckpt.pt") is None
     True
+    >>> parse_model_spec("models:/micro/3"), parse_model_spec("models:/micro@champion")
+    (('micro', '3'), ('micro', '@champion'))
 """
 
 from __future__ import annotations
@@ -32,6 +37,7 @@ from umvs.errors import ConfigError, DatasetFormatError, MissingFileError
 from umvs.models import BACKBONES, build_model, check_state_dict, load_backbone_checkpoint
 from umvs.models.pwcnet import PWCLite, PWCLiteConfig
 from umvs.train.checkpoint import CHECKPOINT_FILE, checkpoint_hash, load_checkpoint
+from umvs.train.tracking import MODEL_CHECKPOINT_FILE, TAG_CHECKPOINT, registry_client
 
 __all__ = [
     "CHECKPOINT_ARTIFACT",
@@ -40,6 +46,9 @@ __all__ = [
     "ResolvedCheckpoint",
     "load_model",
     "network_spec",
+    "checkpoint_lineage",
+    "is_mlflow_spec",
+    "parse_model_spec",
     "parse_run_spec",
     "resolve_checkpoint",
 ]
@@ -50,6 +59,8 @@ log = logging.getLogger(__name__)
 CHECKPOINT_ARTIFACT = f"checkpoint/{CHECKPOINT_FILE}"
 #: The name of RGB2Flow's network in a checkpoint's ``network`` entry.
 FLOW_NETWORK = "pwclite"
+#: The prefix of a registered model's version (MLflow's model URI scheme).
+MODELS_PREFIX = "models:/"
 #: An MLflow run id: 32 lowercase hex digits.
 _RUN_ID = re.compile(r"^[0-9a-f]{32}$")
 #: Key prefixes of the two parts of an UncertaintyMVS state_dict, and DDP's.
@@ -161,47 +172,124 @@ def parse_run_spec(spec: str) -> tuple[str, str] | None:
     return None
 
 
+def is_mlflow_spec(spec: str) -> bool:
+    """Whether ``spec`` names a checkpoint in MLflow (``runs:/…``, a bare run id that is
+    no path here, ``models:/…``) rather than a path."""
+    return spec.startswith(MODELS_PREFIX) or parse_run_spec(spec) is not None
+
+
+def parse_model_spec(spec: str) -> tuple[str, str] | None:
+    """``(name, version)`` for ``models:/<name>/<version>`` (``version``: digits or
+    ``latest``) or ``models:/<name>@<alias>`` (``version``: ``@<alias>``), else ``None``."""
+    if not spec.startswith(MODELS_PREFIX):
+        return None
+    rest = spec[len(MODELS_PREFIX) :].strip("/")
+    if "@" in rest:
+        name, alias = rest.rsplit("@", 1)
+        return (name, "@" + alias) if name and alias else None
+    name, _, version = rest.rpartition("/")
+    return (name, version) if name and (version.isdigit() or version == "latest") else None
+
+
 def resolve_checkpoint(spec: str, tracking_uri: str | None = None) -> ResolvedCheckpoint:
     """A checkpoint on this machine (see the module docstring for ``spec``).
 
     Raises:
-        MissingFileError: no such file, folder content or artifact.
-        ConfigError: a run id without ``tracking_uri``.
+        MissingFileError: no such file, folder content, artifact or model version.
+        ConfigError: a run id or a registered model without ``tracking_uri``, or a
+            ``models:/`` spec of another form.
     """
     spec = str(spec)
+    if spec.startswith(MODELS_PREFIX):
+        return _resolve_model_version(spec, tracking_uri)
     run = parse_run_spec(spec)
     if run is None:
         path = Path(spec)
         if path.is_dir():
             path = path / CHECKPOINT_FILE
         if not path.is_file():
-            raise MissingFileError(path, f"a checkpoint file (or a folder with {CHECKPOINT_FILE}, or runs:/<run_id>)")
+            expected = f"a checkpoint file (or a folder with {CHECKPOINT_FILE}, runs:/<run_id> or models:/<name>/<version>)"
+            raise MissingFileError(path, expected)
         return ResolvedCheckpoint(path.resolve(), spec)
     run_id, artifact = run
     if not tracking_uri:
         raise ConfigError("tracking_uri", f"the MLflow tracking URI that holds run {run_id}", None)
+    return _download(spec, f"runs:/{run_id}/{artifact}", tracking_uri, run_id, run_id=run_id, artifact_path=artifact)
+
+
+def checkpoint_lineage(spec: str, tracking_uri: str | None = None, tag: str = TAG_CHECKPOINT, run_id: str | None = None) -> dict[str, str]:
+    """The lineage tags of a run that starts from (or uses) the checkpoint ``spec``:
+    ``{tag: spec, tag_run: the run that trained it, tag_hash: its weights' SHA-256}``
+    (``tag_run`` where ``run_id`` is given or the spec names a run or a model version).
+
+    Raises:
+        the errors of :func:`resolve_checkpoint`.
+    """
+    resolved = resolve_checkpoint(spec, tracking_uri)
+    try:
+        weights = checkpoint_hash(resolved.path)
+    finally:
+        resolved.cleanup()
+    tags = {tag: str(spec), f"{tag}_hash": weights}
+    if run_id or resolved.run_id:
+        tags[f"{tag}_run"] = str(run_id or resolved.run_id)
+    return tags
+
+
+def _resolve_model_version(spec: str, tracking_uri: str | None) -> ResolvedCheckpoint:
+    """The checkpoint inside the MLflow model of a registered model's version."""
+    parsed = parse_model_spec(spec)
+    if parsed is None:
+        raise ConfigError("checkpoint", "models:/<name>/<version>, models:/<name>/latest or models:/<name>@<alias>", repr(spec))
+    if not tracking_uri:
+        raise ConfigError("tracking_uri", f"the MLflow tracking URI whose registry holds {spec}", None)
+    name, version = parsed
+    client = registry_client(tracking_uri)
+    try:
+        if version.startswith("@"):
+            found = client.get_model_version_by_alias(name, version[1:])
+        elif version == "latest":
+            versions = client.search_model_versions(f"name = '{name}'")
+            if not versions:
+                raise MissingFileError(spec, f"a version of the registered model {name!r} in {tracking_uri}")
+            found = max(versions, key=lambda v: int(v.version))
+        else:
+            found = client.get_model_version(name, version)
+        source = client.get_model_version_download_uri(name, found.version)
+    except MissingFileError:
+        raise
+    except Exception as exc:  # MLflow raises its own exception types for a missing model or version
+        raise MissingFileError(spec, f"a registered model version in {tracking_uri}", found=_first_line(exc)) from None
+    return _download(spec, spec, tracking_uri, found.run_id or None, artifact_uri=f"{source.rstrip('/')}/{MODEL_CHECKPOINT_FILE}")
+
+
+def _download(spec: str, where: str, tracking_uri: str, source_run: str | None, **artifact: str) -> ResolvedCheckpoint:
+    """Download one checkpoint artifact (``artifact``: ``run_id`` + ``artifact_path``, or
+    ``artifact_uri``) into a temp folder; ``where`` names it in errors, ``source_run``
+    is the run that trained it."""
     import mlflow.artifacts
 
     folder = Path(tempfile.mkdtemp(prefix="umvs-checkpoint-"))
     try:
-        local = mlflow.artifacts.download_artifacts(run_id=run_id, artifact_path=artifact, tracking_uri=tracking_uri, dst_path=str(folder))
+        local = mlflow.artifacts.download_artifacts(**artifact, tracking_uri=tracking_uri, dst_path=str(folder))
     except Exception as exc:  # MLflow raises its own exception types for missing runs/artifacts
         shutil.rmtree(folder, ignore_errors=True)
-        raise MissingFileError(
-            f"runs:/{run_id}/{artifact}",
-            f"a checkpoint artifact in {tracking_uri}",
-            found=f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}",
-        ) from None
+        raise MissingFileError(where, f"a checkpoint artifact in {tracking_uri}", found=_first_line(exc)) from None
     path = Path(local)
     if path.is_dir():
         path = path / CHECKPOINT_FILE
     if not path.is_file():
         shutil.rmtree(folder, ignore_errors=True)
-        raise MissingFileError(f"runs:/{run_id}/{artifact}", "a checkpoint file")
+        raise MissingFileError(where, "a checkpoint file")
     final = folder / CHECKPOINT_FILE
     if path != final:
         shutil.move(str(path), final)
-    return ResolvedCheckpoint(final, spec, run_id=run_id, temporary=True)
+    return ResolvedCheckpoint(final, spec, run_id=source_run, temporary=True)
+
+
+def _first_line(exc: BaseException) -> str:
+    text = str(exc)
+    return f"{type(exc).__name__}: {text.splitlines()[0] if text else ''}"
 
 
 # --------------------------------------------------------------------------- helpers

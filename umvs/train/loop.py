@@ -170,7 +170,7 @@ def validate(task: Task, model, dataset, config: TrainConfig, device, tracker, e
             reference = batch["images"][0, 0].permute(1, 2, 0).cpu().numpy()[::step, ::step]
             sigma = np.sqrt(maps["sigma2"][0]) if "sigma2" in maps else None
             panel = depth_panel(reference, maps["depth"][0], maps["depth_gt"][0], sigma, maps["mask_gt"][0])
-            tracker.log_image(panel, f"images/epoch_{epoch:03d}_{batch['scene'][0]}_{int(batch['ref_view'][0])}.png")
+            tracker.log_image(panel, key=f"val/{batch['scene'][0]}_{int(batch['ref_view'][0])}", step=epoch)
     model.train()
     return {f"val/{k}": float(np.mean(v)) for k, v in errors.items()}
 

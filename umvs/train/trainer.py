@@ -20,9 +20,24 @@ from umvs.devices import expected_device_type
 from umvs.errors import MissingFileError, UMVSError
 from umvs.train import ray_instance
 from umvs.train.config import TrainConfig
+from umvs.train.loading import checkpoint_lineage, is_mlflow_spec
 from umvs.train.loop import run_training
 from umvs.train.runtime import LocalRuntime
-from umvs.train.tracking import MLflowTracker, NullTracker, closing_run, open_run
+from umvs.train.tracking import (
+    TAG_FLOW_CACHE,
+    TAG_FLOW_CACHE_MODEL_HASH,
+    TAG_FLOW_CHECKPOINT,
+    TAG_LABEL_SET,
+    TAG_LABEL_SET_CHECKSUM,
+    TAG_LABEL_SET_ID,
+    MLflowTracker,
+    NullTracker,
+    SystemMetrics,
+    closing_run,
+    open_run,
+    start_system_metrics,
+    stop_system_metrics,
+)
 
 log = logging.getLogger(__name__)
 
@@ -57,8 +72,9 @@ def train(config: TrainConfig | Mapping[str, Any], *, address: str | None = None
             config.runtime.name,
             config.stage,
             to_dict(config),
-            tags={**config.runtime.tags, "umvs.model": config.model.name},
+            tags={**lineage_tags(config), **config.runtime.tags, "umvs.model": config.model.name},
             parent_run_id=config.runtime.parent_run_id,
+            system_metrics=config.runtime.workers == 0,  # Ray Train workers record their nodes' (_worker_entry)
         )
     with closing_run(config.runtime.mlflow_uri, run_id):
         if config.runtime.workers == 0:
@@ -66,11 +82,39 @@ def train(config: TrainConfig | Mapping[str, Any], *, address: str | None = None
         return _train_ray(config, run_id, address)
 
 
+def lineage_tags(config: TrainConfig) -> dict[str, str]:
+    """What the stage starts from, as run tags (:mod:`umvs.train.tracking`'s ``TAG_*``):
+    the initial checkpoint (spec, run, weights hash), RGB2Flow's checkpoint, the flow
+    cache and its model's hash, the label set's folder, id and checksum."""
+    uri = config.runtime.mlflow_uri
+    tags: dict[str, str] = {}
+    if config.init_checkpoint:
+        tags.update(checkpoint_lineage(config.init_checkpoint, uri))
+    if config.flow_checkpoint:
+        tags.update(checkpoint_lineage(config.flow_checkpoint, uri, tag=TAG_FLOW_CHECKPOINT))
+    if config.data.flow_cache:
+        from umvs.io.flowcache import FlowCache
+
+        tags[TAG_FLOW_CACHE] = config.data.flow_cache
+        model_hash = FlowCache(config.data.flow_cache).manifest().get("model_hash")
+        if model_hash:
+            tags[TAG_FLOW_CACHE_MODEL_HASH] = str(model_hash)
+    if config.data.label_set:
+        from umvs.io.labelset import read_manifest
+
+        manifest = read_manifest(config.data.label_set)
+        tags[TAG_LABEL_SET] = config.data.label_set
+        tags[TAG_LABEL_SET_ID] = str(manifest["label_set_id"])
+        if manifest.get("content_checksum"):
+            tags[TAG_LABEL_SET_CHECKSUM] = str(manifest["content_checksum"])
+    return tags
+
+
 def absolute_paths(config: TrainConfig) -> TrainConfig:
     """Ray workers ``chdir`` into a session folder: make every path absolute."""
 
     def absolute(path: str | None) -> str | None:
-        if not path or "://" in path:
+        if not path or "://" in path or is_mlflow_spec(path):
             return path
         return str(Path(path).expanduser().resolve())
 
@@ -114,7 +158,7 @@ def check_inputs(config: TrainConfig) -> None:
         if value:
             required.append((field, value))
     for field, path in required:
-        if "://" not in path and not os.path.exists(path):
+        if "://" not in path and not is_mlflow_spec(path) and not os.path.exists(path):
             raise MissingFileError(path, f"the path given as {field}")
     # Building the datasets in the driver checks their layout and files too.
     from umvs.data.datasets import MVSDataset
@@ -204,4 +248,22 @@ def _worker_entry(loop_config: dict) -> None:
     run_id = loop_config.get("run_id")
     uri = config.runtime.mlflow_uri
     tracker = MLflowTracker(uri, run_id) if (run_id and uri and runtime.rank == 0) else NullTracker()
-    run_training(config, runtime, tracker)
+    monitor = _node_system_metrics(uri, run_id)
+    try:
+        run_training(config, runtime, tracker)
+    finally:
+        if monitor is not None:
+            stop_system_metrics(monitor.run_id)
+
+
+def _node_system_metrics(uri: str | None, run_id: str | None) -> SystemMetrics | None:
+    """The system metrics of this worker's node, recorded by its local rank 0 only:
+    ``system/…`` where the workers share one node, ``system/node<rank>/…`` per node
+    where they span several."""
+    import ray.train
+
+    context = ray.train.get_context()
+    if not (uri and run_id) or context.get_local_rank() != 0:
+        return None
+    several = context.get_local_world_size() < context.get_world_size()
+    return start_system_metrics(uri, run_id, node_id=f"node{context.get_node_rank()}" if several else None)
