@@ -136,7 +136,7 @@ def build_parser() -> argparse.ArgumentParser:
     from labeling.config import CASCADE_MODES, LabelJobConfig
 
     labeler = commands.add_parser("label", help="MC-Dropout pseudo-labels on Ray Data into a Parquet label set")
-    labeler.add_argument("--checkpoint", required=True, help="stage-1 checkpoint: a path, runs:/RUN_ID or a run id")
+    labeler.add_argument("--checkpoint", required=True, help="stage-1 checkpoint: a path, runs:/RUN_ID, a run id or models:/NAME/VERSION")
     labeler.add_argument("--data", required=True, help="dataset folder (DTU training or test layout)")
     labeler.add_argument("--out", required=True, help="label set folder (new, or this label set to resume)")
     labeler.add_argument("--workers", type=int, default=LabelJobConfig.workers, help="actors, each loading the model once")
@@ -151,7 +151,12 @@ def build_parser() -> argparse.ArgumentParser:
         default=LabelJobConfig.cascade,
         help="CasMVSNet: exact sampling of every stage (full) or stage-1 samples refined once (stage1, approximate, faster)",
     )
-    labeler.add_argument("--mlflow-uri", default=None, help="tracking URI (default: none)")
+    labeler.add_argument(
+        "--mlflow-uri",
+        default=None,
+        help="tracking URI (default: MLFLOW_TRACKING_URI, else the SQLite store mlflow.db in the label set's parent folder)",
+    )
+    labeler.add_argument("--no-tracking", action="store_true", help="record no MLflow run")
     labeler.add_argument("--address", default=None, help="Ray cluster address (default: a private local Ray)")
     labeler.set_defaults(handler=_label)
 
@@ -302,11 +307,14 @@ def _train(args: argparse.Namespace) -> int:
 
 
 def _label(args: argparse.Namespace) -> int:
+    from jobs.label import label_tracking_uri, tag_label_run
     from labeling.config import LabelJobConfig, LabelTracking
     from labeling.job import run_label_job
 
     config = LabelJobConfig(T=args.T, seed=args.seed, cascade=args.cascade, workers=args.workers, gpus_per_worker=args.gpus_per_worker)
-    result = run_label_job(args.checkpoint, args.data, args.out, config, tracking=LabelTracking(uri=args.mlflow_uri), address=args.address)
+    uri = None if args.no_tracking else label_tracking_uri(args.out, args.mlflow_uri)
+    result = run_label_job(args.checkpoint, args.data, args.out, config, tracking=LabelTracking(uri=uri), address=args.address)
+    tag_label_run(uri, result)
     print(json.dumps(result.summary(), default=str, indent=2))
     return 0
 

@@ -22,12 +22,16 @@ from umvs.train.checkpoint import checkpoint_hash
 from umvs.train.flows import build_flow_cache, write_flow_manifest
 from umvs.train.loading import load_model
 from umvs.train.ray_instance import placement
+from umvs.train.tracking import TAG_FLOW_CACHE, TAG_FLOW_CACHE_MODEL_HASH, MLflowTracker
 
 
 def run(pipeline: PipelineConfig, *, parent_run_id: str | None = None, address: str | None = None) -> dict:
     outcome = run_stage(pipeline, "flow", parent_run_id=parent_run_id, address=address)
     cache, where = ensure_flow_cache(pipeline, outcome["checkpoint"], address=address)
     outcome["flow_cache"] = str(cache)
+    if outcome.get("run_id"):  # the cache's lineage on the run whose model wrote it
+        tags = {TAG_FLOW_CACHE: str(cache), TAG_FLOW_CACHE_MODEL_HASH: FlowCache(cache).manifest().get("model_hash")}
+        MLflowTracker(tracking_uri(pipeline), outcome["run_id"]).set_tags({k: v for k, v in tags.items() if v})
     if where:
         outcome["flow_cache_placement"] = where
     record(pipeline, "flow", outcome)

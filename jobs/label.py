@@ -6,14 +6,26 @@ Data, into a Parquet label set.
 
 from __future__ import annotations
 
+import os
 import sys
 import time
+from pathlib import Path
 
 from jobs.common import data_paths, fixed_light, out_paths, run_main, stage_config, tracking_uri
 from jobs.config import PipelineConfig
 from jobs.stage import record
 from labeling.config import LabelTracking
-from labeling.job import run_label_job
+from labeling.job import LabelJobResult, run_label_job
+from umvs.train.tracking import (
+    TAG_CHECKPOINT,
+    TAG_CHECKPOINT_HASH,
+    TAG_CHECKPOINT_RUN,
+    TAG_LABEL_SET,
+    TAG_LABEL_SET_CHECKSUM,
+    TAG_LABEL_SET_ID,
+    MLflowTracker,
+    local_tracking_uri,
+)
 
 
 def run(
@@ -44,6 +56,7 @@ def run(
     result = run_label_job(
         checkpoint, paths.train_root, out_paths(pipeline).labels, label, tracking=tracking, dataset_overrides=overrides, address=address
     )
+    tag_label_run(tracking.uri, result)
     outcome = {
         "label_set": str(out_paths(pipeline).labels),
         "run_id": result.run_id,
@@ -54,6 +67,31 @@ def run(
     record(pipeline, "label", outcome)
     print(f"[label] done in {outcome['seconds']:.0f}s: {outcome['summary']}", flush=True)
     return outcome
+
+
+def label_tracking_uri(out: str | os.PathLike, given: str | None = None) -> str:
+    """The tracking URI of ``umvs label``: ``given``, else ``MLFLOW_TRACKING_URI``, else
+    the SQLite store ``mlflow.db`` beside the label set ``out`` (in its parent folder:
+    the label set's own folder holds only the set)."""
+    return given or os.environ.get("MLFLOW_TRACKING_URI") or local_tracking_uri(Path(out).resolve().parent)
+
+
+def tag_label_run(tracking_uri: str | None, result: LabelJobResult) -> None:
+    """Complete the label run's lineage: the checkpoint it labelled with (spec and
+    training run, beside the weights hash the job tags) and the label set's id and
+    checksum, under the names every stage's run uses (:mod:`umvs.train.tracking`)."""
+    if not (tracking_uri and result.run_id):
+        return
+    checkpoint = result.manifest.get("checkpoint", {})
+    tags = {
+        TAG_CHECKPOINT: checkpoint.get("spec"),
+        TAG_CHECKPOINT_RUN: checkpoint.get("run_id"),
+        TAG_CHECKPOINT_HASH: checkpoint.get("hash"),
+        TAG_LABEL_SET: str(result.root),
+        TAG_LABEL_SET_ID: result.label_set_id,
+        TAG_LABEL_SET_CHECKSUM: result.content_checksum,
+    }
+    MLflowTracker(tracking_uri, result.run_id).set_tags({k: v for k, v in tags.items() if v})
 
 
 def main(argv=None) -> int:

@@ -9,6 +9,7 @@ training stage from its newest intact checkpoint).
 
 from __future__ import annotations
 
+import logging
 import sys
 import time
 
@@ -26,25 +27,43 @@ from jobs.common import (
 )
 from jobs.config import PipelineConfig
 from jobs.stage import run_stage
-from umvs.train.tracking import closing_run, open_run, viewing_hint
+from umvs.train.loading import checkpoint_lineage
+from umvs.train.tracking import (
+    TAG_CHECKPOINT,
+    TAG_CHECKPOINT_RUN,
+    TAG_PIPELINE_RUN,
+    TAG_STAGE,
+    MLflowTracker,
+    closing_run,
+    open_run,
+    register_model,
+    tracking_errors,
+    viewing_hint,
+)
+
+log = logging.getLogger(__name__)
 
 #: Rows of the final table: the model of each step that is evaluated.
 EVALUATED = {"pretrain": "after pre-training (L'_ssp)", "posttrain": "after post-training (U-MVS)", "supervised": "supervised reference"}
 
 
 def run(pipeline: PipelineConfig, *, address: str | None = None) -> dict:
-    """Run the chain and return ``{steps, evaluation, seconds, parent_run_id}``."""
+    """Run the chain and return ``{steps, evaluation, seconds, parent_run_id,
+    tracking_uri, model}`` (``model``: the registered final model, see
+    :func:`register_final_model`)."""
     started = time.perf_counter()
     uri = tracking_uri(pipeline)
     parent = open_run(uri, pipeline.experiment, run_name(pipeline, "pipeline"), "pipeline", config_params(pipeline))
     with closing_run(uri, parent):
         steps = run_steps(pipeline, parent, address)
+        model = register_final_model(pipeline, steps, parent, uri)
     outcome = {
         "steps": steps,
         "evaluation": steps.get("evaluate", {}),
         "seconds": round(time.perf_counter() - started, 1),
         "parent_run_id": parent,
         "tracking_uri": uri,
+        "model": model,
     }
     write_json(out_paths(pipeline).root / "pipeline.json", outcome)
     return outcome
@@ -64,6 +83,7 @@ def run_steps(pipeline: PipelineConfig, parent: str, address: str | None) -> dic
     if "posttrain" in wanted and "label" in steps:
         lineage = {
             "umvs.pretrain_run": steps["pretrain"].get("run_id"),
+            TAG_CHECKPOINT_RUN: steps["pretrain"].get("run_id"),
             "umvs.label_run": steps["label"].get("run_id"),
             "umvs.label_set": steps["label"]["label_set"],
         }
@@ -79,7 +99,46 @@ def run_steps(pipeline: PipelineConfig, parent: str, address: str | None) -> dic
     if "evaluate" in wanted:
         models = {name: steps[name]["checkpoint"] for name in EVALUATED if name in steps}
         steps["evaluate"] = evaluate.run(pipeline, models, parent_run_id=parent, address=address)
+        tag_evaluations(tracking_uri(pipeline), steps)
     return steps
+
+
+#: The steps whose model is the pipeline's product, the first present wins.
+FINAL_MODEL_STEPS = ("posttrain", "pretrain", "supervised")
+
+
+def register_final_model(pipeline: PipelineConfig, steps: dict, parent_run_id: str, uri: str) -> dict | None:
+    """Log the final model (of the first of :data:`FINAL_MODEL_STEPS` that ran) to the
+    run that trained it as an MLflow model, registered under the pipeline's name
+    (:func:`umvs.train.tracking.register_model`), the version tagged with the pipeline's
+    run; returns ``{name, version, model_uri, checkpoint_hash, new}``, or ``None``
+    without a depth model or where the store fails (a warning: the models are trained
+    either way)."""
+    step = next((name for name in FINAL_MODEL_STEPS if (steps.get(name) or {}).get("checkpoint")), None)
+    if step is None:
+        return None
+    trained = steps[step]
+    host = trained.get("run_id") or parent_run_id
+    tags = {TAG_CHECKPOINT: trained["checkpoint"], TAG_CHECKPOINT_RUN: trained.get("run_id"), TAG_STAGE: step}
+    tags[TAG_PIPELINE_RUN] = parent_run_id
+    try:
+        model = register_model(uri, host, pipeline.name, trained["checkpoint"], tags=tags)
+    except tracking_errors() as exc:
+        log.warning("the final model (%s) was not registered in %s: %s: %s", step, uri, type(exc).__name__, exc)
+        return None
+    state = "registered" if model["new"] else "already registered"
+    print(f"[model] {step} model {state} as {model['model_uri']} (mlflow.pytorch.load_model loads it)", flush=True)
+    return model
+
+
+def tag_evaluations(uri: str, steps: dict) -> None:
+    """Tag each evaluation run with the checkpoint it evaluated (spec, training run,
+    weights hash), as the training stages tag the checkpoint they start from."""
+    for name, result in (steps.get("evaluate") or {}).items():
+        trained = steps.get(name) or {}
+        if isinstance(result, dict) and result.get("run_id") and trained.get("checkpoint"):
+            tags = checkpoint_lineage(trained["checkpoint"], uri, run_id=trained.get("run_id"))
+            MLflowTracker(uri, result["run_id"]).set_tags(tags)
 
 
 def has_ground_truth(pipeline: PipelineConfig) -> bool:
