@@ -190,6 +190,19 @@ def build_parser() -> argparse.ArgumentParser:
     add_set_argument(evaluator)
     evaluator.set_defaults(handler=_eval)
 
+    viewer = commands.add_parser("view", help="show a PLY point cloud: a window where a display exists, else a PNG")
+    viewer.add_argument("ply", nargs="+", help="the cloud; more PLYs are drawn below it by the same cameras (e.g. its error clouds)")
+    viewer.add_argument("--out", default=None, help="write the PNG here (default without a display: the first PLY's name with .png)")
+    viewer.add_argument("--views", type=int, default=3, help="viewpoints per cloud in the PNG (default: %(default)s)")
+    viewer.add_argument("--size", type=_size, default=(320, 240), metavar="WxH", help="pixels of each view (default: 320x240)")
+    viewer.add_argument(
+        "--renderer",
+        choices=["auto", "open3d", "points"],
+        default="auto",
+        help="open3d's offscreen renderer, projected points (numpy), or auto: open3d where GL works (default: %(default)s)",
+    )
+    viewer.set_defaults(handler=_view)
+
     config = commands.add_parser("config", help="show the config a run will use")
     config_commands = config.add_subparsers(dest="action", metavar="ACTION", required=True)
     show = config_commands.add_parser("show", help="print a pipeline config, every stage resolved, as YAML")
@@ -350,6 +363,22 @@ def _eval(args: argparse.Namespace) -> int:
             raise ConfigError("--model", "NAME=CHECKPOINT", repr(item))
         models[name] = checkpoint
     print(json.dumps(evaluate.run(pipeline_from_args(args), models, address=args.address), indent=2, default=str))
+    return 0
+
+
+def _size(text: str) -> tuple[int, int]:
+    width, sep, height = text.lower().partition("x")
+    if not (sep and width.isdigit() and height.isdigit() and int(width) > 0 and int(height) > 0):
+        raise argparse.ArgumentTypeError(f"expected WIDTHxHEIGHT in pixels (e.g. 320x240), found {text!r}")
+    return int(width), int(height)
+
+
+def _view(args: argparse.Namespace) -> int:
+    from umvs.eval.preview import view_clouds
+
+    written = view_clouds(args.ply, args.out, num_views=args.views, size=args.size, renderer=args.renderer)
+    if written is not None:
+        print(f"preview written to {written}")
     return 0
 
 

@@ -18,6 +18,9 @@ What DTU's evaluation (the official MATLAB code and its Python ports) computes:
    does filter them).
 4. **Overall** = (accuracy + completeness) / 2.
 
+With ``error_clouds``, the two sides' distances are also written as DTU's
+distance-coloured error clouds (:func:`write_error_cloud`): data → stl and stl → data.
+
 Nearest neighbours come from scipy's ``cKDTree``: exact, and it stops searching at
 ``max_dist``; queries go in a spatial order. The thinning is DTU's greedy one, exactly,
 computed in rounds over the pairs of points closer than ``downsample_density``
@@ -34,6 +37,7 @@ from __future__ import annotations
 
 import math
 import os
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -50,7 +54,7 @@ from umvs.io.dtu_eval import (
     read_stl,
 )
 from umvs.io.layouts import scan_number
-from umvs.io.ply import read_ply
+from umvs.io.ply import read_ply, write_ply
 
 __all__ = [
     "DTU_DOWNSAMPLE_DENSITY",
@@ -60,8 +64,11 @@ __all__ = [
     "cloud_to_cloud",
     "downsample",
     "dtu_metrics",
+    "error_cloud_paths",
+    "error_colors",
     "evaluate_ply",
     "nearest_distances",
+    "write_error_cloud",
 ]
 
 #: Thinning batches (see :func:`_radius_thinning`): the points whose pairs size the first
@@ -76,6 +83,14 @@ _THIN_QUERY_CHUNK = 1 << 18
 #: Grid cells along the longest side of the box that orders nearest-neighbour queries.
 _ORDER_CELLS = 1024
 
+#: Colours of the error clouds (DTU's convention): a distance of 0 is white, blending to
+#: red at ``max_dist``; a distance from ``max_dist`` on is green; a point not evaluated
+#: (outside the observation mask, or an stl point below the ground plane) is blue.
+ERROR_NEAR_RGB = (255, 255, 255)
+ERROR_FAR_RGB = (255, 0, 0)
+ERROR_BEYOND_RGB = (0, 255, 0)
+ERROR_UNEVALUATED_RGB = (0, 0, 255)
+
 
 def dtu_metrics(
     points: Any,
@@ -84,6 +99,7 @@ def dtu_metrics(
     config: DTUMetricConfig = DTUMetricConfig(),
     *,
     name: str = "point cloud",
+    error_clouds: str | os.PathLike | None = None,
 ) -> dict[str, float]:
     """DTU accuracy / completeness / overall of ``points`` for one scan.
 
@@ -92,6 +108,12 @@ def dtu_metrics(
         scan: the scan number (24) or name (``"scan24"``).
         eval_root: DTU's evaluation folder (:class:`umvs.io.dtu_eval.DTUEvalLayout`).
         name: how errors name the cloud (e.g. its file).
+        error_clouds: a folder to write the distance-coloured error clouds into
+            (:func:`error_cloud_paths`, coloured by :func:`error_colors`): the
+            thinned estimate by its distance to the stl (data → stl; points outside
+            the observation mask blue), and the stl by its distance to the estimate
+            (stl → data; points not evaluated blue). The distances are the ones the
+            metrics are computed from.
 
     Returns:
         ``accuracy``, ``completeness``, ``overall``, their medians
@@ -115,7 +137,8 @@ def dtu_metrics(
     counts = {"num_points": len(estimated), "num_stl_points": len(stl)}
     thinned = downsample(estimated, config.downsample_density, config.downsample, config.seed)
     del estimated  # each big array goes as soon as it is used: the peak is the stl and its tree
-    in_mask = _spatially_ordered(thinned[obs.contains(thinned)])
+    inside = obs.contains(thinned)
+    in_mask = _spatially_ordered(thinned[inside])
     if len(in_mask) == 0:
         low, high = obs.bounds
         raise UMVSError(
@@ -124,9 +147,14 @@ def dtu_metrics(
         )
     counts.update(num_points_downsampled=len(thinned), num_points_in_mask=len(in_mask))
     to_stl = _distances_to(stl, in_mask, config.max_dist)  # accuracy side
-    del in_mask
-    evaluated_stl = _evaluated_stl(stl, plane, obs, config)
-    del stl
+    data_to_stl, stl_to_data = error_cloud_paths(error_clouds, number) if error_clouds is not None else (None, None)
+    if data_to_stl is not None:
+        write_error_cloud(data_to_stl, in_mask, to_stl, config.max_dist, unevaluated=thinned[~inside])
+    del in_mask, inside
+    evaluated = _evaluated_stl_mask(stl, plane, obs, config)
+    evaluated_stl = _spatially_ordered(stl[evaluated])
+    unevaluated_stl = stl[~evaluated] if stl_to_data is not None else None
+    del stl, evaluated
     near_bbox = np.all((thinned >= obs.bounds[0] - config.bbox_margin) & (thinned < obs.bounds[1] + config.bbox_margin), axis=1)
     near = thinned if near_bbox.all() else thinned[near_bbox]
     del thinned
@@ -135,6 +163,8 @@ def dtu_metrics(
         to_estimate = _distances_to(near, evaluated_stl, config.max_dist)  # completeness side
     else:
         to_estimate = np.full(len(evaluated_stl), np.inf)
+    if stl_to_data is not None:
+        write_error_cloud(stl_to_data, evaluated_stl, to_estimate, config.max_dist, unevaluated=unevaluated_stl)
     accuracy = _mean_below(to_stl, config.max_dist)
     completeness = _mean_below(to_estimate, config.max_dist)
     return {
@@ -155,6 +185,43 @@ def evaluate_ply(
     if len(points) == 0:
         raise DatasetFormatError(ply_path, "a point cloud with at least one point", found="0 points")
     return dtu_metrics(points, scan, eval_root, config, name=str(ply_path))
+
+
+def error_cloud_paths(folder: str | os.PathLike, scan: int | str) -> tuple[Path, Path]:
+    """Where :func:`dtu_metrics` writes a scan's error clouds in ``folder``: the
+    data → stl and the stl → data cloud, named as DTUeval-python names them."""
+    number = scan if isinstance(scan, int) else scan_number(scan)
+    return Path(folder) / f"vis_{number:03d}_d2s.ply", Path(folder) / f"vis_{number:03d}_s2d.ply"
+
+
+def error_colors(distances: Any, max_dist: float = DTU_MAX_DIST) -> np.ndarray:
+    """``uint8 (N, 3)`` colours of distances ``(N,)``: white at 0 blending linearly to
+    red at ``max_dist``, green from ``max_dist`` on (a distance that does not count;
+    ``inf`` included), as in DTU's error clouds."""
+    distance = np.asarray(distances, dtype=np.float64).reshape(-1)
+    if np.isnan(distance).any():
+        raise UMVSError(f"error_colors: expected distances, found {int(np.isnan(distance).sum())} nan")
+    weight = np.clip(distance / max_dist, 0.0, 1.0)[:, None]
+    colors = np.asarray(ERROR_NEAR_RGB) * (1.0 - weight) + np.asarray(ERROR_FAR_RGB) * weight
+    colors[distance >= max_dist] = ERROR_BEYOND_RGB
+    return (colors + 0.5).astype(np.uint8)
+
+
+def write_error_cloud(
+    path: str | os.PathLike, points: Any, distances: Any, max_dist: float = DTU_MAX_DIST, *, unevaluated: Any = None
+) -> Path:
+    """A PLY of ``points (N, 3)`` coloured by their ``distances (N,)``
+    (:func:`error_colors`), plus ``unevaluated (M, 3)`` points in
+    :data:`ERROR_UNEVALUATED_RGB`."""
+    xyz = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    colors = error_colors(distances, max_dist)
+    if len(colors) != len(xyz):
+        raise ShapeError("distances", f"({len(xyz)},)", colors.shape)
+    if unevaluated is not None and len(unevaluated):
+        rest = np.asarray(unevaluated, dtype=np.float64).reshape(-1, 3)
+        xyz = np.concatenate([xyz, rest])
+        colors = np.concatenate([colors, np.tile(np.asarray(ERROR_UNEVALUATED_RGB, dtype=np.uint8), (len(rest), 1))])
+    return write_ply(path, xyz, colors)
 
 
 def nearest_distances(query: Any, reference: Any, max_dist: float = math.inf) -> np.ndarray:
@@ -191,13 +258,13 @@ def downsample(points: Any, density: float, method: str = "radius", seed: int = 
 # --------------------------------------------------------------------------- helpers
 
 
-def _evaluated_stl(stl: np.ndarray, plane: np.ndarray, obs: ObsMask, config: DTUMetricConfig) -> np.ndarray:
-    """The stl points completeness is measured from (above the ground plane; in the
-    observation mask if ``stl_in_obs_mask``), spatially ordered: ``(M, 3)``."""
+def _evaluated_stl_mask(stl: np.ndarray, plane: np.ndarray, obs: ObsMask, config: DTUMetricConfig) -> np.ndarray:
+    """Boolean ``(M,)``: the stl points completeness is measured from (above the
+    ground plane; in the observation mask if ``stl_in_obs_mask``)."""
     keep = above_plane(stl, plane)
     if config.stl_in_obs_mask:
         keep &= obs.contains(stl)
-    return _spatially_ordered(stl[keep])
+    return keep
 
 
 def _nearest(query: np.ndarray, reference: np.ndarray, max_dist: float) -> np.ndarray:
