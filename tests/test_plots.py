@@ -12,12 +12,14 @@ from umvs.eval.plots import (
     DEPTH_CMAP,
     ERROR_CMAP,
     INVALID_RGB,
+    LOSS_AXES_IN,
     PANEL_GAP_PX,
     PLOT_DPI,
     PLOT_SIZE_IN,
     colorize,
     depth_panel,
     error_map,
+    plot_loss_curves,
     plot_sparsification,
     save_png,
 )
@@ -92,6 +94,19 @@ def test_plot_sparsification_writes_a_png(tmp_path):
         plot_sparsification(results, tmp_path / "plot.jpg")
     with pytest.raises(UMVSError):
         plot_sparsification({}, tmp_path / "empty.png")
+
+
+def test_plot_loss_curves_draws_one_axes_per_stage(tmp_path):
+    curves = {"flow": ([0, 10, 20], [5.0, 3.0, 2.5]), "pretrain": ([1], [0.7]), "posttrain": ([], [])}
+    image = read_image(plot_loss_curves(curves, tmp_path / "loss.png"))
+    assert image.shape == (int(LOSS_AXES_IN[1] * PLOT_DPI), int(3 * LOSS_AXES_IN[0] * PLOT_DPI), 3)
+    assert image.std() > 0.05
+    with pytest.raises(ShapeError):
+        plot_loss_curves({"flow": ([0, 1], [1.0])}, tmp_path / "bad.png")
+    with pytest.raises(UMVSError, match="png"):
+        plot_loss_curves(curves, tmp_path / "loss.jpg")
+    with pytest.raises(UMVSError):
+        plot_loss_curves({}, tmp_path / "empty.png")
 
 
 def test_save_png_round_trip(tmp_path):

@@ -1,5 +1,5 @@
 """PNG renderings for reports: colour-mapped depth, error and uncertainty maps, a
-side-by-side panel per view, and the sparsification plot.
+side-by-side panel per view, the sparsification plot and loss curves.
 
 Images are ``uint8 (H, W, 3)`` RGB arrays; files are written atomically. Plots use
 matplotlib's Agg canvas directly: no pyplot, so no global backend is switched.
@@ -36,6 +36,7 @@ __all__ = [
     "colorize",
     "depth_panel",
     "error_map",
+    "plot_loss_curves",
     "plot_sparsification",
     "save_png",
 ]
@@ -57,6 +58,9 @@ PANEL_GAP_PX = 2
 #: Size (inches) and resolution of the sparsification plot.
 PLOT_SIZE_IN = (5.0, 4.0)
 PLOT_DPI = 120
+
+#: Size (inches) of one stage's axes in the loss-curve plot.
+LOSS_AXES_IN = (3.2, 2.6)
 
 
 def colorize(
@@ -204,6 +208,40 @@ def plot_sparsification(
     figure.tight_layout()
     if Path(path).suffix.lower() != ".png":
         raise UMVSError(f"{path}: expected a .png file name")
+    with atomic_path(path) as tmp:
+        figure.savefig(tmp, format="png")
+    return Path(path)
+
+
+def plot_loss_curves(curves: Mapping[str, tuple[Any, Any]], path: str | os.PathLike, ylabel: str = "loss") -> Path:
+    """Plot one training curve per stage, each in its own axes (stages' losses differ
+    in scale), side by side, as a PNG.
+
+    Args:
+        curves: ``stage -> (steps (K,), values (K,))``; a stage with no value is drawn
+            as empty axes titled "no values".
+    """
+    if not curves:
+        raise UMVSError("plot_loss_curves: expected at least one stage's curve")
+    if Path(path).suffix.lower() != ".png":
+        raise UMVSError(f"{path}: expected a .png file name")
+    figure = Figure(figsize=(LOSS_AXES_IN[0] * len(curves), LOSS_AXES_IN[1]), dpi=PLOT_DPI)
+    FigureCanvasAgg(figure)
+    for index, (stage, (steps, values)) in enumerate(curves.items()):
+        axes = figure.add_subplot(1, len(curves), index + 1)
+        steps_np, values_np = np.asarray(steps, dtype=np.float64), np.asarray(values, dtype=np.float64)
+        if steps_np.shape != values_np.shape or steps_np.ndim != 1:
+            raise ShapeError(f"{stage} values", f"the shape of its steps {steps_np.shape}", values_np.shape)
+        if len(values_np):
+            axes.plot(steps_np, values_np, marker="." if len(values_np) < 20 else None)
+            axes.set_title(stage, fontsize="medium")
+        else:
+            axes.set_title(f"{stage}: no values", fontsize="medium")
+        axes.set_xlabel("step")
+        if index == 0:
+            axes.set_ylabel(ylabel)
+        axes.grid(alpha=0.3)
+    figure.tight_layout()
     with atomic_path(path) as tmp:
         figure.savefig(tmp, format="png")
     return Path(path)
