@@ -59,16 +59,20 @@ class RayUnreachableError(UMVSError, ConnectionError):
 def connect(address: str | None = None, **init_kwargs: Any) -> bool:
     """Attach to ``address`` (or ``RAY_ADDRESS``), else start a private local instance.
 
-    ``init_kwargs`` go to ``ray.init``. Returns False when this process was already
-    connected (nothing done), True otherwise.
+    ``init_kwargs`` go to ``ray.init``, the runtime env with the project's worker set-up
+    (:func:`umvs.progress.ray_runtime_env`: logging at the driver's verbosity). Returns
+    False when this process was already connected (nothing done), True otherwise.
 
     Raises:
         RayUnreachableError: the address does not answer within :data:`PROBE_TIMEOUT_S`.
     """
     import ray
 
+    from umvs.progress import ray_runtime_env
+
     if ray.is_initialized():
         return False
+    init_kwargs["runtime_env"] = ray_runtime_env(init_kwargs.get("runtime_env"))
     address = address or os.environ.get("RAY_ADDRESS") or None
     if address and address != "auto":
         probe(address)
