@@ -6,17 +6,17 @@ cluster: each call of ``fn`` becomes a Ray task asking for the step's CPUs and G
 spread over the nodes; the driver only schedules and collects. With ``workers: 0`` the
 same ``fn`` runs here, one call after the other. ``fn`` must be a module-level function
 of plain arguments (it is pickled by reference) that writes its outputs itself to
-storage every node sees and returns a small, picklable summary.
+storage every node sees and returns a small, picklable summary. A task's log lines
+reach the driver tagged with the step and the call (``[fuse 2/8]``).
 """
 
 from __future__ import annotations
 
 import logging
-import sys
-import time
 from typing import Any, Callable, Sequence
 
 from jobs.config import Resources
+from umvs.progress import Progress, configure_worker
 
 log = logging.getLogger(__name__)
 
@@ -31,19 +31,19 @@ def run_calls(
     address: str | None = None,
 ) -> list[Any]:
     """``[fn(**call) for call in calls]``, as Ray tasks, or here where
-    ``resources.workers`` is 0; results in the order of ``calls``. Each finished call
-    prints a progress line (``[what] 3/8 done, 12 s``).
+    ``resources.workers`` is 0; results in the order of ``calls``. The finished calls
+    are counted in a progress display named ``what``.
 
     Raises:
         the project's error a task raised (not Ray's wrapper);
         ConfigError: naming ``field`` when no node can ever run one task.
     """
-    started = time.perf_counter()
     if not resources.workers:
         results = []
-        for index, call in enumerate(calls):
-            results.append(fn(**call))
-            _progress(what, index + 1, len(calls), started)
+        with Progress(len(calls), what, "scene") as bar:
+            for call in calls:
+                results.append(fn(**call))
+                bar.update(1)
         return results
     import ray
 
@@ -51,23 +51,24 @@ def run_calls(
 
     ray_instance.connect(address, include_dashboard=False)
     ray_instance.check_fits(field, resources.cpus, resources.gpus, what)
-    remote = ray.remote(fn).options(
+    remote = ray.remote(_tagged_call).options(
         num_cpus=resources.cpus,
         num_gpus=resources.gpus,
         scheduling_strategy="SPREAD",
         max_retries=3,  # a lost worker or node: the call runs again elsewhere
         name=f"umvs.{what}",
     )
-    refs = [remote.remote(**call) for call in calls]
+    refs = [remote.remote(fn, call, f"{what} {index + 1}/{len(calls)}") for index, call in enumerate(calls)]
     order = {ref: index for index, ref in enumerate(refs)}
     results: list[Any] = [None] * len(refs)
     pending = list(refs)
     try:
-        while pending:
-            done, pending = ray.wait(pending, num_returns=1)
-            for ref in done:
-                results[order[ref]] = ray.get(ref)
-            _progress(what, len(refs) - len(pending), len(refs), started)
+        with Progress(len(refs), what, "scene") as bar:
+            while pending:
+                done, pending = ray.wait(pending, num_returns=1)
+                for ref in done:
+                    results[order[ref]] = ray.get(ref)
+                bar.update(len(done))
     except Exception as exc:
         for ref in pending:
             ray.cancel(ref)
@@ -78,5 +79,7 @@ def run_calls(
     return results
 
 
-def _progress(what: str, done: int, total: int, started: float) -> None:
-    print(f"[{what}] {done}/{total} done, {time.perf_counter() - started:.0f} s", file=sys.stderr, flush=True)
+def _tagged_call(fn: Callable[..., Any], call: dict[str, Any], tag: str) -> Any:
+    """A Ray task: ``fn(**call)``, its log lines tagged ``tag``."""
+    configure_worker(tag)
+    return fn(**call)

@@ -44,6 +44,7 @@ from umvs.errors import ConfigError, DatasetFormatError
 from umvs.io import labelset
 from umvs.io.layouts import DTUTrainLayout, detect_layout
 from umvs.models.outputs import stage_scales
+from umvs.progress import Progress, configure_worker
 from umvs.train import ray_instance
 
 __all__ = ["CRASH_EXIT_CODE", "LabelJobResult", "label_dataset_config", "label_identity", "run_label_job"]
@@ -76,6 +77,15 @@ ACTOR_START_TIMEOUT_S = 600
 MAX_CALLS_IN_FLIGHT = 1
 #: Exit status of the injected crash (``crash_after_scenes``).
 CRASH_EXIT_CODE = 17
+
+
+class MCLabelerActor(MCLabeler):
+    """:class:`~labeling.compute.MCLabeler` as a labelling actor: its log lines reach the
+    driver tagged ``[label worker HOST:PID]`` (the worker the manifest names)."""
+
+    def __init__(self, *args: Any, **kwargs: Any):
+        configure_worker(STAGE, f"worker {os.uname().nodename}:{os.getpid()}")
+        super().__init__(*args, **kwargs)
 
 
 @dataclasses.dataclass
@@ -250,7 +260,7 @@ def run_label_job(
     )
     try:
         if job.pending_scenes:
-            started_ray = ray_instance.connect(address, log_to_driver=False)
+            started_ray = ray_instance.connect(address)
             try:
                 job.run_pipeline(config)
             finally:
@@ -393,7 +403,6 @@ class _Job:
 
     def run_pipeline(self, config: LabelJobConfig) -> None:
         import ray
-        from tqdm import tqdm
 
         workers, gpus_per_worker = config.workers, config.gpus_per_worker
         cpus = _cpus_per_worker(ray.cluster_resources(), workers, gpus_per_worker, config.cpus_per_worker, config.threads_per_worker)
@@ -425,7 +434,7 @@ class _Job:
             # one block a call: Ray hands out blocks, so the calls spread over the actors
             blocks = max(1, -(-len(items) // config.batch_size))
             pipeline = ray.data.from_items(items, override_num_blocks=blocks).map_batches(
-                MCLabeler,
+                MCLabelerActor,
                 fn_constructor_kwargs={
                     "model_name": self.label_model.name,
                     "backbone_config": self.label_model.backbone_config,
@@ -450,9 +459,7 @@ class _Job:
         started, started_clock = time.perf_counter(), time.time()
         ready_at = float("inf")
         total = len(self.skipped) + len(self.pending_scenes)
-        with tqdm(
-            total=total, initial=len(self.skipped), desc="label scenes", unit="scene", disable=not self.progress, file=sys.stderr
-        ) as bar:
+        with Progress(total, "label scenes", "scene", initial=len(self.skipped), enabled=self.progress) as bar:
             writes: dict[Any, tuple[str, list[dict]]] = {}  # finalize_scene task -> (scene, its rows)
 
             def commit_written(timeout: float | None) -> None:

@@ -244,7 +244,7 @@ def test_middlebury_progress_and_log_lines(tmp_path, caplog):
     par = _toy_middlebury(tmp_path / "src")
     with caplog.at_level(logging.INFO, logger="umvs.io.importers"):
         summary = import_middlebury(par.parent, tmp_path / "out", progress=True, num_sources=2, num_depths=8)
-    view_lines = [r for r in caplog.records if "view " in r.getMessage()]
+    view_lines = [r for r in caplog.records if r.name.startswith("umvs.io.importers") and "view " in r.getMessage()]
     assert len(view_lines) == 4 and summary["num_views"] == 4
     assert read_cam(Layout(tmp_path / "out").cam("src", 0)).depth_num == 8
     assert all(len(s) == 2 for s in read_pairs(Layout(tmp_path / "out").pair_file("src")).values())

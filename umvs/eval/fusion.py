@@ -43,7 +43,6 @@ from typing import Any
 import cv2
 import numpy as np
 import torch
-from tqdm import tqdm
 
 from umvs.errors import MissingFileError, ShapeError, UMVSError
 from umvs.eval.config import FusionConfig
@@ -55,6 +54,7 @@ from umvs.io.pairs import ViewPairs, read_pairs
 from umvs.io.pfm import read_pfm
 from umvs.io.ply import write_ply
 from umvs.io.predictions import DepthPrediction, PredictionLayout, as_map, read_depth_prediction
+from umvs.progress import track
 
 __all__ = [
     "FusionView",
@@ -353,7 +353,7 @@ def _fuse(pairs: ViewPairs, reference, source, config: FusionConfig, name: str) 
     :class:`FusionView`, ``source(view)`` anything with ``world_to_cam``, ``K`` and
     ``depth``. See :func:`fuse_views` for the result."""
     points, colors, view_ids, pixels, stats = [], [], [], [], {}
-    for ref in tqdm(sorted(pairs), desc=f"fusion {name}", unit="view", disable=not config.progress):
+    for ref in track(sorted(pairs), f"fusion {name}", "view", enabled=config.progress):
         sources = [src for src, _ in pairs[ref][: config.num_sources]]
         view = reference(ref)
         kept, depth, view_stats = _filter_view(view, [source(s) for s in sources], config)

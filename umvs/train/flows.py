@@ -11,11 +11,11 @@ import logging
 import time
 
 import torch
-from tqdm import tqdm
 
 from umvs.errors import ConfigError
 from umvs.io.flowcache import FlowCache
 from umvs.models.pwcnet import PWCLite, estimate_flow
+from umvs.progress import track
 
 log = logging.getLogger(__name__)
 
@@ -54,7 +54,7 @@ def build_flow_cache(
     started = time.perf_counter()
     written = skipped = 0
     device = next(flow_model.parameters()).device
-    for index in tqdm(range(len(dataset)), desc="flow cache", unit="view", disable=not progress):
+    for index in track(range(len(dataset)), "flow cache", "view", enabled=progress):
         item = dataset.items[index]
         todo = [src for src in item.src_views if not cache.has(item.scene, item.ref_view, src)]
         if not todo:

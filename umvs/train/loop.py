@@ -22,6 +22,7 @@ import torch
 
 from umvs.config import to_dict
 from umvs.models.outputs import subsample_step
+from umvs.progress import Progress, configure_worker
 from umvs.train.checkpoint import CHECKPOINT_FILE, load_resumable, save_checkpoint, unwrap
 from umvs.train.config import TrainConfig
 from umvs.train.runtime import LocalRuntime, hash_seed
@@ -39,6 +40,8 @@ def run_training(config: TrainConfig, runtime: LocalRuntime, tracker: NullTracke
     metrics (with ``epoch``, ``step``, ``lr`` and ``ddp/params_in_sync``: 1.0 when
     every worker holds bit-identical weights)."""
     tracker = tracker if (tracker is not None and runtime.rank == 0) else NullTracker()
+    if runtime.remote:  # a Ray Train worker: its lines reach the driver tagged with stage and rank
+        configure_worker(config.stage, runtime.rank)
     seed_everything(config.runtime.seed, runtime.rank)
     if config.runtime.threads_per_worker:
         torch.set_num_threads(config.runtime.threads_per_worker)
@@ -98,48 +101,62 @@ def run_training(config: TrainConfig, runtime: LocalRuntime, tracker: NullTracke
 def train_epoch(
     task: Task, model, loader, optimizer, scaler, config: TrainConfig, runtime, tracker, epoch: int, global_step: int, use_amp: bool
 ):
-    """One epoch of steps; returns the epoch's mean of every term and the new step."""
+    """One epoch of steps; returns the epoch's mean of every term and the new step.
+    Rank 0 shows its progress: step, loss, samples/s of all workers, ETA."""
     model.train()
     sums: dict[str, float] = defaultdict(float)
     count = 0
     started = time.perf_counter()
     window_start, window_samples = started, 0
-    for index, batch in enumerate(loader):
-        if config.schedule.max_steps_per_epoch is not None and index >= config.schedule.max_steps_per_epoch:
-            break
-        maybe_crash(config, runtime, global_step)
-        batch = to_device(batch, runtime.device)
-        with torch.autocast(runtime.device.type, enabled=use_amp):
-            terms = task.step(model, batch, global_step)
-        loss = terms["total"]
-        optimizer.zero_grad(set_to_none=True)
-        scaler.scale(loss).backward()
-        if config.optim.grad_clip is not None:
-            scaler.unscale_(optimizer)
-            torch.nn.utils.clip_grad_norm_(model.parameters(), config.optim.grad_clip)
-        scaler.step(optimizer)
-        scaler.update()
-        global_step += 1
-        values = {k: float(v.detach()) for k, v in terms.items() if isinstance(v, torch.Tensor) and v.numel() == 1}
-        for key, value in values.items():
-            sums[key] += value
-        count += 1
-        window_samples += len(batch["images"])
-        if global_step % config.schedule.log_every == 0:
+    limit = config.schedule.max_steps_per_epoch
+    steps = len(loader) if limit is None else min(len(loader), limit)
+    desc = f"{config.stage} epoch {epoch + 1}/{config.schedule.epochs}"
+    with Progress(steps, desc, "step", enabled=runtime.rank == 0) as bar:
+        for index, batch in enumerate(loader):
+            if limit is not None and index >= limit:
+                break
+            values = train_step(task, model, batch, optimizer, scaler, config, runtime, global_step, use_amp)
+            global_step += 1
+            for key, value in values.items():
+                sums[key] += value
+            count += 1
+            window_samples += len(batch["images"])
             now = time.perf_counter()
-            rate = window_samples / max(now - window_start, 1e-9)
-            tracker.log_metrics(
-                {**{f"step/{k}": v for k, v in values.items()}, "step/lr": optimizer.param_groups[0]["lr"], "step/samples_per_s": rate},
-                step=global_step,
-            )
-            if runtime.rank == 0:
-                log.info("epoch %d step %d loss %.4f (%.2f samples/s per worker)", epoch, global_step, values["total"], rate)
-            window_start, window_samples = now, 0
+            all_workers_rate = count * len(batch["images"]) * runtime.world_size / max(now - started, 1e-9)
+            bar.update(1, loss=values["total"], **{"samples/s": all_workers_rate})
+            if global_step % config.schedule.log_every == 0:
+                rate = window_samples / max(now - window_start, 1e-9)
+                tracker.log_metrics(
+                    {**{f"step/{k}": v for k, v in values.items()}, "step/lr": optimizer.param_groups[0]["lr"], "step/samples_per_s": rate},
+                    step=global_step,
+                )
+                if runtime.rank == 0:
+                    log.info("epoch %d step %d loss %.4f (%.2f samples/s per worker)", epoch, global_step, values["total"], rate)
+                window_start, window_samples = now, 0
     seconds = time.perf_counter() - started
     means = {k: v / max(count, 1) for k, v in sums.items()}
     means["samples_per_s"] = count * config.schedule.batch_size * runtime.world_size / max(seconds, 1e-9)
     means["steps"] = float(count)
     return means, global_step
+
+
+def train_step(
+    task: Task, model, batch, optimizer, scaler, config: TrainConfig, runtime, global_step: int, use_amp: bool
+) -> dict[str, float]:
+    """One optimizer step on ``batch``; returns its scalar loss terms (``total`` among them)."""
+    maybe_crash(config, runtime, global_step)
+    batch = to_device(batch, runtime.device)
+    with torch.autocast(runtime.device.type, enabled=use_amp):
+        terms = task.step(model, batch, global_step)
+    loss = terms["total"]
+    optimizer.zero_grad(set_to_none=True)
+    scaler.scale(loss).backward()
+    if config.optim.grad_clip is not None:
+        scaler.unscale_(optimizer)
+        torch.nn.utils.clip_grad_norm_(model.parameters(), config.optim.grad_clip)
+    scaler.step(optimizer)
+    scaler.update()
+    return {k: float(v.detach()) for k, v in terms.items() if isinstance(v, torch.Tensor) and v.numel() == 1}
 
 
 @torch.no_grad()

@@ -38,6 +38,8 @@ class LocalRuntime:
 
     rank = 0
     world_size = 1
+    #: A Ray worker process (its logging is set up by the loop), not the driver.
+    remote = False
 
     def __init__(self, storage: str, name: str, num_to_keep: int = 2, device: str | None = None):
         self.folder = Path(storage) / name
@@ -81,6 +83,8 @@ class LocalRuntime:
 
 class RayRuntime(LocalRuntime):
     """A Ray Train worker (``TorchTrainer``'s ``train_loop_per_worker``)."""
+
+    remote = True
 
     def __init__(self, gpus: float = 0.0):
         import ray.train

@@ -13,7 +13,6 @@ from typing import Any
 
 import cv2
 import numpy as np
-from tqdm import tqdm
 
 from umvs.config import to_dict
 from umvs.data.synthetic._arrays import sum_in_order
@@ -38,6 +37,7 @@ from umvs.io.layouts import DTUTrainLayout, TestLayout, scan_number
 from umvs.io.pairs import write_pairs
 from umvs.io.pfm import write_pfm
 from umvs.io.view_selection import select_views
+from umvs.progress import Progress
 
 
 def generate(config: SyntheticConfig, out_dir: str | Path, *, progress: bool = False) -> dict[str, Any]:
@@ -56,7 +56,7 @@ def generate(config: SyntheticConfig, out_dir: str | Path, *, progress: bool = F
         train_cams = make_cameras(config, *config.train_size)
         test_cams = make_cameras(config, *config.test_size)
         results = []
-        with tqdm(total=len(config.scans) * config.num_views, desc="synthetic views", unit="view", disable=not progress) as bar:
+        with Progress(len(config.scans) * config.num_views, "synthetic views", "view", enabled=progress) as bar:
             for index in range(len(config.scans)):
                 results.append(_generate_scan(config, index, train_cams, test_cams, layouts, bar))
         depth_range = _depth_range(config, results)

@@ -27,7 +27,7 @@ import logging
 import os
 import shutil
 from pathlib import Path
-from typing import Any, Iterable, Sequence
+from typing import Any, Sequence
 
 import cv2
 import numpy as np
@@ -39,6 +39,7 @@ from umvs.io.images import load_image, read_image, write_image
 from umvs.io.layouts import TestLayout
 from umvs.io.pairs import ViewPairs, write_pairs
 from umvs.io.view_selection import scores_from_points, scores_from_poses, select_views
+from umvs.progress import track
 
 logger = logging.getLogger(__name__)
 
@@ -310,7 +311,7 @@ def write_test_scene(
     sizes: list[tuple[int, int]] = []
     scaled_ranges = [(lo * world_scale, hi * world_scale) for lo, hi in depth_ranges]
     with atomic_dir(scene_dir) as tmp:
-        for vid, (view, (lo, hi)) in enumerate(_progress(list(zip(views, scaled_ranges)), progress, scene)):
+        for vid, (view, (lo, hi)) in enumerate(track(list(zip(views, scaled_ranges)), f"import {scene}", "view", enabled=progress)):
             image_file, size = _write_image(view, tmp / "images", vid, image_format)
             world_to_cam = view.world_to_cam.copy()
             world_to_cam[:3, 3] *= world_scale
@@ -377,14 +378,6 @@ def _write_image(view: SourceView, folder: Path, vid: int, image_format: str | N
     else:
         write_image(target, read_image(source))
     return target, size
-
-
-def _progress(items: list, enabled: bool, scene: str) -> Iterable:
-    if not enabled:
-        return items
-    from tqdm import tqdm
-
-    return tqdm(items, desc=f"import {scene}", unit="view")
 
 
 def _plain(value: Any) -> Any:
