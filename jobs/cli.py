@@ -10,13 +10,12 @@ from __future__ import annotations
 import argparse
 import errno
 import json
-import logging
 import signal
 import sys
 import threading
 from pathlib import Path
 
-from jobs.common import add_set_argument, interrupt
+from jobs.common import add_set_argument, add_verbosity_arguments, add_verbosity_to_subcommands, interrupt, setup_logging
 from umvs.errors import ConfigError, UMVSError
 from umvs.train.config import FLOW_DEPTH_STAGES, STAGES
 
@@ -27,7 +26,7 @@ DEFAULT_DEMO_DIR = "outputs/demo"
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    setup_logging(args.verbose)
     if not hasattr(args, "handler"):
         parser.print_help()
         return 1
@@ -59,7 +58,7 @@ _USER_ERRNOS = {errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EACCES, errno.EPE
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="umvs", description="U-MVS: self-supervised multi-view stereo with uncertainty.")
-    parser.add_argument("-v", "--verbose", action="store_true", help="log progress of every step")
+    add_verbosity_arguments(parser)
     parser.add_argument("--version", action="version", version=f"%(prog)s {_version()}")
     commands = parser.add_subparsers(dest="command", metavar="COMMAND")
 
@@ -220,6 +219,7 @@ def build_parser() -> argparse.ArgumentParser:
     cluster = commands.add_parser("cluster", help="a local multi-node Ray cluster (head + worker on this machine)")
     cluster_local.add_arguments(cluster)
     cluster.set_defaults(handler=cluster_local.run_from_args)
+    add_verbosity_to_subcommands(parser)
     return parser
 
 

@@ -207,8 +207,42 @@ def job_parser(description: str) -> argparse.ArgumentParser:
         )
     parser.add_argument("--address", default=None, help="Ray cluster address (default: local Ray, or RAY_ADDRESS)")
     add_set_argument(parser)
-    parser.add_argument("-v", "--verbose", action="store_true", help="log progress of every step")
+    add_verbosity_arguments(parser)
     return parser
+
+
+def add_verbosity_arguments(parser: argparse.ArgumentParser, *, inherited: bool = False) -> None:
+    """``-v`` / ``-q`` into ``args.verbose`` (:data:`umvs.progress.VERBOSE`, ``QUIET``;
+    ``NORMAL`` by default). ``inherited``: a subcommand's copy, which leaves the value of
+    the command's own flag where it is not given (``umvs -q train`` and ``umvs train
+    -q`` both work)."""
+    from umvs.progress import NORMAL, QUIET, VERBOSE
+
+    default = argparse.SUPPRESS if inherited else NORMAL
+    group = parser.add_mutually_exclusive_group()
+    group.add_argument(
+        "-v",
+        "--verbose",
+        action="store_const",
+        const=VERBOSE,
+        default=default,
+        help="log every step's details (INFO lines of every module)",
+    )
+    group.add_argument(
+        "-q", "--quiet", action="store_const", dest="verbose", const=QUIET, default=default, help="warnings and errors only: no progress"
+    )
+
+
+def add_verbosity_to_subcommands(parser: argparse.ArgumentParser) -> None:
+    """:func:`add_verbosity_arguments` (inherited) on every subcommand of ``parser``,
+    at every depth, that has no ``-v`` / ``-q`` of its own."""
+    for action in parser._actions:
+        if not isinstance(action, argparse._SubParsersAction):
+            continue
+        for sub in dict.fromkeys(action.choices.values()):  # aliases map to the same parser
+            if not any(option in ("-v", "-q") for sub_action in sub._actions for option in sub_action.option_strings):
+                add_verbosity_arguments(sub, inherited=True)
+            add_verbosity_to_subcommands(sub)
 
 
 def add_set_argument(parser: argparse.ArgumentParser) -> None:
@@ -268,9 +302,13 @@ def pipeline_from_args(args: argparse.Namespace) -> PipelineConfig:
     return replace(pipeline, **changes) if changes else pipeline
 
 
-def setup_logging(verbose: bool) -> None:
-    logging.basicConfig(level=logging.INFO if verbose else logging.WARNING, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    logging.getLogger("jobs").setLevel(logging.INFO)
+def setup_logging(verbose: int | bool) -> None:
+    """The driver's logging at ``verbose`` (``args.verbose`` of
+    :func:`add_verbosity_arguments`: -1 quiet, 0 normal, 1 verbose; see
+    :func:`umvs.progress.configure_logging`)."""
+    from umvs.progress import configure_logging
+
+    configure_logging(int(verbose))
 
 
 def config_params(pipeline: PipelineConfig) -> dict:
