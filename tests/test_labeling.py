@@ -291,7 +291,7 @@ def test_mlflow_run_has_params_metrics_images_and_manifest_linked_to_model_run(u
     assert {"histograms/uncertainty.json", "histograms/uncertainty.png"} <= artifacts
     # 3 scenes x depth/U/mask as MLflow images: one key per map, one step per scene
     samples = [Path(a).name.split("+") for a in artifacts if a.startswith("images/") and a.endswith(".png")]
-    assert sorted({key for key, *_ in samples}) == ["labels~certain_mask", "labels~depth", "labels~uncertainty"]
+    assert sorted({key for key, *_ in samples}) == ["labels~depth", "labels~mask", "labels~uncertainty"]
     assert len(samples) == 3 * 3 and len({step for _, _, step, *_ in samples}) == 3
     manifest = uninterrupted.manifest
     assert manifest["mlflow"]["run_id"] == uninterrupted.run_id
