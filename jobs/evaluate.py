@@ -2,6 +2,11 @@
 uncertainty scored by AUSE, fusion into point clouds (PLY) and DTU's accuracy /
 completeness / overall — each model one MLflow run with its PLYs and plots.
 
+Besides the predictions, each model's figures go to ``<out>/figures/<model>/``: the
+first scan's depth / uncertainty panel, the sparsification plot, a preview PNG of every
+fused cloud (with DTU's error clouds where the evaluation files exist) and those error
+clouds as PLY; the report (:mod:`jobs.report`) shows them.
+
     python -m jobs.evaluate --config tiny_cpu --model posttrain=outputs/.../checkpoint.pt
 """
 
@@ -9,7 +14,6 @@ from __future__ import annotations
 
 import logging
 import sys
-import tempfile
 import time
 from collections import defaultdict
 from pathlib import Path
@@ -28,10 +32,13 @@ from umvs.errors import UMVSError
 from umvs.eval.config import DTUMetricConfig, FusionConfig
 from umvs.eval.depth_metrics import depth_errors
 from umvs.eval.fusion import fuse_scene
-from umvs.eval.plots import depth_panel, plot_sparsification
-from umvs.eval.pointcloud import dtu_metrics
+from umvs.eval.plots import depth_panel, plot_sparsification, save_png
+from umvs.eval.pointcloud import dtu_metrics, error_cloud_paths
+from umvs.eval.preview import hints_from_cameras, write_preview
 from umvs.eval.uncertainty import sparsification
-from umvs.io.layouts import scan_number
+from umvs.io.cams import read_cam
+from umvs.io.layouts import TestLayout, scan_number
+from umvs.io.ply import read_ply
 from umvs.io.predictions import write_depth_predictions
 from umvs.models.mc_dropout import mc_sample
 from umvs.models.outputs import at_scale
@@ -82,6 +89,7 @@ def evaluate_model(
         dataset_config = replace(dataset_config, scans=settings.scans)
     dataset = build_dataset(dataset_config)
     predictions = out_paths(pipeline).predictions(name)
+    figures = figures_dir(pipeline, name)
     first_items: dict[str, int] = {}  # MC seeds: the view's index in the whole test set
     for index, item in enumerate(dataset.items):
         first_items.setdefault(item.scene, index)
@@ -112,20 +120,22 @@ def evaluate_model(
         ]
         per_scan = run_calls(predict_scan, predict_calls, resources, what=f"predict {name}", field="resources.evaluate", address=address)
         scored = pool_scores(per_scan)
+        saved: dict = {"panels": [], "sparsification": None}
         for scan_result in per_scan:
             if scan_result["panel"] is not None:
+                saved["panels"].append(str(save_png(figures / Path(scan_result["panel_name"]).name, scan_result["panel"])))
                 tracker.log_image(scan_result["panel"], key=f"depth_panel/{Path(scan_result['panel_name']).stem}", step=0)
         metrics = summarise_depth(scored)
-        fused = fuse_and_score(pipeline, dataset.scans, predictions, paths, tracker, resources, address=address)
+        fused = fuse_and_score(pipeline, dataset.scans, predictions, paths, tracker, resources, address=address, figures=figures)
         metrics.update(fused["metrics"])
         if scored["errors"] and settings.mc_samples:
             curve = sparsification(np.concatenate(scored["errors"]), np.concatenate(scored["uncertainty"]))
             metrics["ause"] = float(curve["ause"])
-            with tempfile.TemporaryDirectory() as folder:
-                plot = plot_sparsification(
-                    {f"{name}: U (Eq. 10)": curve}, Path(folder) / f"sparsification_{name}.png", title=f"Sparsification, {name}"
-                )
-                tracker.log_artifact(plot, "plots")
+            plot = plot_sparsification(
+                {f"{name}: U (Eq. 10)": curve}, figures / f"sparsification_{name}.png", title=f"Sparsification, {name}"
+            )
+            tracker.log_artifact(plot, "plots")
+            saved["sparsification"] = str(plot)
         metrics["seconds"] = round(time.perf_counter() - started, 1)
         where = {"predict": [r["placement"] for r in per_scan], "fuse": fused["placement"]}
         tracker.log_metrics({k: v for k, v in metrics.items() if isinstance(v, (int, float))}, step=0)
@@ -133,7 +143,12 @@ def evaluate_model(
         tracker.log_dict(where, "placement.json")
     metrics["run_id"] = run_id
     print(f"[evaluate] {name}: " + ", ".join(f"{k} {v:.4g}" for k, v in metrics.items() if isinstance(v, float)), flush=True)
-    return {**metrics, "placement": where}
+    return {**metrics, "placement": where, "figures": {**saved, "previews": fused["previews"], "error_clouds": fused["error_clouds"]}}
+
+
+def figures_dir(pipeline: PipelineConfig, name: str) -> Path:
+    """Where the figures of model ``name`` go: ``<out>/figures/<name>/``."""
+    return out_paths(pipeline).root / "figures" / name
 
 
 @torch.no_grad()
@@ -212,11 +227,20 @@ def summarise_depth(scored: dict) -> dict:
 
 
 def fuse_and_score(
-    pipeline: PipelineConfig, scans, predictions: Path, paths, tracker, resources: Resources, *, address: str | None = None
+    pipeline: PipelineConfig,
+    scans,
+    predictions: Path,
+    paths,
+    tracker,
+    resources: Resources,
+    *,
+    address: str | None = None,
+    figures: Path,
 ) -> dict:
-    """Fuse every scan into a PLY and score it where DTU's evaluation files exist:
-    one task per scan with the ``evaluate`` step's CPUs. Returns ``metrics`` and
-    ``placement``."""
+    """Fuse every scan into a PLY, score it where DTU's evaluation files exist and
+    render its preview: one task per scan with the ``evaluate`` step's CPUs. Returns
+    ``metrics``, ``placement``, ``previews`` (scan -> PNG) and ``error_clouds``
+    (scan -> its two PLYs)."""
     cpu_only = Resources(workers=resources.workers, gpus=0.0, cpus=resources.cpus)
     calls = [
         {
@@ -226,15 +250,24 @@ def fuse_and_score(
             "fusion": to_dict(pipeline.evaluate.fusion),
             "eval_root": None if paths.eval_root is None else str(paths.eval_root),
             "dtu": to_dict(pipeline.evaluate.dtu),
+            "figures": str(figures),
         }
         for scan in scans
     ]
     fused = run_calls(fuse_scan, calls, cpu_only, what="fuse", field="resources.evaluate", address=address)
     per_scan = defaultdict(list)
+    previews, error_clouds = {}, {}
     for scan, result in zip(scans, fused):
         per_scan["points"].append(result["num_points"])
         if result["ply_path"] is not None:
             tracker.log_artifact(result["ply_path"], "point_clouds")
+        if result["preview"] is not None:
+            tracker.log_artifact(result["preview"], "previews")
+            previews[scan] = result["preview"]
+        for cloud in result["error_clouds"]:
+            tracker.log_artifact(cloud, "point_clouds/errors")
+        if result["error_clouds"]:
+            error_clouds[scan] = result["error_clouds"]
         if result["unscored"]:
             log.warning("no DTU metrics for %s: %s", scan, result["unscored"])
             per_scan["unscored_scans"].append(scan)
@@ -244,29 +277,51 @@ def fuse_and_score(
     for key in ("accuracy", "completeness", "overall"):
         if per_scan[key]:
             metrics[f"cloud/{key}"] = float(np.nanmean(per_scan[key]))
-    return {"metrics": metrics, "placement": [result["placement"] for result in fused]}
+    return {"metrics": metrics, "placement": [result["placement"] for result in fused], "previews": previews, "error_clouds": error_clouds}
 
 
-def fuse_scan(test_root: str, scan: str, predictions: str, fusion: dict, eval_root: str | None, dtu: dict) -> dict:
+def fuse_scan(test_root: str, scan: str, predictions: str, fusion: dict, eval_root: str | None, dtu: dict, figures: str) -> dict:
     """One task: fuse one scan's predictions into its PLY, then DTU's accuracy /
-    completeness / overall where ``eval_root`` has the scan's files."""
+    completeness / overall and error clouds where ``eval_root`` has the scan's files,
+    then the preview PNG of the cloud (and its error clouds) in ``figures``."""
     fused = fuse_scene(Path(test_root), scan, Path(predictions), from_dict(FusionConfig, fusion))
     result = {
         "num_points": fused["num_points"],
         "ply_path": None if fused["ply_path"] is None else str(fused["ply_path"]),
         "scores": {},
         "unscored": None,
-        "placement": placement("cpu"),  # fusion and scoring: numpy and open3d on the CPU
+        "preview": None,
+        "error_clouds": [],
+        "placement": placement("cpu"),  # fusion, scoring and previews: numpy and open3d on the CPU
     }
-    if eval_root is not None and fused["num_points"]:
+    if not fused["num_points"]:
+        return result
+    dtu_config = from_dict(DTUMetricConfig, dtu)
+    if eval_root is not None:
+        errors_dir = Path(figures) / "error_clouds"
         try:
             scores = dtu_metrics(
-                fused["points"], scan_number(scan), Path(eval_root), from_dict(DTUMetricConfig, dtu), name=str(fused["ply_path"])
+                fused["points"], scan_number(scan), Path(eval_root), dtu_config, name=str(fused["ply_path"]), error_clouds=errors_dir
             )
             result["scores"] = {key: scores[key] for key in ("accuracy", "completeness", "overall")}
+            result["error_clouds"] = [str(path) for path in error_cloud_paths(errors_dir, scan_number(scan))]
         except UMVSError as exc:  # e.g. a poor model's few points all outside the observed volume
             result["unscored"] = str(exc)
+    clouds = {f"{scan}: fused cloud, {fused['num_points']} points": (fused["points"], fused["colors"])}
+    for caption, cloud in zip(ERROR_CLOUD_CAPTIONS, result["error_clouds"]):
+        clouds[caption.format(max_dist=dtu_config.max_dist)] = read_ply(cloud)
+    layout = TestLayout(test_root)
+    world_to_cams = [read_cam(layout.cam(scan, view)).world_to_cam for view in layout.views(scan)]
+    hints = hints_from_cameras(np.stack(world_to_cams), fused["points"]) if world_to_cams else {}
+    result["preview"] = str(write_preview(Path(figures) / "previews" / f"{scan}.png", clouds, **hints))
     return result
+
+
+#: Captions of the error clouds' rows in a preview, in :func:`error_cloud_paths`' order.
+ERROR_CLOUD_CAPTIONS = (
+    "data -> stl distance: white 0 .. red {max_dist:g}, green beyond, blue outside the mask",
+    "stl -> data distance: white 0 .. red {max_dist:g}, green beyond, blue not evaluated",
+)
 
 
 def main(argv=None) -> int:
