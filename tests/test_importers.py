@@ -1,6 +1,7 @@
 """Importers into the test layout: Middlebury (on the real temple and dino sets),
 COLMAP text models and IDR/NeuS npz cameras (on synthetic fixtures with known
-cameras), and their errors for bad input."""
+cameras; the object masks also on a few views of the real DTU scan37), and their
+errors for bad input."""
 
 from __future__ import annotations
 
@@ -17,8 +18,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+import torch
 from scipy.spatial.transform import Rotation
 
+from umvs.config import replace
+from umvs.data.datasets import DatasetConfig, MVSDataset
 from umvs.errors import ConfigError, DatasetFormatError, MissingFileError
 from umvs.io.cams import read_cam
 from umvs.io.importers import (
@@ -39,6 +43,7 @@ from umvs.io.importers import (
 from umvs.io.importers.colmap import quaternion_to_rotation
 from umvs.io.importers.common import POINT_PERCENTILES
 from umvs.io.layouts import TestLayout as Layout  # aliased: pytest would try to collect Test*
+from umvs.io.masks import read_object_mask, write_object_mask
 from umvs.io.pairs import read_pairs
 
 #: The real Middlebury sets the repository ships (data/real/).
@@ -705,7 +710,7 @@ def test_neus_world_frame(neus_case, tmp_path):
         assert cam.depth_min <= depth.min() and depth.max() <= cam.depth_max
         center_depth = world_to_cam[2, :3] @ NEUS_SCALE[:3, 3] + world_to_cam[2, 3]
         np.testing.assert_allclose([cam.depth_min, cam.depth_max], [center_depth - 80.0, center_depth + 80.0], rtol=1e-9)
-    assert any("mask" in note for note in summary["notes"])
+    assert summary["num_masks"] == 6 and any("masks" in note for note in summary["notes"])
     pairs = read_pairs(Layout(tmp_path / "out").pair_file("dtu_scan7"))
     assert sorted(src for src, _ in pairs[2]) == [1, 3]
 
@@ -752,6 +757,97 @@ def test_neus_bad_inputs(neus_case, tmp_path):
     with pytest.raises(ConfigError, match="frame"):
         import_neus(case, tmp_path / "out", frame="camera")
     assert _nothing_left(tmp_path / "out")
+
+
+def test_neus_masks_are_imported_binary_and_recorded(neus_case, tmp_path):
+    case, _ = neus_case
+    grey = np.tile(np.arange(64, dtype=np.uint8) * 4, (48, 1))  # 0 .. 252 left to right
+    assert cv2.imwrite(str(case / "mask" / "001.png"), grey)
+    summary = import_neus(case, tmp_path / "out")
+    layout = Layout(tmp_path / "out")
+    for vid in range(6):
+        imported = cv2.imread(str(layout.object_mask("dtu_scan7", vid)), cv2.IMREAD_UNCHANGED)
+        assert imported.shape == (48, 64) and imported.dtype == np.uint8 and set(np.unique(imported)) <= {0, 255}
+        assert str(layout.object_mask("dtu_scan7", vid)) in summary["files"]
+    mask = read_object_mask(layout.object_mask("dtu_scan7", 1))
+    np.testing.assert_array_equal(mask, grey > 127.5)  # IDR's threshold
+    record = json.loads((layout.scene_dir("dtu_scan7") / "import.json").read_text())
+    assert [Path(f["source"]).name for f in record["masks"]["files"]] == [f"{i:03d}.png" for i in range(6)]
+    assert summary["scene_dir"] == str(layout.scene_dir("dtu_scan7")) and all(Path(f).is_file() for f in summary["files"])
+    assert not [p for p in (tmp_path / "out").iterdir() if p.name.startswith(".")]  # no staging folder left
+    again = import_neus(case, tmp_path / "out", masks=False, overwrite=True)
+    assert again["num_masks"] == 0 and not (layout.scene_dir("dtu_scan7") / "masks").exists()
+    assert any("not imported" in note for note in again["notes"])
+
+
+@pytest.mark.parametrize(
+    "damage, expected",
+    [
+        ("small", r"mask/002.png: expected a 64x48 \(W x H\) mask, the size of its image, found 32x48"),
+        ("garbage", r"mask/002.png: expected an image that OpenCV can decode"),
+        ("empty", r"mask/002.png: expected an image that OpenCV can decode \(png, jpg, ...\), found an empty file"),
+        ("missing", r"mask: expected 6 masks, one per image of image/ \(or no mask/ folder\), found 5"),
+    ],
+)
+def test_neus_bad_masks_name_the_file_and_leave_nothing(neus_case, tmp_path, damage, expected):
+    case, _ = neus_case
+    path = case / "mask" / "002.png"
+    if damage == "small":
+        _write_png(path, 48, 32)
+    elif damage == "garbage":
+        path.write_bytes(b"\x89PNG not really" + bytes(64) + b"IEND")
+    elif damage == "empty":
+        path.write_bytes(b"")
+    else:
+        path.unlink()
+    with pytest.raises(DatasetFormatError, match=expected):
+        import_neus(case, tmp_path / "out")
+    assert _nothing_left(tmp_path / "out")
+    import_neus(case, tmp_path / "out", masks=False)  # the cameras and images alone still import
+
+
+#: The real DTU scan of data/real/ (IDR/NeuS case: image/, mask/, cameras_sphere.npz).
+DTU_SCAN37 = Path(__file__).resolve().parents[1] / "data" / "real" / "dtu_scan37"
+
+
+def _real_case_subset(tmp_path: Path, views: list[int]) -> Path:
+    """A NeuS case of a few views of dtu_scan37: its files linked, cameras re-indexed."""
+    case = tmp_path / "scan37"
+    images, masks = sorted((DTU_SCAN37 / "image").iterdir()), sorted((DTU_SCAN37 / "mask").iterdir())
+    content = {}
+    with np.load(DTU_SCAN37 / "cameras_sphere.npz") as archive:
+        for new, old in enumerate(views):
+            content[f"world_mat_{new}"], content[f"scale_mat_{new}"] = archive[f"world_mat_{old}"], archive[f"scale_mat_{old}"]
+            for folder, files in (("image", images), ("mask", masks)):
+                (case / folder).mkdir(parents=True, exist_ok=True)
+                (case / folder / f"{new:03d}{files[old].suffix}").symlink_to(files[old])
+    np.savez(case / "cameras_sphere.npz", **content)
+    return case
+
+
+def test_real_dtu_scan37_keeps_its_masks_and_datasets_expose_them(tmp_path):
+    views = [0, 1, 2]
+    summary = import_neus(_real_case_subset(tmp_path, views), tmp_path / "out", num_sources=2)
+    assert summary["num_masks"] == 3 and summary["image_size"] == [1200, 1600]
+    layout = Layout(tmp_path / "out")
+    source_masks = sorted((DTU_SCAN37 / "mask").iterdir())
+    for new, old in enumerate(views):
+        source = cv2.imread(str(source_masks[old]), cv2.IMREAD_GRAYSCALE)
+        np.testing.assert_array_equal(read_object_mask(layout.object_mask("scan37", new)), source > 127.5)
+    config = DatasetConfig(root=str(tmp_path / "out"), layout="test", num_views=3, max_size=(160, 128), load_masks=True)
+    dataset = MVSDataset(config)
+    sample = dataset[0]
+    assert sample["images"].shape == (3, 3, 96, 160) and sample["masks"].shape == (3, 96, 160)
+    assert sample["masks"].dtype == torch.bool and sample["has_mask"].tolist() == [True, True, True]
+    share = sample["masks"].float().mean().item()
+    assert 0.3 < share < 0.7  # scan37's object fills about half of each view
+    assert "masks" not in MVSDataset(replace(config, load_masks=False))[0]
+    layout.object_mask("scan37", 1).unlink()  # a view without a mask: all true, has_mask false
+    sample = MVSDataset(config)[0]
+    assert sample["has_mask"].tolist() == [True, False, True] and bool(sample["masks"][1].all())
+    write_object_mask(layout.object_mask("scan37", 1), np.ones((600, 800), bool))
+    with pytest.raises(DatasetFormatError, match=r"masks/00000001.png: expected a 1600x1200 \(W x H\) mask"):
+        MVSDataset(config)[0]
 
 
 def _neus_content(case: Path) -> dict:

@@ -73,6 +73,8 @@ class DatasetConfig:
             of this (the network's total stride; 1 turns it off).
         repeat_sources: when ``pair.txt`` lists fewer than ``num_views - 1`` sources for
             a reference, reuse them cyclically instead of raising.
+        load_masks: give samples the views' object masks (test layout ``masks/``;
+            for ``loss.photometric.use_object_masks``, which sets it).
         seed: seeds the per-item light draw with ``(seed, epoch, index)``.
     """
 
@@ -91,6 +93,7 @@ class DatasetConfig:
     max_size: tuple[int, int] | None = None
     divisible_by: int = 32
     repeat_sources: bool = False
+    load_masks: bool = False
     seed: int = 0
 
     def __post_init__(self):

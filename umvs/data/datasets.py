@@ -29,6 +29,7 @@ from umvs.io import layouts
 from umvs.io.cams import Camera, read_cam
 from umvs.io.images import header_size, read_image, read_mask
 from umvs.io.layouts import DTU_STANDARD_LIGHT
+from umvs.io.masks import read_object_mask
 from umvs.io.pairs import ViewPairs, read_pairs
 from umvs.io.pfm import read_pfm
 
@@ -106,6 +107,10 @@ class MVSDataset(Dataset):
       batch mixing scenes has uniform keys; zeros and ``has_gt`` false where missing):
       ``"depth_gt"`` ``(h, w)`` float32 and ``"mask_gt"`` ``(h, w)`` bool at 1/4 scale;
       ``"depth_gt_stages"`` / ``"mask_gt_stages"``: lists of ``S`` maps ``(h_s, w_s)``.
+    * Only when ``load_masks`` and some view of the dataset has an object mask (test
+      layout ``masks/``): ``"masks"`` ``(V, H, W)`` bool (all true where a view has
+      none) and ``"has_mask"`` ``(V,)`` bool, resampled by nearest neighbour at the
+      positions the K convention gives.
     * ``"scene"`` str, ``"ref_view"`` int, ``"src_views"`` ``(V-1,)`` int64,
       ``"light"`` int (:data:`NO_LIGHT` in the test layout).
 
@@ -131,6 +136,7 @@ class MVSDataset(Dataset):
         if not self.items:
             raise DatasetFormatError(self._source.root, "at least one reference view in the selected scans", found="none")
         self.provides_gt = config.load_gt and any(self._source.has_gt(item.scene, item.ref_view) for item in self.items)
+        self.provides_masks = config.load_masks and any(self.mask_path(item.scene, view) for item in self.items for view in item.views)
 
     def __len__(self) -> int:
         return len(self.items)
@@ -148,6 +154,11 @@ class MVSDataset(Dataset):
             return lights[0]
         rng = np.random.default_rng([self.config.seed, self.epoch, index])
         return int(lights[rng.integers(len(lights))])
+
+    def mask_path(self, scene: str, view: int) -> Path | None:
+        """The view's object mask file, or None where it has none."""
+        path = self._source.mask_path(scene, view)
+        return path if path is not None and path.is_file() else None
 
     def image_size(self, index: int = 0) -> tuple[int, int]:
         """``(H, W)`` of item ``index``'s images after resizing."""
@@ -185,6 +196,8 @@ class MVSDataset(Dataset):
         }
         if self.provides_gt:
             sample.update(self._ground_truth(item, native_shape, (height, width)))
+        if self.provides_masks:
+            sample.update(self._object_masks(item, native_shape, (height, width)))
         return sample
 
     # ----------------------------------------------------------------- construction
@@ -278,6 +291,20 @@ class MVSDataset(Dataset):
         K_file = torch.from_numpy(np.stack([cam.K for cam in cams]))
         file_scale = self._source.cam_scale
         return scale_intrinsics(K_file, file_scale * scale_x, file_scale * scale_y)
+
+    def _object_masks(self, item: DatasetItem, native_shape: tuple[int, int], size: tuple[int, int]) -> dict:
+        """``masks (V, H, W)`` bool at the output size and ``has_mask (V,)``; a mask of
+        another size than its image raises naming the file."""
+        height, width = size
+        rows = _nearest(np.arange(height) * native_shape[0] / height, native_shape[0])
+        cols = _nearest(np.arange(width) * native_shape[1] / width, native_shape[1])
+        masks, present = [], []
+        for view in item.views:
+            path = self.mask_path(item.scene, view)
+            present.append(path is not None)
+            full = read_object_mask(path, native_shape) if path is not None else None
+            masks.append(np.ones(size, dtype=bool) if full is None else full[np.ix_(rows, cols)])
+        return {"masks": torch.from_numpy(np.stack(masks)), "has_mask": torch.tensor(present)}
 
     def _ground_truth(self, item: DatasetItem, native_shape: tuple[int, int], size: tuple[int, int]) -> dict:
         scales = self.config.stage_scale_values()
@@ -454,6 +481,9 @@ class _DTUTrainSource:
     def has_gt(self, scan: str, view: int) -> bool:
         return self.layout.depth(scan, view).is_file() or self.layout.depth_raw(scan, view).is_file()
 
+    def mask_path(self, scan: str, view: int) -> Path | None:
+        return None  # MVSNet's training layout has no object masks (depth_visual is ground truth's)
+
     def gt_map(self, scan: str, view: int, purpose: str, native_shape: tuple[int, int]) -> _GtMap | None:
         quarter = (self.layout.depth(scan, view), self.layout.mask(scan, view), DEPTH_SCALE)
         raw = (self.layout.depth_raw(scan, view), self.layout.mask_raw(scan, view), 1.0)
@@ -508,6 +538,9 @@ class _TestSource:
 
     def has_gt(self, scan: str, view: int) -> bool:
         return self.layout.gt_depth(scan, view).is_file()
+
+    def mask_path(self, scan: str, view: int) -> Path | None:
+        return self.layout.object_mask(scan, view)
 
     def gt_map(self, scan: str, view: int, purpose: str, native_shape: tuple[int, int]) -> _GtMap | None:
         depth_path = self.layout.gt_depth(scan, view)

@@ -17,7 +17,12 @@
       {scan}/pair.txt
 
   plus, where ground truth exists (our synthetic scenes), the project's extension
-  ``{scan}/depth_gt/{vid:08d}.pfm`` and ``{scan}/depth_gt/{vid:08d}_mask.png``.
+  ``{scan}/depth_gt/{vid:08d}.pfm`` and ``{scan}/depth_gt/{vid:08d}_mask.png``, and
+  where the source has object masks (``umvs import neus`` of an IDR/NeuS case with
+  ``mask/``), the extension ``{scan}/masks/{vid:08d}.png``: 8-bit grey, 255 on the
+  object and 0 on the background, at the resolution of the view's image
+  (:mod:`umvs.io.masks`). Masks are for scoring unless a config switch uses them
+  (``loss.photometric.use_object_masks``, ``evaluate.fusion.use_object_masks``).
 
 :func:`detect_layout` tells the two apart; the readers are in their format modules,
 which read text through :func:`read_text_lines` and pass every name a dataset file
@@ -26,6 +31,8 @@ gives (scan, image) through :func:`check_name`.
 Example:
     >>> TestLayout("/data").cam("scan1", 3).as_posix()
     '/data/scan1/cams/00000003_cam.txt'
+    >>> TestLayout("/data").object_mask("scan1", 3).as_posix()
+    '/data/scan1/masks/00000003.png'
     >>> DTUTrainLayout("/dtu").image("scan1", 0, 3).as_posix()
     '/dtu/Rectified/scan1_train/rect_001_3_r5000.png'
     >>> TestLayout("/data").cam("../etc", 3)
@@ -144,6 +151,10 @@ class TestLayout:
 
     def gt_mask(self, scan: str, view: int) -> Path:
         return self.scene_dir(scan) / "depth_gt" / f"{view:08d}_mask.png"
+
+    def object_mask(self, scan: str, view: int) -> Path:
+        """The view's object mask (0/255 PNG at the image's resolution), where the scene has masks."""
+        return self.scene_dir(scan) / "masks" / f"{view:08d}.png"
 
     def scenes(self) -> list[str]:
         """Scene folders that hold ``cams/`` (natural order). A folder with images but

@@ -12,7 +12,12 @@ Image ``i`` of ``image/`` in sorted order goes with camera ``i``, as NeuS loads 
 ``frame="world"`` writes cameras in the frame of ``world_mat`` (mm for NeuS's DTU
 cases); ``"normalized"`` in that of ``world_mat @ scale_mat`` (object in the unit
 sphere). Depth ranges come from the bounding sphere, or from ``bbox`` in the exported
-frame; source views from the poses. Masks (``mask/``) are not imported.
+frame; source views from the poses.
+
+Masks: mask ``i`` of ``mask/`` in sorted order (NeuS's pairing again; IDR's DTU cases
+name images ``000000.png`` and masks ``000.png``) becomes the test layout's
+``masks/{i:08d}.png``, made binary by :func:`umvs.io.masks.binarize_mask`. Each must
+decode and have its image's size; the scene, masks included, is written atomically.
 """
 
 from __future__ import annotations
@@ -27,6 +32,8 @@ import numpy as np
 import scipy.linalg
 
 from umvs.errors import ConfigError, DatasetFormatError, MissingFileError
+from umvs.io.atomic import atomic_dir
+from umvs.io.images import header_size
 from umvs.io.importers.common import (
     BBOX_MARGIN,
     DEFAULT_NUM_DEPTHS,
@@ -38,10 +45,12 @@ from umvs.io.importers.common import (
     pairs_from_poses,
     write_test_scene,
 )
+from umvs.io.layouts import TestLayout
+from umvs.io.masks import MASK_THRESHOLD, encode_object_mask, read_source_mask
 
 #: Camera files looked for in a case folder, in order (NeuS's, then IDR's name).
 CAMERA_FILES = ("cameras_sphere.npz", "cameras.npz")
-#: Image suffixes of ``image/``.
+#: Image suffixes of ``image/`` and ``mask/``.
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
 #: Frames the cameras can be written in.
 FRAMES = ("world", "normalized")
@@ -64,6 +73,7 @@ def import_neus(
     margin: float | None = None,
     world_scale: float = 1.0,
     image_format: str | None = None,
+    masks: bool = True,
     overwrite: bool = False,
     progress: bool = False,
 ) -> dict:
@@ -76,10 +86,16 @@ def import_neus(
         margin: fraction of the span added per side of the depth range; by default
             0 for the sphere (it already encloses the object loosely) and
             ``BBOX_MARGIN`` for a box.
+        masks: import ``mask/`` where the case has one (False: leave it out).
         image_format, overwrite, progress: see :func:`~umvs.io.importers.common.write_test_scene`.
 
     Returns:
-        The summary dict of :func:`~umvs.io.importers.common.write_test_scene`.
+        The summary dict of :func:`~umvs.io.importers.common.write_test_scene`, with
+        ``num_masks`` (0 without masks) and the mask files among ``files``.
+
+    Raises:
+        DatasetFormatError: naming the file, e.g. a mask that does not decode or is
+            not its image's size, or a ``mask/`` folder with another count of masks.
     """
     case_dir = Path(case_dir)
     if frame not in FRAMES:
@@ -103,7 +119,12 @@ def import_neus(
         ranges = [depth_range_from_ellipsoid(v.world_to_cam, axes, center, sphere_margin, where=f"{npz_path} ({v.name})") for v in views]
         depth_info, look_at = {"method": "sphere", "axes": axes, "center": center, "margin": sphere_margin}, center
     pairs = pairs_from_poses(views, num_sources, look_at=look_at)
-    notes = ["masks in mask/ are not imported"] if (case_dir / "mask").is_dir() else []
+    mask_paths = _masks(case_dir, len(views)) if masks else []
+    encoded = [encode_object_mask(read_source_mask(path, header_size(view.image_path))) for path, view in zip(mask_paths, views)]
+    if mask_paths:
+        notes = [f"{len(mask_paths)} masks of mask/ imported into masks/ (object where above {MASK_THRESHOLD:g} of full scale)"]
+    else:
+        notes = ["masks in mask/ are not imported (masks=False)"] if (case_dir / "mask").is_dir() else []
     metadata = {
         "importer": "neus",
         "source": str(npz_path.resolve()),
@@ -112,20 +133,28 @@ def import_neus(
         "depth_range": depth_info,
         "view_selection": {"method": "poses", "look_at": look_at, "num_sources": num_sources},
         "notes": notes,
+        "masks": {"threshold": MASK_THRESHOLD, "files": [{"id": vid, "source": str(p.resolve())} for vid, p in enumerate(mask_paths)]},
     }
-    return write_test_scene(
-        out_dir,
-        scene or case_dir.resolve().name,
-        views,
-        ranges,
-        pairs,
-        num_depths=num_depths,
-        world_scale=world_scale,
-        image_format=image_format,
-        metadata=metadata,
-        overwrite=overwrite,
-        progress=progress,
-    )
+    name = scene or case_dir.resolve().name
+
+    def write_scene(root: Path) -> dict:
+        return write_test_scene(
+            root,
+            name,
+            views,
+            ranges,
+            pairs,
+            num_depths=num_depths,
+            world_scale=world_scale,
+            image_format=image_format,
+            metadata=metadata,
+            overwrite=overwrite,
+            progress=progress,
+        )
+
+    if not encoded:
+        return {**write_scene(Path(out_dir)), "num_masks": 0}
+    return _write_with_masks(Path(out_dir), name, encoded, overwrite, write_scene)
 
 
 def read_neus_cameras(path: str | os.PathLike) -> tuple[list[np.ndarray], np.ndarray]:
@@ -238,6 +267,39 @@ def _camera_file(case_dir: Path, name: str | None) -> Path:
         if (case_dir / candidate).is_file():
             return case_dir / candidate
     raise MissingFileError(case_dir / names[0], "the case's cameras (" + " or ".join(names) + ")")
+
+
+def _write_with_masks(out_dir: Path, scene: str, masks: list[bytes], overwrite: bool, write_scene) -> dict:
+    """``write_scene(root)`` (a :func:`write_test_scene` into ``root``) plus ``masks/``
+    (PNG bytes in view order), appearing whole or not at all: the scene is written into
+    a staging folder beside ``out_dir/scene`` that then takes its place."""
+    layout = TestLayout(out_dir)
+    target = layout.scene_dir(scene)
+    if target.exists() and not overwrite:
+        raise DatasetFormatError(target, "no scene folder there yet (pass overwrite=True to replace it)", found="an existing folder")
+    with atomic_dir(target) as staging:
+        summary = write_scene(staging)
+        inner = staging / scene
+        (inner / "masks").mkdir()
+        for vid, data in enumerate(masks):
+            (inner / "masks" / f"{vid:08d}.png").write_bytes(data)
+        for child in list(inner.iterdir()):
+            os.replace(child, staging / child.name)
+        inner.rmdir()
+    files = [str(target / Path(path).relative_to(inner)) for path in summary["files"]]
+    files += [str(layout.object_mask(scene, vid)) for vid in range(len(masks))]
+    return {**summary, "scene_dir": str(target), "files": files, "num_masks": len(masks)}
+
+
+def _masks(case_dir: Path, count: int) -> list[Path]:
+    """The files of ``mask/`` in sorted order (none without the folder), one per view."""
+    folder = case_dir / "mask"
+    if not folder.is_dir():
+        return []
+    paths = sorted(p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+    if len(paths) != count:
+        raise DatasetFormatError(folder, f"{count} masks, one per image of image/ (or no mask/ folder)", found=f"{len(paths)}")
+    return paths
 
 
 def _images(case_dir: Path, count: int) -> list[Path]:
