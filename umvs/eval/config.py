@@ -31,6 +31,9 @@ class FusionConfig:
             test (and no confidence maps are needed).
         min_certainty: keep pixels with ``exp(-U)`` above this; 0 disables (no
             uncertainty maps needed).
+        use_object_masks: drop reference depth pixels outside the view's object mask
+            (test layout ``masks/``, then needed for every view). Off: masks are for
+            scoring only.
     """
 
     num_sources: int = 10
@@ -39,6 +42,7 @@ class FusionConfig:
     max_rel_depth_diff: float = 0.01
     confidence_threshold: float = 0.8
     min_certainty: float = 0.0
+    use_object_masks: bool = False
     progress: bool = False
 
     def __post_init__(self):

@@ -13,7 +13,8 @@ reprojection, ref -> src -> ref:
 
 A pixel is kept when consistent with at least ``min_consistent_views`` sources, its
 confidence exceeds ``confidence_threshold`` and, optionally, its certainty ``exp(-U)``
-exceeds ``min_certainty`` (Eq. 12's filter; 0 turns a test off). Its depth is the mean
+exceeds ``min_certainty`` (Eq. 12's filter; 0 turns a test off) and, with
+``use_object_masks``, it lies inside the view's object mask. Its depth is the mean
 of the reference and consistent ``d'``, coloured by the reference image; all views'
 points go to one binary PLY (``xyz float32, rgb uint8``, what DTU's evaluation reads).
 
@@ -50,6 +51,7 @@ from umvs.geometry import MIN_DEPTH, pixel_grid, sample, scale_intrinsics
 from umvs.io.cams import Camera, read_cam
 from umvs.io.images import header_size, load_image
 from umvs.io.layouts import TestLayout
+from umvs.io.masks import read_object_mask
 from umvs.io.pairs import ViewPairs, read_pairs
 from umvs.io.pfm import read_pfm
 from umvs.io.ply import write_ply
@@ -92,6 +94,7 @@ class FusionView:
         depth: ``(h, w)``; 0 (or non-finite) = no depth.
         colors: ``(h, w, 3)`` float in [0, 1]: the image at each depth pixel.
         confidence, uncertainty: optional ``(h, w)``.
+        mask: optional ``(h, w)`` bool object mask (``use_object_masks``).
     """
 
     world_to_cam: np.ndarray
@@ -100,6 +103,7 @@ class FusionView:
     colors: np.ndarray
     confidence: np.ndarray | None = None
     uncertainty: np.ndarray | None = None
+    mask: np.ndarray | None = None
 
     def __post_init__(self):
         self.world_to_cam = np.asarray(self.world_to_cam, dtype=np.float64).reshape(4, 4)
@@ -115,6 +119,10 @@ class FusionView:
                 if value.shape != self.depth.shape:
                     raise ShapeError(kind, f"the depth map's shape {self.depth.shape}", value.shape)
                 setattr(self, kind, value)
+        if self.mask is not None:
+            self.mask = np.asarray(self.mask, dtype=bool)
+            if self.mask.shape != self.depth.shape:
+                raise ShapeError("mask", f"the depth map's shape {self.depth.shape}", self.mask.shape)
 
     @classmethod
     def from_image(cls, camera: Camera, image: np.ndarray, prediction: DepthPrediction) -> FusionView:
@@ -149,6 +157,7 @@ class _StreamedView:
     image: np.ndarray
     confidence: np.ndarray | None
     uncertainty: np.ndarray | None
+    mask: np.ndarray | None = None
 
     def colors_at(self, u: np.ndarray, v: np.ndarray) -> np.ndarray:
         """Bilinear at image position ``(u / s_x, v / s_y)``, as uint8 RGB ``(N, 3)``."""
@@ -399,7 +408,7 @@ def _filter_view(ref: FusionView | _StreamedView, sources: list, config: FusionC
         consistent = trip.consistent(config.max_reproj_error_px, config.max_rel_depth_diff)
         np.add(depth_sum, trip.depth_back, out=depth_sum, where=consistent)
         count += consistent
-    valid = ref.depth > 0
+    valid = (ref.depth > 0) & _object_mask(ref, config)
     photometric = valid & _photometric_mask(ref, config)
     geometric = valid & (count >= config.min_consistent_views)
     kept = photometric & geometric
@@ -419,6 +428,14 @@ def _photometric_mask(view: FusionView | _StreamedView, config: FusionConfig) ->
             raise UMVSError("fusion: min_certainty > 0 needs uncertainty maps (set it to 0 to fuse without)")
         mask &= np.exp(-np.nan_to_num(view.uncertainty, nan=np.inf)) > config.min_certainty  # Eq. 12's exp(-U) > xi
     return mask
+
+
+def _object_mask(view: FusionView | _StreamedView, config: FusionConfig) -> np.ndarray:
+    if not config.use_object_masks:
+        return np.ones(view.depth.shape, dtype=bool)
+    if view.mask is None:
+        raise UMVSError("fusion: use_object_masks needs an object mask of every view (set it to false to fuse without)")
+    return view.mask
 
 
 class _SceneReader:
@@ -454,7 +471,16 @@ class _SceneReader:
         camera = self.cameras[view]
         K = _scaled_K(camera, *_depth_scale(depth.shape, image.shape[:2]))
         self._remember(view, _DepthView(camera.world_to_cam, K, depth))
-        return _StreamedView(camera.world_to_cam, K, depth, image, prediction.confidence, prediction.uncertainty)
+        mask = self._mask(view, image.shape[:2], depth.shape) if self.config.use_object_masks else None
+        return _StreamedView(camera.world_to_cam, K, depth, image, prediction.confidence, prediction.uncertainty, mask)
+
+    def _mask(self, view: int, image_shape: tuple[int, ...], depth_shape: tuple[int, ...]) -> np.ndarray:
+        """The object mask at the depth map's pixels: nearest image pixel ``(u / s_x, v / s_y)``."""
+        full = read_object_mask(self.layout.object_mask(self.scan, view), (image_shape[0], image_shape[1]))
+        scale_x, scale_y = _depth_scale(depth_shape, image_shape, warn=False)
+        rows = np.clip(np.floor(np.arange(depth_shape[0]) / scale_y + 0.5), 0, image_shape[0] - 1).astype(np.intp)
+        cols = np.clip(np.floor(np.arange(depth_shape[1]) / scale_x + 0.5), 0, image_shape[1] - 1).astype(np.intp)
+        return full[np.ix_(rows, cols)]
 
     def source(self, view: int) -> _DepthView:
         if view in self.cache:
@@ -481,6 +507,8 @@ class _SceneReader:
             required.append((self.predictions.confidence(self.scan, view), "the confidence map"))
         if self.config.min_certainty > 0:
             required.append((self.predictions.uncertainty(self.scan, view), "the uncertainty map"))
+        if self.config.use_object_masks:
+            required.append((self.layout.object_mask(self.scan, view), "the object mask (use_object_masks)"))
         for path, what in required:
             if not path.is_file():
                 raise MissingFileError(path, f"{what} of view {view} of {self.scan}{why}")

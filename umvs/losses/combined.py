@@ -29,7 +29,9 @@ def self_supervised_loss(
         batch: ``"images" (B, V, 3, H, W)``, ``"K" (B, V, 3, 3)`` at image resolution,
             ``"world_to_cam" (B, V, 4, 4)``; optionally ``"flow_fw"`` and ``"flow_bw"``
             ``(B, V-1, 2, h, w)`` at the depth's resolution (RGB2Flow). Without flows
-            the loss is the photometric term alone.
+            the loss is the photometric term alone. With
+            ``photometric_cfg.use_object_masks``, ``"masks" (B, V, H, W)`` bool: the
+            reference's mask (subsampled to the depth) limits L_pc to the object.
         flow_cfg: λ is ``flow_cfg.weight``.
         scale: resolution of the depth relative to the images (:mod:`umvs.models.outputs`).
         sample_mask: ``(B,)`` bool; samples where False contribute nothing.
@@ -55,7 +57,8 @@ def self_supervised_loss(
     world_to_cam = batch["world_to_cam"]
 
     losses: dict[str, torch.Tensor] = {}
-    pc = photometric_loss(depth, images, K, world_to_cam, photometric_cfg, log_var, sample_mask=sample_mask)
+    ref_mask = reference_mask(batch, scale, tuple(depth.shape[-2:])) if photometric_cfg.use_object_masks else None
+    pc = photometric_loss(depth, images, K, world_to_cam, photometric_cfg, log_var, sample_mask=sample_mask, ref_mask=ref_mask)
     losses.update({f"pc/{name}": value for name, value in pc.items()})
     total = pc["total"]  # L_pc (Eq. 3) or L'_pc (Eq. 8)
 
@@ -68,6 +71,20 @@ def self_supervised_loss(
         total = total + flow_cfg.weight * fc["total"]  # Eq. 7 / 9: + λ L_fc
     losses["total"] = total
     return losses
+
+
+def reference_mask(batch: Mapping[str, Any], scale: float, size: tuple[int, int]) -> torch.Tensor:
+    """The reference view's object mask ``(B, h, w)`` at ``scale`` of the images: image
+    pixel ``i / scale`` for output pixel ``i``, as :func:`downsample_views` samples."""
+    masks = batch.get("masks")
+    if masks is None:
+        raise UMVSError(
+            "loss.photometric.use_object_masks: the batch has no 'masks' (the dataset loads them from the test layout's masks/)"
+        )
+    height, width = size
+    rows = torch.clamp((torch.arange(height, device=masks.device) / scale + 0.5).floor().long(), max=masks.shape[-2] - 1)
+    cols = torch.clamp((torch.arange(width, device=masks.device) / scale + 0.5).floor().long(), max=masks.shape[-1] - 1)
+    return masks[:, 0][:, rows][:, :, cols].to(torch.bool)
 
 
 def cascade_loss(stage_terms: Sequence[Mapping[str, torch.Tensor]], weights: Sequence[float]) -> dict[str, torch.Tensor]:

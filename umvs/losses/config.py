@@ -64,6 +64,9 @@ class PhotometricConfig:
     use_aleatoric: bool = True  # apply Eq. 8 whenever log_var is given
     aleatoric_log_var_weight: float = 1.0  # Eq. 8: ½ log Σ² (authors' code: 0.1)
     downsample_antialias: bool = True  # tent blur before subsampling in downsample_views
+    # Score only the reference view's object-mask pixels (batch["masks"], test layout
+    # masks/; the stage's dataset then loads them). Off: masks are for scoring only.
+    use_object_masks: bool = False
 
     def __post_init__(self):
         for name in (

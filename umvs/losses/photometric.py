@@ -68,6 +68,7 @@ def photometric_loss(
     log_var: torch.Tensor | None = None,
     *,
     sample_mask: torch.Tensor | None = None,
+    ref_mask: torch.Tensor | None = None,
 ) -> dict[str, torch.Tensor]:
     """L_pc (Eq. 3), or L'_pc (Eq. 8) when ``log_var`` is given.
 
@@ -80,6 +81,8 @@ def photometric_loss(
         log_var: ``(B, h, w)`` log Σ² of the aleatoric head, or None.
         sample_mask: ``(B,)`` bool; samples where it is False contribute nothing
             (used by the semi-supervised mix). None: all samples.
+        ref_mask: ``(B, h, w)`` bool, the reference view's object mask at the depth's
+            resolution: background pixels take no part in any term. None: every pixel.
 
     Returns:
         ``"total"``, ``"reconstr"``, ``"ssim"``, ``"smooth"`` (scalars, differentiable)
@@ -107,6 +110,10 @@ def photometric_loss(
     images = torch.nan_to_num(images, nan=0.0, posinf=0.0, neginf=0.0)
     ref = images[:, 0]
     ref_ok = depth_ok & image_ok[:, 0] & cams_ok[:, None, None]
+    if ref_mask is not None:
+        if tuple(ref_mask.shape) != (batch, height, width):
+            raise ShapeError("ref_mask", f"(B, h, w) = {(batch, height, width)}", tuple(ref_mask.shape))
+        ref_ok = ref_ok & ref_mask.to(device=depth.device, dtype=torch.bool)
 
     errors, valids, ssim_terms = [], [], []
     for view in range(1, num_views):

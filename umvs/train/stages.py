@@ -88,9 +88,11 @@ class Task:
 
     def dataset_config(self, config, *, load_gt: bool):
         """``config`` with the model's stage scales, so that per-stage ground truth and
-        pseudo labels come at the resolutions of the model's outputs."""
+        pseudo labels come at the resolutions of the model's outputs, and with the
+        object masks where the photometric loss uses them."""
         scales = self.stage_scales
-        return replace(config, load_gt=load_gt, num_stages=len(scales), stage_scales=scales)
+        masks = config.load_masks or self.config.loss.photometric.use_object_masks
+        return replace(config, load_gt=load_gt, num_stages=len(scales), stage_scales=scales, load_masks=masks)
 
     def prepare(self, device: torch.device) -> None:
         """Load whatever the step needs besides the model (e.g. a frozen flow net)."""
