@@ -13,7 +13,7 @@ import logging
 import sys
 import time
 
-from jobs import evaluate, flow, label, posttrain, pretrain
+from jobs import evaluate, flow, label, posttrain, pretrain, report
 from jobs.common import (
     config_params,
     data_paths,
@@ -57,6 +57,7 @@ def run(pipeline: PipelineConfig, *, address: str | None = None) -> dict:
     with closing_run(uri, parent):
         steps = run_steps(pipeline, parent, address)
         model = register_final_model(pipeline, steps, parent, uri)
+        report.write_report(pipeline, steps, parent_run_id=parent)
     outcome = {
         "steps": steps,
         "evaluation": steps.get("evaluate", {}),

@@ -13,6 +13,8 @@
 #   UMVS_UNLOCKED=1         resolve the dependencies afresh from pyproject.toml's
 #                           ranges (newer versions) instead of installing the lock
 #   UMVS_LOCK=requirements/cpu.lock
+#   UMVS_BROWSER=0          no Chromium (the tests render the pipeline's report.html
+#                           in it, headless; nothing else uses it)
 set -euo pipefail
 
 VENV=${VENV:-.venv}
@@ -21,6 +23,7 @@ TORCH_SPEC=${TORCH_SPEC:-torch==2.13.0}
 TORCH_INDEX_URL=${TORCH_INDEX_URL:-}
 UMVS_UNLOCKED=${UMVS_UNLOCKED:-}
 UMVS_LOCK=${UMVS_LOCK:-requirements/cpu.lock}
+UMVS_BROWSER=${UMVS_BROWSER:-1}
 
 say() { printf '[bootstrap] %s\n' "$*"; }
 
@@ -39,6 +42,23 @@ ensure_libusb() {
         say "open3d needs the system library libusb-1.0. Install it, then run make again:"
         say "    sudo apt-get install -y libusb-1.0-0"
         exit 1
+    fi
+}
+
+have_chromium() {
+    command -v chromium >/dev/null 2>&1 || command -v chromium-browser >/dev/null 2>&1
+}
+
+ensure_chromium() {
+    [ "$UMVS_BROWSER" = "0" ] && return 0
+    have_chromium && return 0
+    if [ "$(id -u)" = "0" ] && command -v apt-get >/dev/null 2>&1; then
+        say "installing chromium (the report test renders report.html in it, headless; UMVS_BROWSER=0 skips this)"
+        apt-get update -qq
+        DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends chromium fonts-dejavu-core >/dev/null
+    else
+        # not fatal: only tests/test_report.py needs it, and it fails naming this command
+        say "the report test needs a headless Chromium:  sudo apt-get install -y chromium  (UMVS_BROWSER=0 silences this)"
     fi
 }
 
@@ -97,6 +117,7 @@ install_unlocked() {
 }
 
 ensure_libusb
+ensure_chromium
 ensure_venv
 install_torch
 if lock_fits; then install_locked; else install_unlocked; fi

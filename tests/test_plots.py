@@ -98,7 +98,7 @@ def test_plot_sparsification_writes_a_png(tmp_path):
 
 def test_plot_loss_curves_draws_one_axes_per_stage(tmp_path):
     curves = {"flow": ([0, 10, 20], [5.0, 3.0, 2.5]), "pretrain": ([1], [0.7]), "posttrain": ([], [])}
-    image = read_image(plot_loss_curves(curves, tmp_path / "loss.png"))
+    image = read_image(plot_loss_curves(curves, tmp_path / "loss.png", xlabel={"flow": "epoch"}))
     assert image.shape == (int(LOSS_AXES_IN[1] * PLOT_DPI), int(3 * LOSS_AXES_IN[0] * PLOT_DPI), 3)
     assert image.std() > 0.05
     with pytest.raises(ShapeError):

@@ -213,13 +213,16 @@ def plot_sparsification(
     return Path(path)
 
 
-def plot_loss_curves(curves: Mapping[str, tuple[Any, Any]], path: str | os.PathLike, ylabel: str = "loss") -> Path:
+def plot_loss_curves(
+    curves: Mapping[str, tuple[Any, Any]], path: str | os.PathLike, ylabel: str = "loss", xlabel: str | Mapping[str, str] = "step"
+) -> Path:
     """Plot one training curve per stage, each in its own axes (stages' losses differ
     in scale), side by side, as a PNG.
 
     Args:
         curves: ``stage -> (steps (K,), values (K,))``; a stage with no value is drawn
             as empty axes titled "no values".
+        xlabel: the x axis' label, or ``stage -> label`` (default "step").
     """
     if not curves:
         raise UMVSError("plot_loss_curves: expected at least one stage's curve")
@@ -234,10 +237,13 @@ def plot_loss_curves(curves: Mapping[str, tuple[Any, Any]], path: str | os.PathL
             raise ShapeError(f"{stage} values", f"the shape of its steps {steps_np.shape}", values_np.shape)
         if len(values_np):
             axes.plot(steps_np, values_np, marker="." if len(values_np) < 20 else None)
+            if len(values_np) == 1:  # matplotlib would span +-0.05 around a single step
+                axes.set_xlim(steps_np[0] - 1, steps_np[0] + 1)
+                axes.set_xticks([steps_np[0]])
             axes.set_title(stage, fontsize="medium")
         else:
             axes.set_title(f"{stage}: no values", fontsize="medium")
-        axes.set_xlabel("step")
+        axes.set_xlabel(xlabel if isinstance(xlabel, str) else xlabel.get(stage, "step"))
         if index == 0:
             axes.set_ylabel(ylabel)
         axes.grid(alpha=0.3)
