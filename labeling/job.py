@@ -44,7 +44,7 @@ from umvs.errors import ConfigError, DatasetFormatError
 from umvs.io import labelset
 from umvs.io.layouts import DTUTrainLayout, detect_layout
 from umvs.models.outputs import stage_scales
-from umvs.progress import Progress, configure_worker
+from umvs.progress import Progress, configure_worker, drop_log_lines
 from umvs.train import ray_instance
 
 __all__ = ["CRASH_EXIT_CODE", "LabelJobResult", "label_dataset_config", "label_identity", "run_label_job"]
@@ -424,6 +424,7 @@ class _Job:
         context = ray.data.DataContext.get_current()
         bars = context.enable_progress_bars
         context.enable_progress_bars = False  # the job's own bar counts scenes
+        drop_log_lines("ray.data._internal.progress", "Progress bars disabled")  # Ray Data's note that they are off
         original = context.raise_original_map_exception
         context.raise_original_map_exception = True  # an actor's UMVSError, not Ray's wrapper
         wait = context.wait_for_min_actors_s

@@ -51,6 +51,8 @@ _DRIVER_INFO_LOGGERS = ("jobs",)
 #: Libraries' loggers with handlers of their own whose INFO lines only ``-v`` shows
 #: (MLflow's system-metrics monitor announces every start and stop).
 _CHATTY_LOGGERS = ("mlflow.system_metrics",)
+#: Ray Train's placement-group cleaner (a detached actor of every Train run).
+_CLEANER_LOGGER = "ray.train.v2._internal.execution.controller.placement_group_cleaner"
 #: Ray Train's warning when the autoscaling coordinator does not answer within 5 s (an
 #: overloaded machine): its message says it is safe to ignore; its traceback is dropped.
 _TIMEOUT_WARNING_LOGGER = "ray.train.v2._internal.execution.scaling_policy.autoscaling_coordinator_client"
@@ -259,12 +261,18 @@ def setup_ray_worker() -> None:
         address = None
     if address:
         os.environ.setdefault("RAY_ADDRESS", address)
-    cleaner = logging.getLogger("ray.train.v2._internal.execution.controller.placement_group_cleaner")
-    if not any(isinstance(f, _DropMessages) for f in cleaner.filters):
-        cleaner.addFilter(_DropMessages("Failed to query Ray Train Controller actor state"))
+    drop_log_lines(_CLEANER_LOGGER, "Failed to query Ray Train Controller actor state")
     coordinator = logging.getLogger(_TIMEOUT_WARNING_LOGGER)
     if not any(isinstance(f, _NoTimeoutTraceback) for f in coordinator.filters):
         coordinator.addFilter(_NoTimeoutTraceback())
+
+
+def drop_log_lines(logger: str, prefix: str) -> None:
+    """Drop the records of ``logger`` (itself, not its children) whose message starts
+    with ``prefix``, from now on in this process (added once)."""
+    target = logging.getLogger(logger)
+    if not any(isinstance(f, _DropMessages) and f.prefix == prefix for f in target.filters):
+        target.addFilter(_DropMessages(prefix))
 
 
 def configure_worker(stage: str | None, rank: int | str | None = None) -> None:
