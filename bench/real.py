@@ -1,0 +1,272 @@
+"""Benchmark: the U-MVS chain on the real photographs of ``data/real/``, scored without
+ground truth (issue #14).
+
+For each of ``dtu_scan37`` (20 DTU views, 1600x1200, object masks, IDR/NeuS cameras),
+``temple`` and ``dino`` (Middlebury's 16-view sparse rings, 640x480, no masks):
+
+1. import the first ``--views`` views into the test layout under ``--work`` (``umvs
+   import neus`` / ``umvs import middlebury`` with metres to millimetres, as the CLI);
+2. run the chain of ``umvs demo --data`` (:func:`jobs.pipeline.run` on the ``tiny_cpu``
+   pipeline config: RGB2Flow, pre-training, T=20 MC-Dropout labels, post-training,
+   evaluation; the supervised reference needs ground truth and is skipped) with images
+   fit into ``--size`` for training *and* evaluation;
+3. score each model's fused cloud with :mod:`umvs.eval.real_scores`: the point count;
+   the share of points inside the object's bounding sphere (DTU: NeuS's ``scale_mat``)
+   or box (Middlebury: its README's); and on DTU, with its masks (used for scoring
+   only), visual-hull consistency (masks dilated by 3 px, at 1600x1200) and mask
+   coverage (at the depth maps' resolution: a cloud fused from 160x120 depth maps can
+   hit at most 1/100 of a 1600x1200 mask's pixels).
+
+The budget, stated: the demo's (``jobs/configs/tiny_cpu.yaml``): RGB2Flow 2 epochs,
+pre-training 3, post-training 2, an epoch every reference view once (batch 1 per
+worker, 3 views, 32 depth planes), labels and evaluation with T=20, 2 Ray Train workers;
+images fit into 640x512 (``umvs demo --data``'s size). ``--steps`` caps the steps per
+epoch of every stage, ``--size`` the images, ``--views`` the views imported,
+``--workers 0`` runs without Ray, ``--set KEY=VALUE`` changes the pipeline config as
+``umvs demo --set`` does (e.g. ``--set label.T=4``). The full budget takes over an
+hour on a 2-core machine; bench/RESULTS.md has a smoke run.
+
+Printed: a table per set and model, then one JSON line.
+
+Usage::
+
+    python bench/real.py                                   # every set, the demo's budget
+    python bench/real.py --sets dtu_scan37 --views 5 --steps 1 --size 128x96 --workers 0 \\
+        --set label.T=2 --set evaluate.mc_samples=2 \\
+        --set evaluate.fusion.confidence_threshold=0 --set evaluate.fusion.min_consistent_views=1   # the smoke run
+
+For 4:3 photographs take a ``--size`` that is a multiple of 128x96: the images are
+fit into it, then each side is cut to a multiple of 32, which changes other shapes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+import numpy as np  # noqa: E402
+from benchcase import loadavg  # noqa: E402
+
+from jobs import pipeline as pipeline_job  # noqa: E402
+from jobs.common import out_paths  # noqa: E402
+from jobs.config import load_pipeline_config, parse_settings  # noqa: E402
+from jobs.demo import USER_DATA_MAX_SIZE  # noqa: E402
+from umvs.config import deep_merge, replace  # noqa: E402
+from umvs.eval.real_scores import read_scan_views, real_scores  # noqa: E402
+from umvs.io.importers import import_middlebury, import_neus, read_middlebury_bbox, read_neus_cameras  # noqa: E402
+from umvs.io.pfm import read_pfm  # noqa: E402
+from umvs.io.ply import read_ply  # noqa: E402
+from umvs.io.predictions import PredictionLayout  # noqa: E402
+from umvs.train.config import STAGES  # noqa: E402
+
+REAL = REPO / "data" / "real"
+#: set name -> (importer, source folder)
+SETS = {
+    "dtu_scan37": ("neus", REAL / "dtu_scan37"),
+    "temple": ("middlebury", REAL / "middlebury_sparse_ring" / "templeSparseRing"),
+    "dino": ("middlebury", REAL / "middlebury_sparse_ring" / "dinoSparseRing"),
+}
+#: Middlebury's cameras are in metres; the project works in millimetres (the CLI's default).
+MIDDLEBURY_WORLD_SCALE = 1000.0
+#: The pipeline config the demo runs (``umvs demo``'s default preset).
+PIPELINE_CONFIG = "tiny_cpu"
+#: Columns of the printed table: (score key, title, format).
+COLUMNS = (
+    ("num_points", "points", "{:.0f}"),
+    ("inside_sphere", "in sphere", "{:.3f}"),
+    ("inside_box", "in box", "{:.3f}"),
+    ("hull_consistency", "hull cons.", "{:.3f}"),
+    ("mask_coverage", "mask cov.", "{:.3f}"),
+)
+
+
+def main(argv=None) -> None:
+    args = _parse(argv)
+    work = Path(args.work) if args.work else Path(tempfile.mkdtemp(prefix="umvs-bench-real-"))
+    report: dict = {"bench": "real", "loadavg": loadavg(), "work": str(work), "budget": _budget(args), "sets": {}}
+    for name in args.sets.split(","):
+        report["sets"][name] = run_set(name, work / name, args)
+        print(_table(name, report["sets"][name]), flush=True)
+    print()
+    for name, result in report["sets"].items():
+        print(_table(name, result))
+    print(json.dumps(report))
+
+
+def run_set(name: str, folder: Path, args) -> dict:
+    """Import one set, run the chain on it and score every model's cloud."""
+    started = time.perf_counter()
+    data = folder / "data"
+    imported = import_set(name, data, args.views, folder / "source")
+    pipeline = chain_config(data, folder / "pipeline", args, name)
+    outcome = pipeline_job.run(pipeline)
+    scene = imported["scene"]
+    views = read_scan_views(data, scene)
+    models = {}
+    for model, metrics in outcome["evaluation"].items():
+        predictions = out_paths(pipeline).predictions(model)
+        points, _ = read_ply(PredictionLayout(predictions).point_cloud(scene))
+        depth_scale = _depth_scale(predictions, scene, views)
+        scores = real_scores(
+            points,
+            views["K"],
+            views["world_to_cam"],
+            views["masks"],
+            box=imported.get("box"),
+            ellipsoid=imported.get("ellipsoid"),
+            coverage_scale=depth_scale,
+        )
+        models[model] = {**scores, "coverage_scale": depth_scale, "evaluate_seconds": metrics.get("seconds")}
+    return {
+        "scene": scene,
+        "num_views": imported["num_views"],
+        "image_size": imported["image_size"],
+        "masks": views["masks"] is not None,
+        "models": models,
+        "pipeline_seconds": outcome["seconds"],
+        "seconds": round(time.perf_counter() - started, 1),
+    }
+
+
+def import_set(name: str, data: Path, num_views: int | None, staging: Path) -> dict:
+    """Import the first ``num_views`` views of set ``name`` into ``data``; returns the
+    importer's summary plus ``box`` or ``ellipsoid`` (the object's bounds, world units)."""
+    kind, source = SETS[name]
+    if kind == "neus":
+        case = _neus_subset(source, num_views, staging)
+        summary = import_neus(case, data, scene=name, overwrite=True)
+        _, scale_mat = read_neus_cameras(case / "cameras_sphere.npz")
+        return {**summary, "ellipsoid": (scale_mat[:3, 3], scale_mat[:3, :3])}
+    folder = _middlebury_subset(source, num_views, staging)
+    summary = import_middlebury(folder, data, scene=name, world_scale=MIDDLEBURY_WORLD_SCALE, overwrite=True)
+    return {**summary, "box": read_middlebury_bbox(source / "README.txt") * MIDDLEBURY_WORLD_SCALE}
+
+
+def chain_config(data: Path, out: Path, args, name: str):
+    """``umvs demo --data``'s pipeline config with the bench's budget: images fit into
+    ``--size`` in every stage's training, validation and test data, ``--steps`` per
+    epoch, ``--workers``, then ``--set``."""
+    width, height = _size(args.size)
+
+    def stage() -> dict:
+        size = {"max_size": [width, height]}
+        changes: dict = {"data": {"train": dict(size), "val": dict(size), "test": dict(size)}}
+        if args.steps is not None:
+            changes["schedule"] = {"max_steps_per_epoch": args.steps}
+        return changes
+
+    changes: dict = {
+        "data": str(data.resolve()),
+        "out": str(out.resolve()),
+        "name": f"real-{name}",
+        "experiment": "umvs-bench-real",
+        "stages": {s: stage() for s in STAGES},
+    }
+    if args.workers is not None:
+        changes["workers"] = args.workers
+    changes = deep_merge(changes, parse_settings(args.set))
+    pipeline = replace(load_pipeline_config(PIPELINE_CONFIG), **changes)
+    pipeline.stage_configs()  # every override checked now, naming its key
+    return pipeline
+
+
+def _neus_subset(source: Path, num_views: int | None, staging: Path) -> Path:
+    """A NeuS case of the first ``num_views`` views of ``source`` (files linked)."""
+    images, masks = sorted((source / "image").iterdir()), sorted((source / "mask").iterdir())
+    count = len(images) if num_views is None else min(num_views, len(images))
+    case = staging / source.name
+    content = {}
+    with np.load(source / "cameras_sphere.npz") as archive:
+        for i in range(count):
+            content[f"world_mat_{i}"], content[f"scale_mat_{i}"] = archive[f"world_mat_{i}"], archive[f"scale_mat_{i}"]
+    for folder, files in (("image", images), ("mask", masks)):
+        (case / folder).mkdir(parents=True, exist_ok=True)
+        for i in range(count):
+            _link(files[i], case / folder / files[i].name)
+    np.savez(case / "cameras_sphere.npz", **content)
+    return case
+
+
+def _middlebury_subset(source: Path, num_views: int | None, staging: Path) -> Path:
+    """A Middlebury folder of the first ``num_views`` lines of ``source``'s par file."""
+    par = next(source.glob("*_par.txt"))
+    lines = par.read_text().splitlines()
+    count = int(lines[0]) if num_views is None else min(num_views, int(lines[0]))
+    folder = staging / source.name
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / par.name).write_text("\n".join([str(count), *lines[1 : 1 + count]]) + "\n")
+    _link(source / "README.txt", folder / "README.txt")
+    for line in lines[1 : 1 + count]:
+        image = line.split()[0]
+        _link(source / image, folder / image)
+    return folder
+
+
+def _link(target: Path, link: Path) -> None:
+    if link.is_symlink() or link.exists():
+        link.unlink()
+    os.symlink(target.resolve(), link)
+
+
+def _depth_scale(predictions: Path, scene: str, views: dict) -> float:
+    """Width of the predicted depth maps over the images' (the coverage's scale)."""
+    layout = PredictionLayout(predictions)
+    depth = read_pfm(layout.depth(scene, layout.views(scene)[0]))
+    return float(depth.shape[1] / views["image_sizes"][0][1])
+
+
+def _size(text: str) -> tuple[int, int]:
+    match = re.fullmatch(r"(\d+)x(\d+)", text)
+    if not match:
+        raise SystemExit(f"--size: expected WIDTHxHEIGHT such as 640x512, got {text!r}")
+    return int(match.group(1)), int(match.group(2))
+
+
+def _budget(args) -> dict:
+    return {
+        "pipeline_config": PIPELINE_CONFIG,
+        "views": args.views,
+        "steps_per_epoch": args.steps,
+        "size": args.size,
+        "workers": args.workers,
+        "set": list(args.set),
+    }
+
+
+def _table(name: str, result: dict) -> str:
+    size = "x".join(str(s) for s in reversed(result["image_size"] or []))
+    head = f"{name}: {result['num_views']} views {size}, masks {'yes' if result['masks'] else 'no'}, {result['seconds']:.0f} s"
+    lines = [head, f"  {'model':12s}" + "".join(f"{title:>12s}" for _, title, _ in COLUMNS)]
+    for model, scores in result["models"].items():
+        cells = "".join(f"{fmt.format(scores[key]) if key in scores else '-':>12s}" for key, _, fmt in COLUMNS)
+        lines.append(f"  {model:12s}{cells}")
+    return "\n".join(lines)
+
+
+def _parse(argv):
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--sets", default=",".join(SETS), help="comma-separated among " + ", ".join(SETS))
+    parser.add_argument("--work", default=None, help="folder for the imports and runs (default: a new temp folder)")
+    parser.add_argument("--views", type=int, default=None, help="import only the first N views (default: all)")
+    parser.add_argument("--steps", type=int, default=None, help="steps per epoch of every stage (default: the demo's, one per view)")
+    parser.add_argument("--size", default="{}x{}".format(*USER_DATA_MAX_SIZE), help="images fit into WIDTHxHEIGHT (default: %(default)s)")
+    parser.add_argument("--workers", type=int, default=None, help="Ray Train workers (default: the demo's 2; 0: no Ray)")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="a pipeline config change (repeatable)")
+    args = parser.parse_args(argv)
+    unknown = [s for s in args.sets.split(",") if s not in SETS]
+    if unknown:
+        parser.error(f"--sets: unknown {unknown}; choose among {', '.join(SETS)}")
+    return args
+
+
+if __name__ == "__main__":
+    main()
