@@ -29,12 +29,15 @@ from jobs.config import PipelineConfig
 from jobs.stage import run_stage
 from umvs.train.loading import checkpoint_lineage
 from umvs.train.tracking import (
+    LOG_ATTEMPTS,
+    LOG_BACKOFF_S,
     TAG_CHECKPOINT,
     TAG_CHECKPOINT_RUN,
     TAG_PIPELINE_RUN,
     TAG_STAGE,
     MLflowTracker,
     closing_run,
+    is_transient,
     open_run,
     register_model,
     tracking_errors,
@@ -114,7 +117,7 @@ def register_final_model(pipeline: PipelineConfig, steps: dict, parent_run_id: s
     (:func:`umvs.train.tracking.register_model`), the version tagged with the pipeline's
     run; returns ``{name, version, model_uri, checkpoint_hash, new}``, or ``None``
     without a depth model or where the store fails (a warning: the models are trained
-    either way)."""
+    either way). A transient failure (a timeout, a 5xx answer) is retried."""
     step = next((name for name in FINAL_MODEL_STEPS if (steps.get(name) or {}).get("checkpoint")), None)
     if step is None:
         return None
@@ -122,11 +125,16 @@ def register_final_model(pipeline: PipelineConfig, steps: dict, parent_run_id: s
     host = trained.get("run_id") or parent_run_id
     tags = {TAG_CHECKPOINT: trained["checkpoint"], TAG_CHECKPOINT_RUN: trained.get("run_id"), TAG_STAGE: step}
     tags[TAG_PIPELINE_RUN] = parent_run_id
-    try:
-        model = register_model(uri, host, pipeline.name, trained["checkpoint"], tags=tags)
-    except tracking_errors() as exc:
-        log.warning("the final model (%s) was not registered in %s: %s: %s", step, uri, type(exc).__name__, exc)
-        return None
+    for attempt in range(LOG_ATTEMPTS):
+        try:
+            model = register_model(uri, host, pipeline.name, trained["checkpoint"], tags=tags)
+            break
+        except tracking_errors() as exc:
+            if attempt + 1 < LOG_ATTEMPTS and is_transient(exc):
+                time.sleep(LOG_BACKOFF_S * 2**attempt)
+                continue
+            log.warning("the final model (%s) was not registered in %s: %s: %s", step, uri, type(exc).__name__, exc)
+            return None
     state = "registered" if model["new"] else "already registered"
     print(f"[model] {step} model {state} as {model['model_uri']} (mlflow.pytorch.load_model loads it)", flush=True)
     return model

@@ -246,9 +246,10 @@ def test_chain_runs_record_system_metrics_lineage_and_stepped_maps(chain):
     steps = chain["steps"]
     for name, run in runs.items():
         metrics = run.data.metrics
-        # a training's workers record one monitor per node they ran on; the other steps, their driver
-        nodes = {w["node_id"] for w in steps[name]["placement"]} if name in TRAINED else {None}
-        prefixes = [f"system/node{rank}/" for rank in range(len(nodes))] if len(nodes) > 1 else ["system/"]
+        # a training's workers record one monitor per machine they ran on (the cluster's two
+        # nodes share this one); the other steps, their driver
+        hosts = {w["host"] for w in steps[name]["placement"]} if name in TRAINED else {None}
+        prefixes = [f"system/node{rank}/" for rank in range(len(hosts))] if len(hosts) > 1 else ["system/"]
         for prefix in prefixes:
             assert all(f"{prefix}{m}" in metrics for m in CPU_METRICS), (name, sorted(metrics))
 
@@ -279,6 +280,7 @@ def test_chain_final_model_is_registered_under_the_pipeline_name_and_loads(chain
     import mlflow.pytorch
 
     model = chain["model"]
+    assert model is not None, [line for line in chain["printed"].splitlines() if "model" in line and "regist" in line]
     posttrain = chain["steps"]["posttrain"]
     assert model["model_uri"] == f"models:/micro/{model['version']}"
     assert model["checkpoint_hash"] == checkpoint_hash(posttrain["checkpoint"])

@@ -16,7 +16,7 @@ What a user sees in MLflow's UI:
 - every run opened by :func:`open_run` records system metrics (CPU, memory, disk,
   network, and GPU where MLflow's GPU monitor finds one) until :func:`close_run`, through
   MLflow's ``SystemMetricsMonitor`` bound to the run's id (:class:`SystemMetrics`); a
-  training on Ray records them in its workers instead, one monitor per node;
+  training on Ray records them in its workers instead, one monitor per machine;
 - runs carry their lineage as tags (the ``TAG_*`` names below): the parent pipeline
   run, the checkpoint they started from (spec, run, weights hash), the label set (id,
   checksum), the flow cache's model;
@@ -669,7 +669,7 @@ def _guarded(tracking_uri: str, what: str, call: Callable[[], Any], always_try: 
         try:
             call()
         except tracking_errors() as exc:
-            if not _transient(exc):
+            if not is_transient(exc):
                 outage.dropped += 1
                 _report(tracking_uri, outage, what, exc, attempt + 1)
                 return
@@ -718,7 +718,7 @@ def tracking_errors() -> tuple[type[BaseException], ...]:
     return (MlflowException, requests.RequestException, OSError)
 
 
-def _transient(exc: BaseException) -> bool:
+def is_transient(exc: BaseException) -> bool:
     """A failure that a retry may get past: anything but an MLflow error that maps to
     a 4xx answer other than 408 (timeout) and 429 (too many requests)."""
     from mlflow.exceptions import MlflowException

@@ -74,7 +74,7 @@ def train(config: TrainConfig | Mapping[str, Any], *, address: str | None = None
             to_dict(config),
             tags={**lineage_tags(config), **config.runtime.tags, "umvs.model": config.model.name},
             parent_run_id=config.runtime.parent_run_id,
-            system_metrics=config.runtime.workers == 0,  # Ray Train workers record their nodes' (_worker_entry)
+            system_metrics=config.runtime.workers == 0,  # Ray Train workers record their machines' (_worker_entry)
         )
     with closing_run(config.runtime.mlflow_uri, run_id):
         if config.runtime.workers == 0:
@@ -257,9 +257,10 @@ def _worker_entry(loop_config: dict) -> None:
 
 
 def _node_system_metrics(uri: str | None, run_id: str | None) -> SystemMetrics | None:
-    """The system metrics of this worker's node, recorded by its local rank 0 only:
-    ``system/…`` where the workers share one node, ``system/node<rank>/…`` per node
-    where they span several."""
+    """The system metrics of this worker's machine, recorded by its local rank 0 only
+    (Ray Train groups local ranks by node IP: Ray nodes on one machine share a monitor,
+    which measures the whole machine anyway): ``system/…`` where the workers share one
+    machine, ``system/node<rank>/…`` per machine where they span several."""
     import ray.train
 
     context = ray.train.get_context()
