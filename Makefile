@@ -8,7 +8,7 @@ export VENV
 #: Every Python tree the lint gate covers.
 LINTED := umvs jobs labeling cluster tests bench
 
-$(VENV)/.installed: pyproject.toml scripts/bootstrap.sh
+$(VENV)/.installed: pyproject.toml scripts/bootstrap.sh requirements/cpu.lock
 	bash scripts/bootstrap.sh
 
 setup: $(VENV)/.installed
@@ -16,8 +16,11 @@ setup: $(VENV)/.installed
 demo: $(VENV)/.installed
 	$(VENV)/bin/umvs demo
 
+#: pytest-xdist workers of `make test` (0: one process).
+TEST_WORKERS ?= 2
+
 test: $(VENV)/.installed
-	$(PY) -m pytest -q umvs jobs cluster labeling tests
+	$(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadgroup umvs jobs cluster labeling tests
 
 # The inner loop: no Ray, no cluster, no long fits.
 test-fast: $(VENV)/.installed

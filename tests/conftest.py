@@ -39,10 +39,21 @@ RAY_MODULES = {"test_labeling.py"}
 CLUSTER_MODULES = {"test_cluster.py"}
 
 
+#: Groups of tests that share one session fixture, each run by one pytest-xdist worker
+#: (``make test`` runs ``-n 2 --dist loadgroup``), first: the cluster (and the chain
+#: on it), then the session's Ray. The other tests fill in beside them.
+GROUPS = ("cluster", "ray")
+
+
+@pytest.hookimpl(tryfirst=True)  # before pytest-xdist reads the xdist_group markers
 def pytest_collection_modifyitems(config, items):
     """Markers from what a test needs: ``ray`` (a local Ray: the ``ray_session``
     fixture, or a module that starts one), ``cluster`` (a head + worker cluster);
-    ``slow`` is set by hand. ``make test-fast`` runs the rest."""
+    ``slow`` is set by hand. ``make test-fast`` runs the rest.
+
+    Each test is put in the first of :data:`GROUPS` it has the marker of (an
+    ``xdist_group``: one worker starts that fixture once), and the groups' tests run
+    first, so that the longest group starts at once."""
     for item in items:
         module = item.path.name
         fixtures = getattr(item, "fixturenames", ())
@@ -50,6 +61,14 @@ def pytest_collection_modifyitems(config, items):
             item.add_marker(pytest.mark.ray)
         if "cluster" in fixtures or module in CLUSTER_MODULES:
             item.add_marker(pytest.mark.cluster)
+
+    def group(item) -> int:
+        return next((rank for rank, name in enumerate(GROUPS) if item.get_closest_marker(name)), len(GROUPS))
+
+    for item in items:
+        if group(item) < len(GROUPS):
+            item.add_marker(pytest.mark.xdist_group(GROUPS[group(item)]))
+    items.sort(key=group)  # stable: each group keeps its order
 
 
 @pytest.fixture(scope="session")

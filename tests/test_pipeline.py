@@ -27,31 +27,28 @@ REPO = Path(__file__).resolve().parents[1]
 
 @pytest.mark.cluster  # asks for the session's chain at run time, which the markers can't see
 @pytest.mark.ray
-def test_two_pipelines_on_one_machine_at_once_both_finish(request, tmp_path):
-    """A micro demo on a private local Ray runs while the session's chain runs on the
-    two-node cluster (and the test process holds a third instance): none of them
+def test_a_local_training_beside_the_cluster_chain_and_the_chain_both_finish(request, micro_data, tmp_path):
+    """A Ray Train stage on a private local Ray runs while the session's chain runs on
+    the two-node cluster (and the test process holds a third instance): none of them
     mistakes another for its own (issue #15: the State API used to find "the" cluster
     through Ray's machine-wide files, and Ray Train then removed a live run's workers)."""
     env = {name: value for name, value in os.environ.items() if not name.startswith("RAY_")}
-    out = tmp_path / "local-demo"
+    command = ["train", "--config", "micro", "--stage", "flow", "--epochs", "2", "--data", str(micro_data), "--out", str(tmp_path)]
     started_at = time.time()
     local = subprocess.Popen(
-        [sys.executable, "-m", "jobs.cli", "demo", "--preset", "micro", "--out", str(out)],
-        cwd=REPO,
-        env=env,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        text=True,
+        [sys.executable, "-m", "jobs.cli", *command], cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
     )
     try:
         chain = request.getfixturevalue("chain")  # submitted now, unless an earlier test built it
-        printed, _ = local.communicate(timeout=900)
+        printed, logged = local.communicate(timeout=900)
     finally:
         local.kill()
-    assert local.returncode == 0, printed[-4000:]
+    assert local.returncode == 0, logged[-4000:]
     finished_at = time.time()
-    outcome = json.loads((out / "pipeline" / "pipeline.json").read_text())
-    assert set(outcome["steps"]) == set(chain["steps"])
+    result = json.loads(printed[printed.index("\n{") :])  # the JSON after the "training ..." line
+    assert result["metrics"]["epoch"] == 1 and result["metrics"]["ddp/params_in_sync"] == 1.0
+    assert Path(result["checkpoint"]).is_dir() and Path(result["checkpoint"]).is_relative_to(tmp_path)
+    assert chain["job"]["status"] == "SUCCEEDED"
     if chain["started_at"] >= started_at:  # the two really ran side by side
         assert chain["finished_at"] > started_at and finished_at > chain["started_at"]
 
