@@ -138,7 +138,9 @@ def build_parser() -> argparse.ArgumentParser:
     labeler.add_argument("--checkpoint", required=True, help="stage-1 checkpoint: a path, runs:/RUN_ID, a run id or models:/NAME/VERSION")
     labeler.add_argument("--data", required=True, help="dataset folder (DTU training or test layout)")
     labeler.add_argument("--out", required=True, help="label set folder (new, or this label set to resume)")
-    labeler.add_argument("--workers", type=int, default=LabelJobConfig.workers, help="actors, each loading the model once")
+    labeler.add_argument(
+        "--workers", type=int, default=LabelJobConfig.workers, help="actors, each loading the model once (0: in this process, no Ray)"
+    )
     labeler.add_argument(
         "--gpus-per-worker", type=float, default=LabelJobConfig.gpus_per_worker, help="GPUs per actor (default: %(default)s)"
     )

@@ -57,7 +57,7 @@ class Resources:
     Attributes:
         workers: Ray Train workers (training stages), actors (label), or scenes
             computed at once (flow cache, evaluation); 0: the step runs in one process,
-            without Ray (labelling: one actor).
+            without Ray.
         gpus, cpus: per worker, actor or task.
     """
 
@@ -199,9 +199,7 @@ class PipelineConfig:
     def label_job_config(self) -> LabelJobConfig:
         """The ``label:`` section with the label step's resources."""
         resources = self.resources_for("label")
-        return dataclass_replace(
-            self.label, workers=max(resources.workers or 1, 1), gpus_per_worker=resources.gpus, cpus_per_worker=resources.cpus
-        )
+        return dataclass_replace(self.label, workers=resources.workers, gpus_per_worker=resources.gpus, cpus_per_worker=resources.cpus)
 
     def _check_one_home(self) -> None:
         """Resources live under ``resources:`` only: the same setting under ``label:``

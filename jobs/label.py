@@ -39,11 +39,12 @@ def run(
     paths = data_paths(pipeline)
     label = pipeline.label_job_config()  # the label: section with the label step's resources
     started = time.perf_counter()
-    print(
-        f"[label] T={label.T} MC-Dropout passes per view with {label.workers} actor(s) "
-        f"({label.gpus_per_worker:g} GPU, {label.cpus_per_worker:g} CPU each) into {out_paths(pipeline).labels}",
-        flush=True,
+    where = (
+        f"with {label.workers} actor(s) ({label.gpus_per_worker:g} GPU, {label.cpus_per_worker:g} CPU each)"
+        if label.workers
+        else f"in this process ({label.gpus_per_worker:g} GPU)"
     )
+    print(f"[label] T={label.T} MC-Dropout passes per view {where} into {out_paths(pipeline).labels}", flush=True)
     train = stage_config(pipeline, "pretrain").data.train
     overrides = {**fixed_light(paths), "scans": train.scans, "scan_list": train.scan_list}  # the scans post-training reads
     tracking = LabelTracking(

@@ -9,10 +9,10 @@ Example:
     >>> config = LabelJobConfig(T=8, workers=2)
     >>> config.T, config.batch_size
     (8, 4)
-    >>> LabelJobConfig(workers=0)
+    >>> LabelJobConfig(workers=-1)
     Traceback (most recent call last):
     ...
-    umvs.errors.ConfigError: config field workers: expected an integer >= 1, got 0
+    umvs.errors.ConfigError: config field workers: expected an integer >= 0 (0: in this process, no Ray), got -1
 """
 
 from __future__ import annotations
@@ -45,7 +45,8 @@ class LabelJobConfig:
         cascade: a cascade's sampler: ``"full"`` (exact, every stage per sample) or
             ``"stage1"`` (stage 1 sampled, stages 2-3 once around the mean;
             approximate, several times cheaper). Only CasMVSNet has later stages.
-        workers: actors in the pool (each loads the model once).
+        workers: actors in the pool (each loads the model once); 0: one labeller in
+            this process, no Ray (the same files).
         gpus_per_worker: GPUs per actor (0: CPU).
         cpus_per_worker: Ray CPUs per actor; ``None``: ``threads_per_worker`` (1 with
             GPUs) capped at the cluster's CPUs / ``workers`` (fractional, so the pool
@@ -76,7 +77,7 @@ class LabelJobConfig:
         _need(_is_int(self.seed) and self.seed >= 0, "seed", "a non-negative integer", self.seed)
         _need(_is_number(self.xi) and 0 <= self.xi < 1, "xi", "a number in [0, 1)", self.xi)
         _need(self.cascade in CASCADE_MODES, "cascade", " or ".join(repr(m) for m in CASCADE_MODES), repr(self.cascade))
-        _need(_is_int(self.workers) and self.workers >= 1, "workers", "an integer >= 1", self.workers)
+        _need(_is_int(self.workers) and self.workers >= 0, "workers", "an integer >= 0 (0: in this process, no Ray)", self.workers)
         _need(_is_number(self.gpus_per_worker) and self.gpus_per_worker >= 0, "gpus_per_worker", "a number >= 0", self.gpus_per_worker)
         cpus = self.cpus_per_worker
         _need(cpus is None or (_is_number(cpus) and cpus > 0), "cpus_per_worker", "None or a positive number", cpus)

@@ -31,6 +31,7 @@ from pathlib import Path
 from typing import Any, Mapping
 
 import numpy as np
+import torch
 
 from labeling.compute import LabelConfig, MCLabeler, split_rows, view_seed
 from labeling.config import LabelJobConfig, LabelTracking
@@ -259,7 +260,9 @@ def run_label_job(
         },
     )
     try:
-        if job.pending_scenes:
+        if job.pending_scenes and config.workers == 0:
+            job.run_in_process(config)
+        elif job.pending_scenes:
             started_ray = ray_instance.connect(address)
             try:
                 job.run_pipeline(config)
@@ -409,18 +412,8 @@ class _Job:
         ray_instance.check_fits("label.gpus_per_worker / cpus_per_worker", cpus, gpus_per_worker, "the labelling actors")
         # each scene's file is written on a worker once its views are staged (I/O only: no CPU reserved)
         finalize = ray.remote(finalize_scene).options(num_cpus=0, max_retries=3, name="umvs.label.finalize_scene")
-        write_args = (to_dict(self.label_config), self.label_model.checkpoint_hash)
-        pending = set(self.pending_scenes)
-        items = [
-            {
-                "index": index,
-                "scene": item.scene,
-                "ref_view": item.ref_view,
-                "view_seed": view_seed(self.label_config.seed, item.scene, item.ref_view),
-            }
-            for index, item in enumerate(self.dataset.items)
-            if item.scene in pending
-        ]
+        write_args = self._write_args()
+        items = self._pending_items()
         context = ray.data.DataContext.get_current()
         bars = context.enable_progress_bars
         context.enable_progress_bars = False  # the job's own bar counts scenes
@@ -436,16 +429,7 @@ class _Job:
             blocks = max(1, -(-len(items) // config.batch_size))
             pipeline = ray.data.from_items(items, override_num_blocks=blocks).map_batches(
                 MCLabelerActor,
-                fn_constructor_kwargs={
-                    "model_name": self.label_model.name,
-                    "backbone_config": self.label_model.backbone_config,
-                    "state_dict": self.label_model.state_dict,
-                    "dataset_config": to_dict(self.dataset.config),
-                    "label_config": to_dict(self.label_config),
-                    "gpus": gpus_per_worker,
-                    "threads": config.threads_per_worker,
-                    "staging_root": str(self.root),
-                },
+                fn_constructor_kwargs=self._labeler_kwargs(config),
                 compute=ray.data.ActorPoolStrategy(size=workers, max_tasks_in_flight_per_actor=MAX_CALLS_IN_FLIGHT),
                 batch_size=config.batch_size,
                 batch_format="numpy",
@@ -477,15 +461,11 @@ class _Job:
                         self.first_row_s = time.perf_counter() - started
                     ready_at = min(ready_at, float(np.min(batch["ready_at"])))
                     self.startup_s = max(0.0, ready_at - started_clock)
-                    for row in split_rows(batch):
-                        scene = str(row["scene"])
-                        buffers[scene][int(row["ref_view"])] = row
-                        if len(buffers[scene]) == self.expected[scene]:
-                            rows = list(buffers.pop(scene).values())
-                            writes[finalize.remote(str(self.root), scene, sorted(int(r["ref_view"]) for r in rows), *write_args)] = (
-                                scene,
-                                rows,
-                            )
+                    for scene, rows in self._complete_scenes(batch, buffers):
+                        writes[finalize.remote(str(self.root), scene, sorted(int(r["ref_view"]) for r in rows), *write_args)] = (
+                            scene,
+                            rows,
+                        )
                     if writes:
                         commit_written(timeout=0)
                 if writes:
@@ -503,6 +483,78 @@ class _Job:
                 if cause is not None and cause is not exc:
                     raise cause from None
                 raise
+        self._check_complete(buffers)
+
+    def run_in_process(self, config: LabelJobConfig) -> None:
+        """``workers: 0``: every pending view labelled in this process by one
+        :class:`MCLabeler` (``gpus_per_worker`` and ``threads_per_worker`` as an
+        actor's), each scene written and committed as the pool's are: the same files."""
+        buffers: dict[str, dict[int, dict]] = collections.defaultdict(dict)
+        items = self._pending_items()
+        threads = torch.get_num_threads()
+        started, started_clock = time.perf_counter(), time.time()
+        try:
+            labeler = MCLabeler(**self._labeler_kwargs(config))
+            self.startup_s = max(0.0, labeler.ready_at - started_clock)
+            total = len(self.skipped) + len(self.pending_scenes)
+            with Progress(total, "label scenes", "scene", initial=len(self.skipped), enabled=self.progress) as bar:
+                for start in range(0, len(items), config.batch_size):
+                    chunk = items[start : start + config.batch_size]
+                    batch = labeler({key: np.asarray([item[key] for item in chunk]) for key in chunk[0]})
+                    if not self.first_row_s:
+                        self.first_row_s = time.perf_counter() - started
+                    for scene, rows in self._complete_scenes(batch, buffers):
+                        written = finalize_scene(str(self.root), scene, sorted(int(r["ref_view"]) for r in rows), *self._write_args())
+                        self._commit(scene, written, rows)
+                        self.wall_s = time.perf_counter() - started
+                        bar.update(1)
+        finally:
+            torch.set_num_threads(threads)  # the labeler fixes the threads of its process
+        self._check_complete(buffers)
+
+    def _pending_items(self) -> list[dict[str, Any]]:
+        """The dataset items of the scenes still to label, with their MC seeds."""
+        pending = set(self.pending_scenes)
+        return [
+            {
+                "index": index,
+                "scene": item.scene,
+                "ref_view": item.ref_view,
+                "view_seed": view_seed(self.label_config.seed, item.scene, item.ref_view),
+            }
+            for index, item in enumerate(self.dataset.items)
+            if item.scene in pending
+        ]
+
+    def _labeler_kwargs(self, config: LabelJobConfig) -> dict[str, Any]:
+        """What builds one :class:`MCLabeler` (plain values and the state dict)."""
+        return {
+            "model_name": self.label_model.name,
+            "backbone_config": self.label_model.backbone_config,
+            "state_dict": self.label_model.state_dict,
+            "dataset_config": to_dict(self.dataset.config),
+            "label_config": to_dict(self.label_config),
+            "gpus": config.gpus_per_worker,
+            "threads": config.threads_per_worker,
+            "staging_root": str(self.root),
+        }
+
+    def _write_args(self) -> tuple[dict, str]:
+        """The arguments of :func:`finalize_scene` after its scene and views."""
+        return to_dict(self.label_config), self.label_model.checkpoint_hash
+
+    def _complete_scenes(self, batch: Mapping[str, np.ndarray], buffers: dict[str, dict[int, dict]]) -> list[tuple[str, list[dict]]]:
+        """Add a labelled batch's rows to ``buffers`` (scene -> ref view -> row) and
+        take out the scenes now complete: ``[(scene, its rows)]``."""
+        complete = []
+        for row in split_rows(batch):
+            scene = str(row["scene"])
+            buffers[scene][int(row["ref_view"])] = row
+            if len(buffers[scene]) == self.expected[scene]:
+                complete.append((scene, list(buffers.pop(scene).values())))
+        return complete
+
+    def _check_complete(self, buffers: dict[str, dict[int, dict]]) -> None:
         if buffers:
             incomplete = ", ".join(f"{s} ({len(rows)}/{self.expected[s]} views)" for s, rows in sorted(buffers.items()))
             raise DatasetFormatError(self.root, "every view of every scene labelled", found=f"incomplete scenes {incomplete}")

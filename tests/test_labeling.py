@@ -153,6 +153,20 @@ def test_scene_files_are_written_on_workers_not_by_the_driver(uninterrupted):
     assert all(record["resources"] == {"CPU": 1.0} and record["node_id"] for record in uninterrupted.placement)
 
 
+def test_workers_0_labels_in_this_process_the_same_bytes_as_the_pool(uninterrupted, data, checkpoint, tmp_path):
+    """``workers: 0``: no Ray, one labeller in the driver, the same scene files."""
+    result = run_label_job(
+        checkpoint, data, tmp_path / "local", LabelJobConfig(T=T, workers=0, batch_size=3), dataset_overrides=OVERRIDES, progress=False
+    )
+    assert result.label_set_id == uninterrupted.label_set_id and sorted(result.labelled) == list(SCENES)
+    assert [record["pid"] for record in result.placement] == [os.getpid()] and result.workers == 1
+    for scene in SCENES:
+        mine, pool = (root / f"scene={scene}" / "part-0.parquet" for root in (result.root, uninterrupted.root))
+        assert mine.read_bytes() == pool.read_bytes(), scene
+    assert result.content_checksum == uninterrupted.content_checksum
+    assert not (result.root / STAGING_DIR).exists()
+
+
 def test_labels_equal_the_mc_sampler_run_directly(uninterrupted, data, checkpoint):
     model = build_model("mvsnet", MVSNetConfig(num_depths=NUM_DEPTHS))
     model.load_state_dict(torch.load(checkpoint, weights_only=True)["model"])
@@ -421,7 +435,7 @@ def test_output_holding_a_label_set_of_another_checkpoint_is_not_overwritten(uni
 
 def test_bad_options_raise_config_errors(data, checkpoint, tmp_path):
     with pytest.raises(ConfigError, match="workers"):
-        run_label_job(checkpoint, data, tmp_path / "o", LabelJobConfig(workers=0))
+        run_label_job(checkpoint, data, tmp_path / "o", LabelJobConfig(workers=-1))
     with pytest.raises(ConfigError, match="field T"):
         run_label_job(checkpoint, data, tmp_path / "o", LabelJobConfig(T=0))
     with pytest.raises(ConfigError, match="dataset.light"):

@@ -1,7 +1,7 @@
 """Every shipped recipe runs: each YAML of ``jobs/configs/`` × both backbones, shrunk to
 the micro size through the keys a user has (``stages.<stage>``, ``*_list``, ``workers``),
-runs every step it lists for one step each (``workers: 0``: no Ray Train; labelling
-on the session's Ray), and the split, the resolution contract and the load-time
+runs every step it lists for one step each (``workers: 0``: every step in this
+process, no Ray), and the split, the resolution contract and the load-time
 checks hold for them. A new YAML is covered by adding the file."""
 
 from __future__ import annotations
@@ -59,7 +59,7 @@ def micro_recipe(path: Path, backbone: str, data: Path, out: Path) -> dict:
         val_list=str(out / "test.txt"),
         test_list=str(out / "test.txt"),
         stages=stages,
-        label={**(recipe.get("label") or {}), "T": 2},  # one actor: resources.label.workers follows workers: 0
+        label={**(recipe.get("label") or {}), "T": 2},
         # MC-Dropout's U for AUSE once per backbone (the session chain has it too)
         evaluate={
             "num_views": 3,
@@ -85,7 +85,7 @@ def recipe_run(pipeline: PipelineConfig) -> str:
 
 @pytest.mark.parametrize("backbone", BACKBONES)
 @pytest.mark.parametrize("path", CONFIGS, ids=[p.stem for p in CONFIGS])
-def test_every_recipe_runs_every_step_with_both_backbones(path, backbone, micro_data, ray_session, tmp_path, one_thread):
+def test_every_recipe_runs_every_step_with_both_backbones(path, backbone, micro_data, tmp_path, one_thread):
     pipeline = from_dict(PipelineConfig, micro_recipe(path, backbone, micro_data, tmp_path / "out"), source=str(path))
     run = recipe_run(pipeline)
     if run in RUN_RECIPES:
