@@ -19,7 +19,7 @@ from pathlib import Path
 from typing import Sequence
 
 from jobs import pipeline as pipeline_job
-from jobs.config import load_pipeline_config, parse_settings
+from jobs.config import PipelineConfig, load_pipeline_config, parse_settings
 from umvs.config import replace, to_dict
 from umvs.data import synthetic
 from umvs.train.config import STAGES
@@ -49,27 +49,15 @@ def run(
     """Run the demo; returns the pipeline's outcome plus ``table`` (the printed table).
     ``settings``: ``--set KEY=VALUE`` changes to the preset's pipeline config."""
     out_dir = Path(out_dir)
-    synthetic_preset, pipeline_name = DEMO_PRESETS[preset]
-    pipeline = load_pipeline_config(pipeline_name)
-    if settings:
-        pipeline = replace(pipeline, **parse_settings(list(settings)))
-        pipeline.stage_configs()  # every stage override checked now, naming its key
     if data is None:
         data_dir = out_dir / "data"
-        summary = ensure_synthetic(synthetic.preset(synthetic_preset), data_dir)
+        summary = ensure_synthetic(synthetic.preset(DEMO_PRESETS[preset][0]), data_dir)
         print(synthetic.summarize(summary), flush=True)
     else:
         data_dir = Path(data)
         print(f"running the U-MVS chain on {data_dir}", flush=True)
-    changes = {"data": str(data_dir.resolve()), "out": str((out_dir / "pipeline").resolve())}
-    if data is not None:
-        # Your images keep their size up to USER_DATA_MAX_SIZE (the synthetic preset's
-        # 160x128 would squash a 4:3 photo into a few dozen depth pixels).
-        size = {"max_size": list(USER_DATA_MAX_SIZE)}
-        changes["stages"] = {stage: {"data": {"train": size, "val": size}} for stage in STAGES}
-    if workers is not None:
-        changes["workers"] = workers
-    outcome = pipeline_job.run(replace(pipeline, **changes), address=address)
+    pipeline = demo_pipeline(out_dir, data_dir, preset, user_data=data is not None, workers=workers, settings=settings)
+    outcome = pipeline_job.run(pipeline, address=address)
     table = pipeline_job.final_table(outcome)
     print()
     print(table)
@@ -77,6 +65,27 @@ def run(
     print(f"demo finished in {outcome['seconds']:.0f}s. Compare the runs in MLflow:")
     print(f"  {viewing_hint(outcome['tracking_uri'])}")
     return {**outcome, "table": table}
+
+
+def demo_pipeline(
+    out_dir: Path, data_dir: Path, preset: str = "default", *, user_data: bool, workers: int | None = None, settings: Sequence[str] = ()
+) -> PipelineConfig:
+    """The pipeline config the demo runs: the preset's, ``settings`` applied, on
+    ``data_dir`` with its outputs under ``out_dir/pipeline``. A user's images
+    (``user_data``) keep their size up to :data:`USER_DATA_MAX_SIZE` in training,
+    validation and evaluation alike (the synthetic preset's 160x128 would squash a
+    4:3 photo into a few dozen depth pixels)."""
+    pipeline = load_pipeline_config(DEMO_PRESETS[preset][1])
+    if settings:
+        pipeline = replace(pipeline, **parse_settings(list(settings)))
+        pipeline.stage_configs()  # every stage override checked now, naming its key
+    changes: dict = {"data": str(data_dir.resolve()), "out": str((out_dir / "pipeline").resolve())}
+    if user_data:
+        size = {"max_size": list(USER_DATA_MAX_SIZE)}
+        changes["stages"] = {stage: {"data": {split: dict(size) for split in ("train", "val", "test")}} for stage in STAGES}
+    if workers is not None:
+        changes["workers"] = workers
+    return replace(pipeline, **changes)
 
 
 def ensure_synthetic(config, data_dir: Path) -> dict:

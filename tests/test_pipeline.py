@@ -93,3 +93,15 @@ def test_demo_micro_runs_the_whole_chain_on_two_nodes(chain, cluster, ray_sessio
     capsys.readouterr()
     assert all(again["steps"][name]["skipped"] for name in ("flow", "pretrain", "posttrain", "supervised"))
     assert json.loads((pipeline_out / "pipeline.json").read_text())["steps"]["flow"]["skipped"] is True
+
+
+def test_the_demo_on_a_users_images_keeps_their_size_in_every_split(tmp_path):
+    """``umvs demo --data``: training, validation and evaluation read the photos at up
+    to 640x512 (evaluation used to keep the preset's 160x128)."""
+    pipeline = demo.demo_pipeline(tmp_path, tmp_path / "photos", "default", user_data=True, workers=0, settings=["label.T=3"])
+    assert pipeline.data == str((tmp_path / "photos").resolve()) and pipeline.workers == 0 and pipeline.label.T == 3
+    for stage, config in pipeline.stage_configs().items():
+        for split in ("train", "val", "test"):
+            assert getattr(config.data, split).max_size == demo.USER_DATA_MAX_SIZE, (stage, split)
+    synthetic = demo.demo_pipeline(tmp_path, tmp_path / "data", "default", user_data=False)
+    assert synthetic.stage_configs()["pretrain"].data.test.max_size != demo.USER_DATA_MAX_SIZE
