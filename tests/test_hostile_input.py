@@ -293,3 +293,20 @@ def test_private_ray_instance_refuses_a_driver_without_its_token(ray_session):
     done = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=90)
     assert "CONNECTED" not in done.stdout
     assert done.returncode != 0
+
+
+def test_a_failed_private_start_leaves_none_of_its_processes(tmp_path):
+    """What a private Ray start that timed out does before it tries again: every
+    process naming its temp folder ends, others are left alone."""
+    from umvs.train.ray_instance import _kill_processes_of
+
+    sleeper = [sys.executable, "-c", "import time; time.sleep(120)"]
+    theirs = subprocess.Popen([*sleeper, str(tmp_path / "ray" / "session_1")])
+    other = subprocess.Popen([*sleeper, str(tmp_path.parent / "another")])
+    try:
+        _kill_processes_of(tmp_path / "ray")  # reaps it too: its sleep of 120 s is over at once
+        theirs.wait(timeout=5)
+        assert other.poll() is None
+    finally:
+        theirs.kill()
+        other.kill()

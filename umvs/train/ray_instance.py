@@ -85,6 +85,12 @@ def connect(address: str | None = None, **init_kwargs: Any) -> bool:
     return True
 
 
+#: Tries of a private instance's start: Ray gives its raylet a fixed 30 s to register,
+#: which a machine busy starting other clusters can miss.
+START_ATTEMPTS = 3
+STARTUP_TIMEOUT_MESSAGE = "timed out during startup"
+
+
 def start_private(**init_kwargs: Any) -> str:
     """``ray.init`` a local instance isolated from every other one on this machine;
     returns its GCS address. Its logs stay in ``/tmp/umvs-ray-*/ray/session_*``."""
@@ -99,8 +105,17 @@ def start_private(**init_kwargs: Any) -> str:
     init_kwargs.setdefault("include_dashboard", False)
     if init_kwargs["include_dashboard"]:
         init_kwargs.setdefault("dashboard_host", "127.0.0.1")
-    with _environment(private_env):  # the processes ray.init starts inherit it
-        context = ray.init(_temp_dir=str(temp_dir), **init_kwargs)
+    for attempt in range(1, START_ATTEMPTS + 1):
+        try:
+            with _environment(private_env):  # the processes ray.init starts inherit it
+                context = ray.init(_temp_dir=str(temp_dir), **init_kwargs)
+            break
+        except Exception as exc:  # Ray raises a bare Exception for this one
+            if attempt == START_ATTEMPTS or STARTUP_TIMEOUT_MESSAGE not in str(exc):
+                raise
+            log.warning("the local Ray's raylet did not register in Ray's 30 s (a busy machine); starting it again (%s)", exc)
+            ray.shutdown()
+            _kill_processes_of(temp_dir)  # the failed start's GCS and raylet are nobody's now
     gcs_address = context.address_info["gcs_address"]  # type: ignore[attr-defined]  # a RayContext
     # Ray's own "latest cluster" file, read where no address is given (the State API).
     (temp_dir / "ray_current_cluster").write_text(gcs_address)
@@ -108,6 +123,20 @@ def start_private(**init_kwargs: Any) -> str:
     _PRIVATE.update(private_env, RAY_ADDRESS=gcs_address)
     log.info("private Ray instance %s, temp folder %s", gcs_address, temp_dir)
     return gcs_address
+
+
+def _kill_processes_of(temp_dir: Path) -> None:
+    """SIGKILL every process whose command line names ``temp_dir`` (a private
+    instance's GCS, raylet and their helpers), and wait for them to end."""
+    import psutil
+
+    mine = []
+    for process in psutil.process_iter(["cmdline"]):
+        if any(str(temp_dir) in part for part in process.info["cmdline"] or ()):
+            with contextlib.suppress(psutil.Error):
+                process.kill()
+                mine.append(process)
+    psutil.wait_procs(mine, timeout=10)
 
 
 def private_env() -> dict[str, str]:
