@@ -49,6 +49,10 @@ TEMP_PREFIX = "umvs-ray-"
 OBJECT_STORE_BYTES = 128 * 1024**2
 #: Time for one ``ray start`` and for both nodes to show up alive.
 START_TIMEOUT_S = 90.0
+#: Tries of one node's ``ray start`` whose raylet missed Ray's own (fixed, 30 s)
+#: registration limit, and the line ``ray start`` then ends with.
+START_ATTEMPTS = 3
+RAYLET_TIMEOUT_MESSAGE = "timed out during startup"
 #: SIGTERM-to-SIGKILL grace when stopping: Ray's processes exit within a second or two.
 STOP_GRACE_S = 6.0
 #: The tracking server's folder (store, log) under the root, and its artifacts' under
@@ -263,8 +267,8 @@ class LocalCluster:
             if self.tracking_server:  # its URI goes into the nodes' environment; it comes up meanwhile
                 self.tracking = TrackingServer(self.root_dir / TRACKING_DIR, self.shared_storage / TRACKING_ARTIFACTS_DIR)
                 self.tracking.start(wait=False)
-            self._ray_start("head", self._head_args())
-            self._ray_start("worker", self._worker_args())
+            self._ray_start("head")
+            self._ray_start("worker")
             self._wait_ready()
             if self.tracking is not None:
                 self.tracking.wait_ready()
@@ -305,9 +309,8 @@ class LocalCluster:
     def restart_worker_node(self) -> None:
         """Start the worker node again (a new node, on fresh ports) after
         :meth:`kill_worker_node`; returns once both nodes are alive."""
-        fresh = [f"worker-{name}" for name in _NODE_PORTS]
-        self.ports.update(zip(fresh, _free_ports(len(fresh)), strict=True))
-        self._ray_start("worker", self._worker_args())
+        self._fresh_node_ports("worker")
+        self._ray_start("worker")
         self.nodes(want=2, timeout_s=self.start_timeout_s)
 
     def processes(self) -> list[int]:
@@ -469,7 +472,31 @@ class LocalCluster:
             args += [f"--{name}", str(self.ports[f"{role}-{name}"])]
         return args + ["--disable-usage-stats", "--log-style", "record", "--log-color", "false"]
 
-    def _ray_start(self, role: str, args: list[str]) -> None:
+    def _fresh_node_ports(self, role: str) -> None:
+        """New free ports for the ``role`` node's own servers (not the GCS's)."""
+        fresh = [f"{role}-{name}" for name in _NODE_PORTS]
+        self.ports.update(zip(fresh, _free_ports(len(fresh)), strict=True))
+
+    def _ray_start(self, role: str) -> None:
+        """``ray start`` the ``role`` node (``head`` or ``worker``). A raylet that
+        misses Ray's fixed 30 s to register (a busy machine) is killed with every
+        process of its start, and started again, up to :data:`START_ATTEMPTS` times."""
+        for attempt in range(1, START_ATTEMPTS + 1):
+            try:
+                self._ray_start_once(role)
+                return
+            except ClusterStartError as exc:
+                if attempt == START_ATTEMPTS or RAYLET_TIMEOUT_MESSAGE not in str(exc):
+                    raise
+                logger.warning("the %s node's raylet did not register in Ray's 30 s; starting it again", role)
+                session = self.sessions.pop(role)
+                procs = [p for p in _cluster_processes({session}, str(self.temp_dir)) if _session_of(p) == session]
+                _signal_all(procs, signal.SIGKILL)
+                _wait_gone(procs, 5.0)
+                self._fresh_node_ports(role)
+
+    def _ray_start_once(self, role: str) -> None:
+        args = self._head_args() if role == "head" else self._worker_args()
         log_path = self.root_dir / "logs" / f"{role}-start.log"
         with open(log_path, "wb") as log:
             proc = subprocess.Popen(
