@@ -16,8 +16,11 @@ setup: $(VENV)/.installed
 demo: $(VENV)/.installed
 	$(VENV)/bin/umvs demo
 
-#: pytest-xdist workers of `make test` (0: one process).
-TEST_WORKERS ?= 2
+#: pytest-xdist workers of `make test` (0: one process). On this project's 2-core
+#: machine two workers were slower than one process (the tests are CPU-bound); on a
+#: bigger machine `make test TEST_WORKERS=4` runs the cluster and Ray groups beside
+#: the rest.
+TEST_WORKERS ?= 0
 
 test: $(VENV)/.installed
 	$(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadgroup umvs jobs cluster labeling tests

@@ -56,7 +56,7 @@ def test_labelling_survives_the_loss_of_the_worker_node(cluster, ray_session, mi
     recovery_s = time.monotonic() - killed_at
     assert driver.returncode == 0, printed[-4000:]
     assert killed and staged_at_kill < 10, (killed, staged_at_kill)  # the kill landed while views were left
-    summary = json.loads(printed[printed.index("{") :])
+    summary = json.loads(printed[printed.rindex("\n{\n") :])  # the summary, printed last (worker log lines hold braces too)
     assert summary["complete"] and summary["views"] == 10, summary
     table = pq.read_table(out)
     pairs = collections.Counter(zip(table["scene"].to_pylist(), table["ref_view"].to_pylist()))
