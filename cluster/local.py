@@ -45,6 +45,8 @@ RECORD_NAME = "cluster.json"
 TOKEN_NAME = "auth_token"
 #: Ray's temp folders: short, because Ray puts Unix sockets inside (paths <= 107 bytes).
 TEMP_PREFIX = "umvs-ray-"
+#: The worker node's own temp folder, inside the head's (:meth:`LocalCluster.node_temp_dir`).
+WORKER_TEMP_DIR = "w"
 #: Object store per node: a dev cluster moves little data (Ray's minimum is 75 MiB).
 OBJECT_STORE_BYTES = 128 * 1024**2
 #: Time for one ``ray start`` and for both nodes to show up alive.
@@ -463,11 +465,19 @@ class LocalCluster:
         args = ["--address", self.address, "--num-cpus", _num(self.num_cpus_worker), "--resources", json.dumps(self.worker_resources)]
         if self.num_gpus_worker is not None:
             args += ["--num-gpus", _num(self.num_gpus_worker)]
-        args += ["--include-log-monitor", "false"]  # one log monitor per machine: the head's
         return args + self._common_args("worker")
 
+    def node_temp_dir(self, role: str) -> Path:
+        """The ``role`` node's own Ray temp folder, as each machine of a real cluster has
+        one: the head's is :attr:`temp_dir`, the worker's a folder in it. Sharing one, the
+        worker's runtime-env agent unpacked a job's ``working_dir`` again over the
+        head's, and the job's driver, whose working folder it is, lost its cwd."""
+        assert self.temp_dir is not None
+        return self.temp_dir if role == "head" else self.temp_dir / WORKER_TEMP_DIR
+
     def _common_args(self, role: str) -> list[str]:
-        args = ["--node-ip-address", "127.0.0.1", "--temp-dir", str(self.temp_dir), "--object-store-memory", str(self.object_store_bytes)]
+        args = ["--node-ip-address", "127.0.0.1", "--temp-dir", str(self.node_temp_dir(role))]
+        args += ["--object-store-memory", str(self.object_store_bytes)]
         for name in _NODE_PORTS:
             args += [f"--{name}", str(self.ports[f"{role}-{name}"])]
         return args + ["--disable-usage-stats", "--log-style", "record", "--log-color", "false"]

@@ -134,6 +134,7 @@ def register_final_model(pipeline: PipelineConfig, steps: dict, parent_run_id: s
                 time.sleep(LOG_BACKOFF_S * 2**attempt)
                 continue
             log.warning("the final model (%s) was not registered in %s: %s: %s", step, uri, type(exc).__name__, exc)
+            log.debug("the registration's traceback", exc_info=True)
             return None
     state = "registered" if model["new"] else "already registered"
     print(f"[model] {step} model {state} as {model['model_uri']} (mlflow.pytorch.load_model loads it)", flush=True)

@@ -312,18 +312,28 @@ def test_submitted_job_runs_its_node_b_task_on_the_worker(cluster, tmp_path):
     (tmp_path / "where.py").write_text(
         textwrap.dedent(
             """
+            import os
             import ray
+            start = os.stat(os.getcwd())
             ray.init(address="auto")
             @ray.remote(num_cpus=0, resources={"node_b": 1})
             def where():
+                print("PRINTED_ON_THE_WORKER_NODE")
                 return ray.get_runtime_context().get_node_id()
             print("TASK_NODE", ray.get(where.remote()))
+            now = os.stat(os.getcwd())
+            print("SAME_CWD", (now.st_dev, now.st_ino) == (start.st_dev, start.st_ino))
             """
         )
     )
     result = submit(cluster.dashboard_url, "python where.py", working_dir=tmp_path, token=cluster.token, timeout_s=120, out=io.StringIO())
     (worker,) = [n for n in cluster.status()["nodes"] if not n["is_head"]]
     assert f"TASK_NODE {worker['node_id']}" in result["logs_tail"]
+    # the worker node unpacks the job's working_dir in its own temp folder (it unpacked
+    # it over the head's, where the driver runs, before), and its log monitor sends the
+    # task's print to the driver
+    assert "SAME_CWD True" in result["logs_tail"], result["logs_tail"]
+    assert "PRINTED_ON_THE_WORKER_NODE" in result["logs_tail"], result["logs_tail"]
 
 
 def test_failing_job_raises_with_its_log_tail(cluster):

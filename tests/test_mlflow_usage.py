@@ -276,12 +276,6 @@ def test_chain_runs_record_system_metrics_lineage_and_stepped_maps(chain):
     assert any(key.startswith("depth_panel/") for key in stepped_images(client, runs["evaluate/posttrain"].info.run_id))
 
 
-@pytest.mark.xfail(
-    reason="open bug (issue #16): on the session cluster's tracking server the pipeline logs "
-    "'the final model (posttrain) was not registered ...: FileNotFoundError: [Errno 2]'; registration "
-    "passes against a local SQLite store (test_a_registered_model_loads_from_models_uri_and_resolves_as_a_checkpoint)",
-    strict=False,
-)
 def test_chain_final_model_is_registered_under_the_pipeline_name_and_loads(chain, monkeypatch):
     import mlflow.pytorch
 
