@@ -113,27 +113,34 @@ def build_report(
 
 def loss_curves(tracking_uri: str, steps: Mapping) -> dict[str, tuple[list[int], list[float]]]:
     """``"stage (key)" -> (steps, values)``: per training step of ``steps`` with an
-    MLflow run, the :data:`LOSS_KEYS` metric it logged most values of. A store that
-    does not answer gives no curves (warned)."""
+    MLflow run, the :data:`LOSS_KEYS` metric it logged most values of, read from the
+    store the step recorded (``tracking_uri``; ``tracking_uri`` for a step recorded
+    without one). A store that does not answer gives no curve for its steps (warned)."""
     curves: dict[str, tuple[list[int], list[float]]] = {}
     runs = {
-        stage: steps[stage]["run_id"] for stage in TRAINED_STEPS if isinstance(steps.get(stage), Mapping) and steps[stage].get("run_id")
+        stage: (steps[stage]["run_id"], steps[stage].get("tracking_uri") or tracking_uri)
+        for stage in TRAINED_STEPS
+        if isinstance(steps.get(stage), Mapping) and steps[stage].get("run_id")
     }
     if not runs:
         return curves
     from mlflow.exceptions import MlflowException
 
-    try:
-        client = mlflow_client(tracking_uri)
-        for stage, run_id in runs.items():
+    for stage, (run_id, uri) in runs.items():
+        try:
+            client = mlflow_client(uri)
             histories = {key: sorted(client.get_metric_history(run_id, key), key=lambda m: (m.step, m.timestamp)) for key in LOSS_KEYS}
-            key = max(LOSS_KEYS, key=lambda k: len(histories[k]))
-            if histories[key]:
-                curves[f"{stage} ({key})"] = ([m.step for m in histories[key]], [m.value for m in histories[key]])
-    except (MlflowException, OSError) as exc:
-        log.warning("the report has no loss curves: MLflow at %s did not answer (%s)", tracking_uri, str(exc).splitlines()[0][:200])
-        return {}
+        except (MlflowException, OSError) as exc:
+            log.warning("the report has no loss curve of %s: its run %s in %s was not read (%s)", stage, run_id, uri, _first_line(exc))
+            continue
+        key = max(LOSS_KEYS, key=lambda k: len(histories[k]))
+        if histories[key]:
+            curves[f"{stage} ({key})"] = ([m.step for m in histories[key]], [m.value for m in histories[key]])
     return curves
+
+
+def _first_line(exc: BaseException) -> str:
+    return (str(exc).splitlines() or [type(exc).__name__])[0][:200]
 
 
 # --------------------------------------------------------------------------- helpers

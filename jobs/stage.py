@@ -17,8 +17,11 @@ log = logging.getLogger(__name__)
 
 
 def run_stage(pipeline: PipelineConfig, stage: str, *, parent_run_id: str | None = None, address: str | None = None, **changes) -> dict:
-    """Train ``stage`` (or find it finished) and return ``{checkpoint, run_id, metrics,
-    seconds, skipped}``; the result is also kept in ``<out>/results.json``."""
+    """Train ``stage`` (or find it finished) and return ``{checkpoint, run_id,
+    tracking_uri, metrics, seconds, skipped}``; the result is also kept in
+    ``<out>/results.json``. ``tracking_uri`` is the store ``run_id`` is in: a finished
+    stage found again keeps the store it was trained with, which a re-run elsewhere
+    (a cluster's run re-run locally) may not share."""
     config = stage_config(pipeline, stage, parent_run_id=parent_run_id, **changes)
     found = newest_intact(checkpoint_folders(Path(config.runtime.storage) / config.runtime.name))
     if found is not None and found[1]["epoch"] >= config.schedule.epochs - 1:
@@ -39,6 +42,7 @@ def run_stage(pipeline: PipelineConfig, stage: str, *, parent_run_id: str | None
     outcome = {
         "checkpoint": str(result.checkpoint / "checkpoint.pt") if result.checkpoint else None,
         "run_id": result.run_id,
+        "tracking_uri": config.runtime.mlflow_uri,
         "metrics": {k: v for k, v in result.metrics.items() if isinstance(v, (int, float))},
         "seconds": round(time.perf_counter() - started, 1),
         "skipped": False,

@@ -133,6 +133,12 @@ def test_the_report_of_a_pipeline_record_has_its_loss_curves_and_is_logged(tmp_p
     assert read_image(out / "figures" / "loss_curves.png").shape[1] > 100
     assert [a.path for a in client.list_artifacts(parent)] == ["report.html"]
     assert report.loss_curves(uri, steps) == {"pretrain (step/total)": ([0, 1, 2], [3.0, 2.0, 1.5])}
+
+    # a re-run in another store (a cluster's pipeline re-run locally): each finished stage
+    # is read where it was trained, and a run that is nowhere drops only its own curve
+    elsewhere = local_tracking_uri(tmp_path / "elsewhere")
+    steps = {"pretrain": {"run_id": stage, "tracking_uri": uri}, "posttrain": {"run_id": "0" * 32}}
+    assert report.loss_curves(elsewhere, steps) == {"pretrain (step/total)": ([0, 1, 2], [3.0, 2.0, 1.5])}
     assert report.main(["--config", "micro", "--out", str(tmp_path / "nothing")]) == 2
     assert "pipeline.json" in capsys.readouterr().err
 
@@ -146,11 +152,6 @@ def test_the_report_renders_in_a_headless_browser(tmp_path):
     assert EVALUATED["posttrain"] in shown["dom"] and "final-table" in shown["dom"]
 
 
-@pytest.mark.xfail(
-    reason="open bug (issue #16): the chain's report.html shows one image fewer than its evaluation "
-    "records (12 of 13 in the last run); the report of a local micro demo has them all",
-    strict=False,
-)
 def test_the_chains_report(chain, tmp_path):
     """The report ``umvs demo --preset micro`` wrote and logged, in a browser; the cloud
     previews, error clouds and sparsification plots of the evaluation it shows. Read
