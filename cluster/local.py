@@ -34,6 +34,7 @@ import time
 from pathlib import Path
 
 from cluster.address import AUTH_MODE_ENV, TOKEN_ENV, TOKEN_PATH_ENV, ClusterAuthError, ClusterUnreachableError, check_address
+from cluster.processes import port_free, signal_all, wait_gone
 from cluster.tracking_server import StartError, TrackingServer, refuse_running_record
 from umvs.errors import ConfigError, MissingFileError, UMVSError
 
@@ -304,8 +305,8 @@ class LocalCluster:
         if self.temp_dir is None or session is None:
             raise UMVSError("the local cluster has no running worker node to kill")
         procs = [p for p in _cluster_processes({session}, str(self.temp_dir)) if _session_of(p) == session]
-        _signal_all(procs, signal.SIGKILL)
-        _wait_gone(procs, 5.0)
+        signal_all(procs, signal.SIGKILL)
+        wait_gone(procs, 5.0)
         return sorted(p.pid for p in procs)
 
     def restart_worker_node(self) -> None:
@@ -447,7 +448,7 @@ class LocalCluster:
     def _pick_ports(self) -> dict[str, int]:
         wanted = {"gcs": self.head_port, "dashboard": self.dashboard_port}
         for name, port in wanted.items():
-            if port is not None and not _port_free(port):
+            if port is not None and not port_free("127.0.0.1", port):
                 raise ConfigError(f"{name}_port", "a free port on 127.0.0.1 (or none, for any free port)", f"{port}, which is in use")
         names = [f"head-{p}" for p in _NODE_PORTS] + [f"worker-{p}" for p in _NODE_PORTS]
         names += [name for name, port in wanted.items() if port is None]
@@ -501,8 +502,8 @@ class LocalCluster:
                 logger.warning("the %s node's raylet did not register in Ray's 30 s; starting it again", role)
                 session = self.sessions.pop(role)
                 procs = [p for p in _cluster_processes({session}, str(self.temp_dir)) if _session_of(p) == session]
-                _signal_all(procs, signal.SIGKILL)
-                _wait_gone(procs, 5.0)
+                signal_all(procs, signal.SIGKILL)
+                wait_gone(procs, 5.0)
                 self._fresh_node_ports(role)
 
     def _ray_start_once(self, role: str) -> None:
@@ -596,13 +597,13 @@ def _end_processes(sessions: set[int], marker: str, grace_s: float) -> int:
     gcs = [p for p in procs if _name(p) == "gcs_server"]
     rest = [p for p in procs if p not in gcs]
     for group, share in ((rest, 0.6), (gcs, 0.4)):
-        _signal_all(group, signal.SIGTERM)
-        left = _wait_gone(group, grace_s * share)
-        _signal_all(left, signal.SIGKILL)
-        _wait_gone(left, 2.0)
+        signal_all(group, signal.SIGTERM)
+        left = wait_gone(group, grace_s * share)
+        signal_all(left, signal.SIGKILL)
+        wait_gone(left, 2.0)
     stragglers = _cluster_processes(sessions, marker)  # anything spawned meanwhile
-    _signal_all(stragglers, signal.SIGKILL)
-    _wait_gone(stragglers, 2.0)
+    signal_all(stragglers, signal.SIGKILL)
+    wait_gone(stragglers, 2.0)
     return len(procs) + len(stragglers)
 
 
@@ -611,36 +612,6 @@ def _session_of(proc) -> int | None:
         return os.getsid(proc.pid)
     except OSError:
         return None
-
-
-def _signal_all(procs, signum: int) -> None:
-    for proc in procs:
-        try:
-            proc.send_signal(signum)
-        except Exception:  # gone already (psutil.NoSuchProcess) or not ours to signal
-            pass
-
-
-def _wait_gone(procs, timeout_s: float) -> list:
-    """Wait until ``procs`` exited or became zombies (their parent may not reap them);
-    return those still alive."""
-    import psutil
-
-    deadline = time.monotonic() + timeout_s
-    alive = list(procs)
-    while alive:
-        still = []
-        for proc in alive:
-            try:
-                if proc.is_running() and proc.status() != psutil.STATUS_ZOMBIE:
-                    still.append(proc)
-            except psutil.Error:
-                pass
-        alive = still
-        if not alive or time.monotonic() > deadline:
-            break
-        time.sleep(0.1)
-    return alive
 
 
 def _name(proc) -> str:
@@ -685,15 +656,6 @@ def _free_ports(count: int) -> list[int]:
     finally:
         for sock in sockets:
             sock.close()
-
-
-def _port_free(port: int) -> bool:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
-        try:
-            sock.bind(("127.0.0.1", port))
-        except OSError:
-            return False
-    return True
 
 
 def _short_tmp() -> str:

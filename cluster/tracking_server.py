@@ -40,6 +40,7 @@ import urllib.request
 from pathlib import Path
 from typing import Any, Callable
 
+from cluster.processes import port_free, signal_all, wait_gone
 from umvs.errors import ConfigError, MissingFileError, UMVSError
 
 #: The backend store, the server's log and its record, under ``root``.
@@ -262,11 +263,11 @@ class TrackingServer:
         # SIGTERM to `mlflow server` first: it passes it on to uvicorn, which finishes
         # its open requests; then to what is left, then SIGKILL.
         for group, share in ((leaders, 0.7), (procs, 0.3)):
-            _signal_all(group, signal.SIGTERM)
-            _wait_gone(group, grace_s * share)
-        left = _wait_gone(procs, 0.0)
-        _signal_all(left, signal.SIGKILL)
-        _wait_gone(left, 2.0)
+            signal_all(group, signal.SIGTERM)
+            wait_gone(group, grace_s * share)
+        left = wait_gone(procs, 0.0)
+        signal_all(left, signal.SIGKILL)
+        wait_gone(left, 2.0)
         if self._proc is not None:
             try:
                 self._proc.wait(timeout=2.0)  # reap it: no zombie of ours stays behind
@@ -360,7 +361,7 @@ class TrackingServer:
     def _pick_port(self) -> int:
         bind_host = "127.0.0.1" if self.host in _WILDCARD_HOSTS else self.host
         if self.port is not None:
-            if not _port_free(bind_host, self.port):
+            if not port_free(bind_host, self.port):
                 raise ConfigError(
                     "tracking_server.port", f"a free port on {bind_host} (or none, for any free port)", f"{self.port}, which is in use"
                 )
@@ -407,46 +408,6 @@ def _artifact_location(value: str | os.PathLike) -> str:
 
 def _family(host: str) -> int:
     return socket.AF_INET6 if ":" in host else socket.AF_INET
-
-
-def _port_free(host: str, port: int) -> bool:
-    with socket.socket(_family(host), socket.SOCK_STREAM) as sock:
-        try:
-            sock.bind((host, port))
-        except OSError:
-            return False
-    return True
-
-
-def _signal_all(procs, signum: int) -> None:
-    for proc in procs:
-        try:
-            proc.send_signal(signum)
-        except Exception:  # gone already (psutil.NoSuchProcess)
-            pass
-
-
-def _wait_gone(procs, timeout_s: float) -> list:
-    """Wait until ``procs`` exited or became zombies; return those still alive."""
-    import psutil
-
-    deadline = time.monotonic() + timeout_s
-    alive = list(procs)
-    while True:
-        still = []
-        for proc in alive:
-            try:
-                if proc.is_running() and proc.status() != psutil.STATUS_ZOMBIE:
-                    still.append(proc)
-            except psutil.Error:
-                pass
-        alive = still
-        if not alive or time.monotonic() >= deadline:
-            return alive
-        time.sleep(0.1)
-
-
-# -- the command line --------------------------------------------------------------------
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -133,7 +133,7 @@ def dtu_metrics(
     stl = read_stl(layout.stl(number)).astype(np.float64)
     if len(stl) == 0:
         raise DatasetFormatError(layout.stl(number), "at least one stl point", found="0 points")
-    estimated = _check_points(points, name)
+    estimated = check_points(points, name)
     counts = {"num_points": len(estimated), "num_stl_points": len(stl)}
     thinned = downsample(estimated, config.downsample_density, config.downsample, config.seed)
     del estimated  # each big array goes as soon as it is used: the peak is the stl and its tree
@@ -227,7 +227,7 @@ def write_error_cloud(
 def nearest_distances(query: Any, reference: Any, max_dist: float = math.inf) -> np.ndarray:
     """Distance from each ``query (N, 3)`` point to its nearest ``reference (M, 3)``
     point; ``inf`` where none lies within ``max_dist``. ``(N,)`` float64."""
-    return _nearest(_check_points(query, "query points"), _check_points(reference, "reference points"), max_dist)
+    return _nearest(check_points(query, "query points"), check_points(reference, "reference points"), max_dist)
 
 
 def cloud_to_cloud(points_a: Any, points_b: Any, max_dist: float = DTU_MAX_DIST) -> float:
@@ -242,7 +242,7 @@ def downsample(points: Any, density: float, method: str = "radius", seed: int = 
     """Thin ``points (N, 3)`` to about one point per ``density``; ``(M, 3)`` float64.
     ``radius`` keeps no two points closer than ``density``, and every input point
     within ``density`` of a kept one."""
-    cloud = _check_points(points, "point cloud")
+    cloud = check_points(points, "point cloud")
     if method == "none":
         return cloud
     if method == "voxel":
@@ -406,14 +406,16 @@ def _median_below(distances: np.ndarray, max_dist: float) -> float:
     return float(np.median(inside)) if inside.size else math.nan
 
 
-def _check_points(points: Any, name: str) -> np.ndarray:
+def check_points(points: Any, name: str, purpose: str = "") -> np.ndarray:
+    """``points`` (array or tensor, ``(N, 3)``, N >= 1, finite) as float64; errors name
+    ``name`` (and ``purpose``, e.g. ``" to render"``)."""
     if hasattr(points, "detach"):
         points = points.detach().cpu().numpy()
     array = np.asarray(points, dtype=np.float64)
     if array.ndim != 2 or array.shape[1] != 3:
         raise ShapeError(name, "(N, 3)", array.shape)
     if len(array) == 0:
-        raise UMVSError(f"{name}: expected at least one point, found an empty point cloud")
+        raise UMVSError(f"{name}: expected at least one point{purpose}, found an empty point cloud")
     if not np.all(np.isfinite(array)):
         raise UMVSError(f"{name}: expected finite coordinates, found {int((~np.isfinite(array)).any(axis=1).sum())} points with nan/inf")
     return array

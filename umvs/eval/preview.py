@@ -39,6 +39,7 @@ import numpy as np
 
 from umvs.errors import ShapeError, UMVSError
 from umvs.eval.plots import DEPTH_CMAP, save_png
+from umvs.eval.pointcloud import check_points
 
 __all__ = [
     "BACKGROUND_RGB",
@@ -78,6 +79,8 @@ BACKGROUND_RGB = (40, 40, 40)
 GAP_PX = 2
 #: Height of the caption strip above a row, pixels.
 CAPTION_PX = 18
+#: What the point checks' errors say a cloud is for.
+RENDER = " to render"
 #: Seconds the GL probe may take (importing open3d included).
 GL_PROBE_TIMEOUT_S = 60.0
 
@@ -186,7 +189,7 @@ def orbit_cameras(
     principal axes choose: the viewer along the axis of least spread (the normal of a
     2.5-D scan), up along the middle one.
     """
-    cloud = _check_points(points, "point cloud")
+    cloud = check_points(points, "point cloud", RENDER)
     if num_views < 1:
         raise UMVSError(f"preview: expected at least 1 view, got {num_views}")
     width, height = int(size[0]), int(size[1])
@@ -219,7 +222,7 @@ def hints_from_cameras(world_to_cams: Any, points: Any) -> dict[str, np.ndarray]
     rotations = matrices[:, :3, :3]
     centres = -np.einsum("mji,mj->mi", rotations, matrices[:, :3, 3])  # -R^T t
     up = -rotations[:, 1, :].mean(axis=0)  # row 1 of world_to_cam: the camera's y (down) in world
-    return {"view_from": centres.mean(axis=0) - np.median(_check_points(points, "point cloud"), axis=0), "up": up}
+    return {"view_from": centres.mean(axis=0) - np.median(check_points(points, "point cloud", RENDER), axis=0), "up": up}
 
 
 def render_views(
@@ -237,7 +240,7 @@ def render_views(
     ``point_radius`` None picks one per view from the points' density on screen."""
     if renderer not in ("auto", "open3d", "points"):
         raise UMVSError(f"preview: expected the renderer 'auto', 'open3d' or 'points', got {renderer!r}")
-    cloud = np.zeros((0, 3)) if len(np.asarray(points)) == 0 else _check_points(points, name)
+    cloud = np.zeros((0, 3)) if len(np.asarray(points)) == 0 else check_points(points, name, RENDER)
     rgb = None if colors is None else _check_colors(colors, len(cloud), name)
     cloud, rgb = _subsample(cloud, rgb)
     if rgb is None and len(cloud) and cameras:  # one colour per point in every view: its depth in the first
@@ -462,17 +465,6 @@ def _join(images: Sequence[np.ndarray], axis: int) -> np.ndarray:
             parts.append(np.full(gap_shape, 255, dtype=np.uint8))
         parts.append(image)
     return np.concatenate(parts, axis=axis)
-
-
-def _check_points(points: Any, name: str) -> np.ndarray:
-    array = np.asarray(points.detach().cpu().numpy() if hasattr(points, "detach") else points, dtype=np.float64)
-    if array.ndim != 2 or array.shape[1] != 3:
-        raise ShapeError(name, "(N, 3)", array.shape)
-    if len(array) == 0:
-        raise UMVSError(f"{name}: expected at least one point to render, found an empty point cloud")
-    if not np.all(np.isfinite(array)):
-        raise UMVSError(f"{name}: expected finite coordinates, found {int((~np.isfinite(array)).any(axis=1).sum())} points with nan/inf")
-    return array
 
 
 def _check_colors(colors: Any, count: int, name: str) -> np.ndarray:
