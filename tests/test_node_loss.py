@@ -1,8 +1,9 @@
-"""A labelling job on the session's two-node cluster survives the loss of the worker
-node: its raylet and every process of it are killed (SIGKILL) while views are being
-labelled, and the node comes back as a new one. The job finishes, every
-``(scene, view)`` is in the label set exactly once, and the files are byte for byte
-those of an uninterrupted run.
+"""Labelling and training on the session's two-node cluster survive the loss of the
+worker node: its raylet and every process of it are killed (SIGKILL) in the middle of
+the job, and the node comes back as a new one. Labelling finishes with every
+``(scene, view)`` in the label set exactly once and its files byte for byte those of
+an uninterrupted run; training restarts its worker group from its last checkpoint and
+ends with the weights of an uninterrupted run.
 """
 
 from __future__ import annotations
@@ -16,18 +17,36 @@ from pathlib import Path
 
 import pyarrow.parquet as pq
 import pytest
+import torch
 from test_labeling import mvsnet_checkpoint
 
 from labeling import LabelJobConfig, run_label_job
 from labeling.staging import STAGING_DIR
 from umvs.devices import LOGICAL_GPUS_ENV
 from umvs.io import labelset
+from umvs.train.checkpoint import checkpoint_folders, load_checkpoint
 
 REPO = Path(__file__).resolve().parents[1]
 #: MC-Dropout passes per view: enough work (seconds a view) for the kill to land mid-job.
 T = 32
 #: Seconds the node stays dead before it is started again.
 DEAD_S = 3.0
+#: The training killed: epochs of a micro pre-training (3 steps each, L_fc off), and
+#: the worker-group restarts it may use.
+TRAIN_EPOCHS, TRAIN_MAX_FAILURES = 2, 3
+#: A driver that trains one run on the cluster and prints its outcome as JSON.
+TRAIN_DRIVER = """
+import json, os, sys
+from pathlib import Path
+sys.path.insert(0, {tests!r})
+from test_train import tiny_config
+from umvs.train.trainer import train
+config = tiny_config(Path({data!r}), Path({tmp!r}), "pretrain", {name!r}, schedule={{"epochs": {epochs}}},
+                     runtime={{"max_failures": {max_failures}}}, loss={{"use_flow_depth": False}})
+result = train(config, address=os.environ["RAY_ADDRESS"])
+print("OUTCOME", json.dumps({{"checkpoint": str(result.checkpoint / "checkpoint.pt"), "epoch": result.metrics["epoch"],
+                              "placement": result.metrics["placement"]}}))
+"""
 
 
 @pytest.mark.slow
@@ -69,3 +88,61 @@ def test_labelling_survives_the_loss_of_the_worker_node(cluster, ray_session, mi
     for scene in reference.manifest["scenes"]:
         assert labelset.scene_file(out, scene).read_bytes() == labelset.scene_file(reference.root, scene).read_bytes()
     print(f"labelling finished {recovery_s:.1f} s after the worker node was killed ({DEAD_S:g} s dead, then restarted)")
+
+
+def _train_on_the_cluster(cluster, micro_data, tmp_path, name: str) -> subprocess.Popen:
+    script = tmp_path / f"train_{name}.py"
+    script.write_text(
+        TRAIN_DRIVER.format(
+            tests=str(REPO / "tests"),
+            data=str(micro_data),
+            tmp=str(tmp_path),
+            name=name,
+            epochs=TRAIN_EPOCHS,
+            max_failures=TRAIN_MAX_FAILURES,
+        )
+    )
+    env = {**cluster.driver_env(), "RAY_ADDRESS": cluster.address}
+    return subprocess.Popen([sys.executable, str(script)], cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+
+def _outcome(printed: str) -> dict:
+    return json.loads(printed[printed.rindex("OUTCOME ") + len("OUTCOME ") :].splitlines()[0])
+
+
+@pytest.mark.slow
+def test_training_survives_the_loss_of_the_worker_node(cluster, micro_data, tmp_path):
+    """Two Ray Train workers, one per node; the worker node dies once the first epoch's
+    checkpoint is committed and is back after :data:`DEAD_S`. The run ends every epoch
+    with the weights, optimizer and scheduler of the same run never interrupted."""
+    runs = tmp_path / "runs"
+    driver = _train_on_the_cluster(cluster, micro_data, tmp_path, "killed")
+    try:
+        deadline = time.monotonic() + 300
+        while not checkpoint_folders(runs / "killed") and driver.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert driver.poll() is None, driver.communicate()[0][-3000:]
+        committed_at_kill = len(checkpoint_folders(runs / "killed"))
+        killed = cluster.kill_worker_node()
+        killed_at = time.monotonic()
+        time.sleep(DEAD_S)
+        cluster.restart_worker_node()
+        printed, _ = driver.communicate(timeout=600)
+    finally:
+        if driver.poll() is None:
+            driver.kill()
+    recovery_s = time.monotonic() - killed_at
+    assert driver.returncode == 0, printed[-4000:]
+    assert killed and committed_at_kill < TRAIN_EPOCHS, (killed, committed_at_kill)  # epochs were left at the kill
+    outcome = _outcome(printed)
+    assert outcome["epoch"] == TRAIN_EPOCHS - 1
+    assert len({w["node_id"] for w in outcome["placement"]}) == 2  # the restarted group spans both nodes again
+
+    reference = _train_on_the_cluster(cluster, micro_data, tmp_path, "whole")
+    printed_reference, _ = reference.communicate(timeout=600)
+    assert reference.returncode == 0, printed_reference[-4000:]
+    a, b = load_checkpoint(_outcome(printed_reference)["checkpoint"]), load_checkpoint(outcome["checkpoint"])
+    for key in a["model"]:
+        assert torch.equal(a["model"][key], b["model"][key]), key
+    assert a["optimizer"]["state"][0]["step"] == b["optimizer"]["state"][0]["step"] and a["scheduler"] == b["scheduler"]
+    print(f"training finished {recovery_s:.1f} s after the worker node was killed ({DEAD_S:g} s dead, then restarted)")
