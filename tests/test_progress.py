@@ -87,6 +87,21 @@ def test_quiet_shows_neither_bar_nor_lines(progress_lines, monkeypatch):
         logging.getLogger("jobs").setLevel(level)
 
 
+def test_a_driver_logging_to_a_file_prints_rays_worker_lines_without_colour(monkeypatch):
+    level = logging.getLogger("jobs").level
+    try:
+        for stream, expected in ((Terminal(), None), (io.StringIO(), "0")):
+            monkeypatch.delenv("RAY_COLOR_PREFIX", raising=False)
+            monkeypatch.setattr(sys, "stderr", stream)
+            progress.configure_logging(NORMAL)
+            assert os.environ.get("RAY_COLOR_PREFIX") == expected
+        monkeypatch.setenv("RAY_COLOR_PREFIX", "1")  # a user's choice stays
+        progress.configure_logging(NORMAL)
+        assert os.environ["RAY_COLOR_PREFIX"] == "1"
+    finally:
+        logging.getLogger("jobs").setLevel(level)
+
+
 def test_disabled_progress_still_counts(progress_lines):
     with Progress(3, "synthetic views", "view", enabled=False, stream=Terminal()) as bar:
         bar.update(3)
@@ -184,6 +199,7 @@ def test_the_pipeline_log_shows_tagged_progress_and_no_redraws(chain):
     """The session's one pipeline run (2 Ray Train workers per stage on the cluster)."""
     printed = chain["printed"]
     assert "\r" not in printed, "a bar redrawn into a log"
+    assert "\x1b[" not in printed, "colour codes in a log (Ray's worker-line prefix)"
     epochs = [line for line in printed.splitlines() if "[pretrain rank 0] pretrain epoch " in line]
     assert epochs and all("loss" in line and "samples/s" in line for line in epochs), printed[-3000:]
     assert not any("[pretrain rank 1]" in line and "epoch" in line for line in printed.splitlines()), "only rank 0 shows progress"

@@ -206,6 +206,10 @@ def configure_logging(verbosity: int) -> None:
         logging.getLogger(name).setLevel(shown)
     _quiet_chatty_loggers(verbosity)
     os.environ[VERBOSITY_ENV] = str(verbosity)
+    if not _is_terminal(sys.stderr):
+        # Ray wraps the "(RayTrainWorker pid=…)" prefix of each worker line it prints in
+        # this process in colour codes, terminal or not: a log gets plain text.
+        os.environ.setdefault("RAY_COLOR_PREFIX", "0")
 
 
 def ray_runtime_env(given: dict | None = None) -> dict:
