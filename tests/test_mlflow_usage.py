@@ -131,7 +131,7 @@ def test_a_run_records_system_metrics_even_when_shorter_than_the_interval(store,
 # --------------------------------------------------------------------------- models and specs
 
 
-def test_a_registered_model_loads_from_models_uri_and_resolves_as_a_checkpoint(store, tmp_path, monkeypatch):
+def test_a_registered_model_loads_from_models_uri_and_resolves_as_a_checkpoint(store, tmp_path, monkeypatch, capfd):
     checkpoint = tiny_checkpoint(tmp_path / "ckpt")
     run_id = open_run(store, "tests", "posttrain", "posttrain", {}, system_metrics=False)
     close_run(store, run_id)
@@ -143,6 +143,7 @@ def test_a_registered_model_loads_from_models_uri_and_resolves_as_a_checkpoint(s
         "checkpoint_hash": checkpoint_hash(checkpoint),
         "new": True,
     }
+    assert "Downloading artifacts" not in capfd.readouterr().err  # no tqdm bar redrawn into a log
     assert register_model(store, run_id, "tiny", checkpoint)["new"] is False  # the same weights: no second version
     second = register_model(store, run_id, "tiny", tiny_checkpoint(tmp_path / "other", seed=1))
     assert second["version"] == "2"

@@ -606,6 +606,8 @@ def _fluent_store(tracking_uri: str, experiment_id: str) -> Iterator[None]:
     were: ``mlflow.pytorch.log_model`` finds its store and the logged model's experiment
     only through MLflow's process-wide settings, and this project sets none of them."""
     names = {"MLFLOW_TRACKING_URI": tracking_uri, "MLFLOW_EXPERIMENT_ID": experiment_id}
+    # log_model downloads what it logged with a tqdm bar, redrawn by \r into any log
+    names["MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR"] = os.environ.get("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")
     before = {name: os.environ.get(name) for name in names}
     os.environ.update(names)
     try:
