@@ -13,6 +13,7 @@ import json
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import pyarrow.parquet as pq
@@ -58,22 +59,9 @@ def test_labelling_survives_the_loss_of_the_worker_node(cluster, ray_session, mi
     command += ["--workers", "2", "--T", str(T), "--gpus-per-worker", "0.5"]
     env = {**cluster.driver_env(), "RAY_ADDRESS": cluster.address, LOGICAL_GPUS_ENV: "1"}
     driver = subprocess.Popen(command, cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    try:
-        deadline = time.monotonic() + 300
-        while not list((out / STAGING_DIR).glob("*/*.npz")) and driver.poll() is None and time.monotonic() < deadline:
-            time.sleep(0.05)
-        assert driver.poll() is None, driver.communicate()[0][-3000:]
-        staged_at_kill = len(list((out / STAGING_DIR).glob("*/*.npz")))
-        killed = cluster.kill_worker_node()
-        killed_at = time.monotonic()
-        time.sleep(DEAD_S)
-        cluster.restart_worker_node()
-        printed, _ = driver.communicate(timeout=600)
-    finally:
-        if driver.poll() is None:
-            driver.kill()
-    recovery_s = time.monotonic() - killed_at
-    assert driver.returncode == 0, printed[-4000:]
+    printed, killed, staged_at_kill, recovery_s = _kill_the_worker_node_during(
+        cluster, driver, lambda: len(list((out / STAGING_DIR).glob("*/*.npz")))
+    )
     assert killed and staged_at_kill < 10, (killed, staged_at_kill)  # the kill landed while views were left
     summary = json.loads(printed[printed.rindex("\n{\n") :])  # the summary, printed last (worker log lines hold braces too)
     assert summary["complete"] and summary["views"] == 10, summary
@@ -88,6 +76,29 @@ def test_labelling_survives_the_loss_of_the_worker_node(cluster, ray_session, mi
     for scene in reference.manifest["scenes"]:
         assert labelset.scene_file(out, scene).read_bytes() == labelset.scene_file(reference.root, scene).read_bytes()
     print(f"labelling finished {recovery_s:.1f} s after the worker node was killed ({DEAD_S:g} s dead, then restarted)")
+
+
+def _kill_the_worker_node_during(cluster, driver: subprocess.Popen, done: Callable[[], int]) -> tuple[str, list[int], int, float]:
+    """Kill the worker node once ``done()`` (the units of work committed so far) is
+    above 0 while ``driver`` still runs, start it again :data:`DEAD_S` later and wait for
+    the driver: ``(printed, killed pids, done() at the kill, seconds from the kill to the
+    driver's end)``."""
+    try:
+        deadline = time.monotonic() + 300
+        while not done() and driver.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert driver.poll() is None, driver.communicate()[0][-3000:]
+        done_at_kill = done()
+        killed = cluster.kill_worker_node()
+        killed_at = time.monotonic()
+        time.sleep(DEAD_S)
+        cluster.restart_worker_node()
+        printed, _ = driver.communicate(timeout=600)
+    finally:
+        if driver.poll() is None:
+            driver.kill()
+    assert driver.returncode == 0, printed[-4000:]
+    return printed, killed, done_at_kill, time.monotonic() - killed_at
 
 
 def _train_on_the_cluster(cluster, micro_data, tmp_path, name: str) -> subprocess.Popen:
@@ -117,22 +128,9 @@ def test_training_survives_the_loss_of_the_worker_node(cluster, micro_data, tmp_
     with the weights, optimizer and scheduler of the same run never interrupted."""
     runs = tmp_path / "runs"
     driver = _train_on_the_cluster(cluster, micro_data, tmp_path, "killed")
-    try:
-        deadline = time.monotonic() + 300
-        while not checkpoint_folders(runs / "killed") and driver.poll() is None and time.monotonic() < deadline:
-            time.sleep(0.05)
-        assert driver.poll() is None, driver.communicate()[0][-3000:]
-        committed_at_kill = len(checkpoint_folders(runs / "killed"))
-        killed = cluster.kill_worker_node()
-        killed_at = time.monotonic()
-        time.sleep(DEAD_S)
-        cluster.restart_worker_node()
-        printed, _ = driver.communicate(timeout=600)
-    finally:
-        if driver.poll() is None:
-            driver.kill()
-    recovery_s = time.monotonic() - killed_at
-    assert driver.returncode == 0, printed[-4000:]
+    printed, killed, committed_at_kill, recovery_s = _kill_the_worker_node_during(
+        cluster, driver, lambda: len(checkpoint_folders(runs / "killed"))
+    )
     assert killed and committed_at_kill < TRAIN_EPOCHS, (killed, committed_at_kill)  # epochs were left at the kill
     outcome = _outcome(printed)
     assert outcome["epoch"] == TRAIN_EPOCHS - 1
