@@ -98,6 +98,19 @@ def test_a_driver_logging_to_a_file_prints_rays_worker_lines_without_colour(monk
         monkeypatch.setenv("RAY_COLOR_PREFIX", "1")  # a user's choice stays
         progress.configure_logging(NORMAL)
         assert os.environ["RAY_COLOR_PREFIX"] == "1"
+        # ray.init's line, its dashboard URL in bold green as Ray logs it
+        seen: list[str] = []
+        handler = logging.Handler()
+        handler.emit = lambda record: seen.append(record.getMessage())
+        ray_init = logging.getLogger("ray._private.worker")
+        ray_init.addHandler(handler)
+        try:
+            ray_init.warning(
+                "Connected to Ray cluster. View the dashboard at %s%s%s %s%s", "\x1b[1m", "\x1b[32m", "http://x", "\x1b[39m", "\x1b[22m"
+            )
+        finally:
+            ray_init.removeHandler(handler)
+        assert seen == ["Connected to Ray cluster. View the dashboard at http://x "]
     finally:
         logging.getLogger("jobs").setLevel(level)
 

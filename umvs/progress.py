@@ -22,6 +22,7 @@ import json
 import logging
 import math
 import os
+import re
 import sys
 import time
 from typing import Any, Callable, Iterable, Iterator, TextIO, TypeVar
@@ -53,6 +54,10 @@ _DRIVER_INFO_LOGGERS = ("jobs",)
 _CHATTY_LOGGERS = ("mlflow.system_metrics",)
 #: Ray Train's placement-group cleaner (a detached actor of every Train run).
 _CLEANER_LOGGER = "ray.train.v2._internal.execution.controller.placement_group_cleaner"
+#: The logger of ray.init's "Connected to Ray cluster. View the dashboard at <URL>",
+#: the URL in colour codes; and what such a code looks like.
+_RAY_INIT_LOGGER = "ray._private.worker"
+_ANSI_ESCAPE = re.compile(r"\x1b\[[0-9;]*[A-Za-z]")
 #: Ray Train's warning when the autoscaling coordinator does not answer within 5 s (an
 #: overloaded machine): its message says it is safe to ignore; its traceback is dropped.
 _TIMEOUT_WARNING_LOGGER = "ray.train.v2._internal.execution.scaling_policy.autoscaling_coordinator_client"
@@ -207,9 +212,13 @@ def configure_logging(verbosity: int) -> None:
     _quiet_chatty_loggers(verbosity)
     os.environ[VERBOSITY_ENV] = str(verbosity)
     if not _is_terminal(sys.stderr):
-        # Ray wraps the "(RayTrainWorker pid=…)" prefix of each worker line it prints in
-        # this process in colour codes, terminal or not: a log gets plain text.
+        # Ray colours, terminal or not, the "(RayTrainWorker pid=…)" prefix of each worker
+        # line it prints in this process and the dashboard URL of ray.init's INFO line:
+        # a log gets plain text.
         os.environ.setdefault("RAY_COLOR_PREFIX", "0")
+        target = logging.getLogger(_RAY_INIT_LOGGER)
+        if not any(isinstance(f, _PlainText) for f in target.filters):
+            target.addFilter(_PlainText())
 
 
 def ray_runtime_env(given: dict | None = None) -> dict:
@@ -365,6 +374,16 @@ class _DropMessages(logging.Filter):
 
     def filter(self, record: logging.LogRecord) -> bool:
         return not str(record.msg).startswith(self.prefix)
+
+
+class _PlainText(logging.Filter):
+    """Keeps a record, its message without ANSI escape sequences (colours, bold)."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        message = record.getMessage()
+        if "\x1b[" in message:
+            record.msg, record.args = _ANSI_ESCAPE.sub("", message), ()
+        return True
 
 
 class _NoTimeoutTraceback(logging.Filter):
