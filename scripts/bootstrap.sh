@@ -71,6 +71,11 @@ ensure_venv() {
     fi
 }
 
+# pip without the "is ignored" warnings of index locations a machine configures but lacks
+quiet_pip() {
+    "$VENV/bin/pip" "$@" 2> >(grep -v "is ignored: it is neither a file nor a directory" >&2)
+}
+
 install_torch() {
     local args=(-q "$TORCH_SPEC")
     [ -n "$TORCH_INDEX_URL" ] && args+=(--index-url "$TORCH_INDEX_URL")
@@ -79,7 +84,7 @@ install_torch() {
         return 0
     fi
     say "installing $TORCH_SPEC ${TORCH_INDEX_URL:+from $TORCH_INDEX_URL}"
-    "$VENV/bin/pip" install "${args[@]}"
+    quiet_pip install "${args[@]}"
 }
 
 # The lock applies where it was made: its "# python:" line against this venv's Python.
@@ -91,10 +96,6 @@ lock_fits() {
     [ "$made" = "$here" ] && return 0
     say "$UMVS_LOCK was made with Python $made, this venv has $here: resolving afresh instead"
     return 1
-}
-
-quiet_pip() {
-    "$VENV/bin/pip" "$@" 2> >(grep -v "is ignored: it is neither a file nor a directory" >&2)
 }
 
 install_locked() {
