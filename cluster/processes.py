@@ -39,10 +39,14 @@ def wait_gone(procs: Iterable, timeout_s: float) -> list:
     return alive
 
 
+def address_family(host: str) -> int:
+    """``AF_INET6`` for an IPv6 address, else ``AF_INET``."""
+    return socket.AF_INET6 if ":" in host else socket.AF_INET
+
+
 def port_free(host: str, port: int) -> bool:
     """Can ``port`` be bound on ``host`` (IPv4 or IPv6) now?"""
-    family = socket.AF_INET6 if ":" in host else socket.AF_INET
-    with socket.socket(family, socket.SOCK_STREAM) as sock:
+    with socket.socket(address_family(host), socket.SOCK_STREAM) as sock:
         try:
             sock.bind((host, port))
         except OSError:

@@ -40,7 +40,7 @@ import urllib.request
 from pathlib import Path
 from typing import Any, Callable
 
-from cluster.processes import port_free, signal_all, wait_gone
+from cluster.processes import address_family, port_free, signal_all, wait_gone
 from umvs.errors import ConfigError, MissingFileError, UMVSError
 
 #: The backend store, the server's log and its record, under ``root``.
@@ -366,7 +366,7 @@ class TrackingServer:
                     "tracking_server.port", f"a free port on {bind_host} (or none, for any free port)", f"{self.port}, which is in use"
                 )
             return self.port
-        with socket.socket(_family(bind_host), socket.SOCK_STREAM) as sock:
+        with socket.socket(address_family(bind_host), socket.SOCK_STREAM) as sock:
             sock.bind((bind_host, 0))
             return sock.getsockname()[1]
 
@@ -406,8 +406,7 @@ def _artifact_location(value: str | os.PathLike) -> str:
     return text if "://" in text else str(Path(text).expanduser().resolve())
 
 
-def _family(host: str) -> int:
-    return socket.AF_INET6 if ":" in host else socket.AF_INET
+# -- the command line --------------------------------------------------------------------
 
 
 def main(argv: list[str] | None = None) -> int:

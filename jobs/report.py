@@ -24,7 +24,7 @@ from pathlib import Path
 
 from jobs.common import out_paths, read_json, run_main, tracking_uri
 from jobs.config import PipelineConfig
-from umvs.errors import MissingFileError
+from umvs.errors import MissingFileError, first_line
 from umvs.eval.plots import plot_loss_curves
 from umvs.io.atomic import atomic_write_bytes
 from umvs.train.tracking import MLflowTracker, mlflow_client, viewing_hint
@@ -114,8 +114,8 @@ def build_report(
 def loss_curves(tracking_uri: str, steps: Mapping) -> dict[str, tuple[list[int], list[float]]]:
     """``"stage (key)" -> (steps, values)``: per training step of ``steps`` with an
     MLflow run, the :data:`LOSS_KEYS` metric it logged most values of, read from the
-    store the step recorded (``tracking_uri``; ``tracking_uri`` for a step recorded
-    without one). A store that does not answer gives no curve for its steps (warned)."""
+    store the step recorded as its ``tracking_uri`` (the ``tracking_uri`` argument where
+    it recorded none). A run that cannot be read gives no curve of its own (warned)."""
     curves: dict[str, tuple[list[int], list[float]]] = {}
     runs = {
         stage: (steps[stage]["run_id"], steps[stage].get("tracking_uri") or tracking_uri)
@@ -131,16 +131,12 @@ def loss_curves(tracking_uri: str, steps: Mapping) -> dict[str, tuple[list[int],
             client = mlflow_client(uri)
             histories = {key: sorted(client.get_metric_history(run_id, key), key=lambda m: (m.step, m.timestamp)) for key in LOSS_KEYS}
         except (MlflowException, OSError) as exc:
-            log.warning("the report has no loss curve of %s: its run %s in %s was not read (%s)", stage, run_id, uri, _first_line(exc))
+            log.warning("the report has no loss curve of %s: its run %s in %s was not read (%s)", stage, run_id, uri, first_line(exc)[:200])
             continue
         key = max(LOSS_KEYS, key=lambda k: len(histories[k]))
         if histories[key]:
             curves[f"{stage} ({key})"] = ([m.step for m in histories[key]], [m.value for m in histories[key]])
     return curves
-
-
-def _first_line(exc: BaseException) -> str:
-    return (str(exc).splitlines() or [type(exc).__name__])[0][:200]
 
 
 # --------------------------------------------------------------------------- helpers

@@ -111,3 +111,8 @@ def check_shape(name: str, tensor: Any, ndim: int, expected: str) -> None:
     """
     if len(tensor.shape) != ndim:
         raise ShapeError(name, expected, tuple(tensor.shape))
+
+
+def first_line(exc: BaseException) -> str:
+    """The first line of ``exc``'s message, or its type's name where it has none."""
+    return (str(exc).splitlines() or [type(exc).__name__])[0]

@@ -78,7 +78,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from umvs.errors import DatasetFormatError, MissingFileError, ShapeError, UMVSError
+from umvs.errors import DatasetFormatError, MissingFileError, ShapeError, UMVSError, first_line
 from umvs.io.atomic import atomic_path, atomic_write_text
 
 __all__ = [
@@ -416,12 +416,12 @@ def _decode_scene(path: Path, scene: str, data: bytes) -> SceneLabels:
     try:
         table = pq.ParquetFile(pa.BufferReader(data)).read()
     except (pa.ArrowException, OSError, ValueError) as exc:  # ValueError: e.g. column names not UTF-8
-        raise DatasetFormatError(path, "a Parquet label file", found=_first_line(exc)) from None
+        raise DatasetFormatError(path, "a Parquet label file", found=first_line(exc)) from None
     _check_columns(path, table)
     try:
         labels = _labels_from_table(path, table)
     except pa.ArrowException as exc:
-        raise DatasetFormatError(path, "label columns that decode", found=_first_line(exc)) from None
+        raise DatasetFormatError(path, "label columns that decode", found=first_line(exc)) from None
     labels.check()
     if len(labels) and labels.scene != scene:
         raise DatasetFormatError(path, f"rows of scene {scene}", found=f"rows of scene {labels.scene}")
@@ -483,10 +483,6 @@ def _labels_from_table(path: Path, table: pa.Table) -> SceneLabels:
     return labels.sorted()
 
 
-def _first_line(exc: BaseException) -> str:
-    return (str(exc).splitlines() or [type(exc).__name__])[0]
-
-
 def _tensor_type(value_type: pa.DataType) -> Any:
     def fits(kind: pa.DataType) -> bool:
         return (
@@ -543,7 +539,7 @@ def read_manifest(root: str | os.PathLike) -> dict[str, Any]:
     except json.JSONDecodeError as exc:
         raise DatasetFormatError(path, "a JSON manifest", line=exc.lineno, found=exc.msg) from None
     except (ValueError, RecursionError) as exc:  # not UTF-8, an integer too long, nesting too deep
-        raise DatasetFormatError(path, "a JSON manifest", found=_first_line(exc)[:200]) from None
+        raise DatasetFormatError(path, "a JSON manifest", found=first_line(exc)[:200]) from None
     _check_manifest(path, manifest)
     return manifest
 
