@@ -80,11 +80,17 @@ def ray_session():
     # The Ray Train controller polls its workers at this interval (default 2 s); each
     # of the session's short runs would otherwise wait for the next poll to end.
     os.environ.setdefault("RAY_TRAIN_HEALTH_CHECK_INTERVAL_S", "0.25")
+    from umvs.progress import ray_runtime_env
     from umvs.train import ray_instance
 
-    if not ray.is_initialized():  # private: its own temp folder and token
+    if not ray.is_initialized():  # private: its own temp folder and token; the runtime env a driver's connect gives
         ray_instance.start_private(
-            num_cpus=2, num_gpus=LOGICAL_GPUS, object_store_memory=RAY_OBJECT_STORE_BYTES, include_dashboard=False, log_to_driver=False
+            num_cpus=2,
+            num_gpus=LOGICAL_GPUS,
+            object_store_memory=RAY_OBJECT_STORE_BYTES,
+            include_dashboard=False,
+            log_to_driver=False,
+            runtime_env=ray_runtime_env(),
         )
     yield ray
     ray.shutdown()

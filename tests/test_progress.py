@@ -170,14 +170,20 @@ def test_the_ray_hook_drops_the_cleaners_poll_warning_and_a_timeouts_traceback_o
 
 def test_the_ray_runtime_env_leaves_what_the_job_or_caller_sets(monkeypatch):
     monkeypatch.setenv(VERBOSITY_ENV, str(VERBOSE))
-    monkeypatch.delenv("RAY_TRAIN_ENABLE_PREEMPTION_WATCHER", raising=False)
-    monkeypatch.delenv("RAY_JOB_CONFIG_JSON_ENV_VAR", raising=False)
+    for name in (*progress.RAY_JOB_ENV, "RAY_JOB_CONFIG_JSON_ENV_VAR"):
+        monkeypatch.delenv(name, raising=False)
     env = progress.ray_runtime_env({"env_vars": {"X": "1"}})
     assert env["worker_process_setup_hook"] == progress.SETUP_HOOK
-    assert env["env_vars"] == {"X": "1", VERBOSITY_ENV: "1", "RAY_TRAIN_ENABLE_PREEMPTION_WATCHER": "0"}
+    assert env["env_vars"] == {
+        "X": "1",
+        VERBOSITY_ENV: "1",
+        "RAY_TRAIN_ENABLE_PREEMPTION_WATCHER": "0",
+        "RAY_TRAIN_HEALTH_CHECK_INTERVAL_S": "0.5",
+    }
     submitted = '{"runtime_env": {"env_vars": {"UMVS_VERBOSITY": "-1"}, "worker_process_setup_hook": "their.hook"}}'
     monkeypatch.setenv("RAY_JOB_CONFIG_JSON_ENV_VAR", submitted)
     monkeypatch.setenv("RAY_TRAIN_ENABLE_PREEMPTION_WATCHER", "1")
+    monkeypatch.setenv("RAY_TRAIN_HEALTH_CHECK_INTERVAL_S", "2")
     assert progress.ray_runtime_env() == {}, "Ray refuses to merge a key the submitted job sets"
 
 

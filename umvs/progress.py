@@ -45,8 +45,10 @@ LINE_EVERY_S = 30.0
 SETUP_HOOK = "umvs.progress.setup_ray_worker"
 #: Ray settings of every Ray job this project starts. Ray Train's preemption watcher
 #: only logs node drains, and each of its starts logs an error-level line (its
-#: constructor arguments live in the object store while it may restart): off.
-RAY_JOB_ENV = {"RAY_TRAIN_ENABLE_PREEMPTION_WATCHER": "0"}
+#: constructor arguments live in the object store while it may restart): off. Ray
+#: Train's controller polls its workers every 2 s by default and sees a finished run
+#: only at its next poll: every 0.5 s (one small RPC per worker).
+RAY_JOB_ENV = {"RAY_TRAIN_ENABLE_PREEMPTION_WATCHER": "0", "RAY_TRAIN_HEALTH_CHECK_INTERVAL_S": "0.5"}
 #: Loggers of the project whose INFO lines a driver shows by default.
 _DRIVER_INFO_LOGGERS = ("jobs",)
 #: Libraries' loggers with handlers of their own whose INFO lines only ``-v`` shows
