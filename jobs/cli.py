@@ -137,7 +137,9 @@ def build_parser() -> argparse.ArgumentParser:
     labeler = commands.add_parser("label", help="MC-Dropout pseudo-labels on Ray Data into a Parquet label set")
     labeler.add_argument("--checkpoint", required=True, help="stage-1 checkpoint: a path, runs:/RUN_ID, a run id or models:/NAME/VERSION")
     labeler.add_argument("--data", required=True, help="dataset folder (DTU training or test layout)")
-    labeler.add_argument("--out", required=True, help="label set folder (new, or this label set to resume)")
+    labeler.add_argument(
+        "--out", required=True, help="label set folder or object-store URI, e.g. s3://bucket/labels (new, or this label set to resume)"
+    )
     labeler.add_argument(
         "--workers", type=int, default=LabelJobConfig.workers, help="actors, each loading the model once (0: in this process, no Ray)"
     )
@@ -155,7 +157,8 @@ def build_parser() -> argparse.ArgumentParser:
     labeler.add_argument(
         "--mlflow-uri",
         default=None,
-        help="tracking URI (default: MLFLOW_TRACKING_URI, else the SQLite store mlflow.db in the label set's parent folder)",
+        help="tracking URI (default: MLFLOW_TRACKING_URI, else the SQLite store mlflow.db in the label set's parent folder;"
+        " an --out URI needs one)",
     )
     labeler.add_argument("--no-tracking", action="store_true", help="record no MLflow run")
     labeler.add_argument("--address", default=None, help="Ray cluster address (default: a private local Ray)")

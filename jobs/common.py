@@ -15,7 +15,8 @@ from typing import Any
 
 from jobs.config import ALL_SCANS, PipelineConfig, load_pipeline_config, parse_settings
 from umvs.config import replace, to_dict
-from umvs.errors import DatasetFormatError, MissingFileError, UMVSError
+from umvs.errors import ConfigError, DatasetFormatError, MissingFileError, UMVSError
+from umvs.io import storage
 from umvs.io.layouts import DTU_STANDARD_LIGHT, DTUTrainLayout, detect_layout
 from umvs.train.config import TrainConfig, preset
 from umvs.train.tracking import local_tracking_uri
@@ -89,6 +90,14 @@ def fixed_light(paths: DataPaths) -> dict:
 
 
 def out_paths(pipeline: PipelineConfig) -> OutPaths:
+    """The output folder's rooms. ``out`` is a folder: a pipeline's checkpoints, flow
+    cache and predictions are local files (shared storage on a cluster); an object-store
+    URI is refused here, not turned into a local folder named ``s3:``. A label set alone
+    goes to a URI: ``umvs label --out s3://…``."""
+    if storage.is_uri(pipeline.out):
+        raise ConfigError(
+            "out", "a folder (shared storage on a cluster); object-store URIs hold label sets only so far (umvs label --out)", pipeline.out
+        )
     return OutPaths(Path(pipeline.out).resolve())
 
 

@@ -16,6 +16,8 @@ from jobs.config import PipelineConfig
 from jobs.stage import record
 from labeling.config import LabelTracking
 from labeling.job import LabelJobResult, run_label_job
+from umvs.errors import ConfigError
+from umvs.io import storage
 from umvs.train.tracking import (
     TAG_CHECKPOINT,
     TAG_CHECKPOINT_HASH,
@@ -73,8 +75,13 @@ def run(
 def label_tracking_uri(out: str | os.PathLike, given: str | None = None) -> str:
     """The tracking URI of ``umvs label``: ``given``, else ``MLFLOW_TRACKING_URI``, else
     the SQLite store ``mlflow.db`` beside the label set ``out`` (in its parent folder:
-    the label set's own folder holds only the set)."""
-    return given or os.environ.get("MLFLOW_TRACKING_URI") or local_tracking_uri(Path(out).resolve().parent)
+    the label set's own folder holds only the set); a URI ``out`` needs one given."""
+    uri = given or os.environ.get("MLFLOW_TRACKING_URI")
+    if uri:
+        return uri
+    if storage.is_uri(out):
+        raise ConfigError("--mlflow-uri", "a tracking URI (or MLFLOW_TRACKING_URI, or --no-tracking) where --out is a URI", str(out))
+    return local_tracking_uri(Path(out).resolve().parent)
 
 
 def tag_label_run(tracking_uri: str | None, result: LabelJobResult) -> None:

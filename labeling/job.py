@@ -42,7 +42,7 @@ from umvs.config import from_dict, to_dict
 from umvs.data.datasets import DTU_STANDARD_LIGHT, DatasetConfig, MVSDataset, dataset_summary
 from umvs.devices import expected_device_type
 from umvs.errors import ConfigError, DatasetFormatError
-from umvs.io import labelset
+from umvs.io import labelset, storage
 from umvs.io.layouts import DTUTrainLayout, detect_layout
 from umvs.models.outputs import stage_scales
 from umvs.progress import Progress, configure_worker, drop_log_lines
@@ -94,7 +94,7 @@ class LabelJobResult:
     """What a label job did.
 
     Attributes:
-        root: the label set's folder.
+        root: the label set's folder (a Path) or URI.
         label_set_id: its id (a hash of its identity).
         run_id: the MLflow run (``None`` without tracking).
         labelled: scenes labelled by this run, in commit order.
@@ -116,7 +116,7 @@ class LabelJobResult:
             (:func:`umvs.train.ray_instance.placement`: node, resources, device).
     """
 
-    root: Path
+    root: Path | str
     label_set_id: str
     run_id: str | None
     labelled: list[str]
@@ -177,7 +177,9 @@ def run_label_job(
             :func:`umvs.io.layouts.detect_layout`) or a :class:`DatasetConfig`. For a
             folder, views / depth planes / sizes follow the checkpoint's training data
             config, then ``dataset_overrides``.
-        out: the label set's folder (new, empty, or this label set to resume).
+        out: the label set's folder (new, empty, or this label set to resume): a
+            local path or a URI pyarrow knows (``s3://bucket/labels``; see
+            :mod:`umvs.io.storage`), which the actors write to directly.
         config: the label config (T, seed, ξ, cascade: the label set's identity;
             ``cascade="stage1"`` only for a CasMVSNet checkpoint) and the execution
             (actors, their GPUs / CPUs / threads, items per call, logged samples).
@@ -218,7 +220,7 @@ def run_label_job(
     dataset = MVSDataset(dataset_config)  # raises naming a missing image / cam file
     dataset.check_images()  # an empty or odd-sized view fails here, not in an actor
     identity = label_identity(label_model, dataset_config, label_config, device=expected_device_type(config.gpus_per_worker))
-    root = Path(out).resolve()
+    root = storage.absolute(out)
     manifest = labelset.open_label_set(
         root,
         identity,
@@ -345,7 +347,7 @@ class _Job:
 
     def __init__(
         self,
-        root: Path,
+        root: Path | str,
         manifest: dict,
         dataset: MVSDataset,
         label_model: LabelModel,
@@ -411,7 +413,8 @@ class _Job:
         cpus = _cpus_per_worker(ray.cluster_resources(), workers, gpus_per_worker, config.cpus_per_worker, config.threads_per_worker)
         ray_instance.check_fits("label.gpus_per_worker / cpus_per_worker", cpus, gpus_per_worker, "the labelling actors")
         # each scene's file is written on a worker once its views are staged (I/O only: no CPU reserved)
-        finalize = ray.remote(finalize_scene).options(num_cpus=0, max_retries=3, name="umvs.label.finalize_scene")
+        remote_env = _storage_runtime_env(self.root)
+        finalize = ray.remote(finalize_scene).options(num_cpus=0, max_retries=3, name="umvs.label.finalize_scene", **remote_env)
         write_args = self._write_args()
         items = self._pending_items()
         context = ray.data.DataContext.get_current()
@@ -435,6 +438,7 @@ class _Job:
                 batch_format="numpy",
                 num_cpus=cpus,
                 **({"num_gpus": gpus_per_worker} if gpus_per_worker > 0 else {}),
+                **remote_env,
             )
         finally:
             context.enable_progress_bars = bars
@@ -642,7 +646,7 @@ class _Job:
             )
             histogram = histogram_figure(counts, f"label set {self.manifest['label_set_id']}")
             self.tracker.log_image_artifact(histogram, "histograms/uncertainty.png")
-            self.tracker.log_artifact(self.root / labelset.MANIFEST_FILE, "label_set")
+            self._log_manifest()
             self.tracker.set_tags({"umvs.label_set.complete": self.manifest["complete"], "umvs.label_set.checksum": checksum})
             from umvs.train.tracking import close_run
 
@@ -666,11 +670,34 @@ class _Job:
             placement=[self.placements[worker] for worker in sorted(self.placements)],
         )
 
+    def _log_manifest(self) -> None:
+        """The manifest as the run's ``label_set/_manifest.json`` artifact."""
+        manifest = storage.join(self.root, labelset.MANIFEST_FILE)
+        if not storage.is_uri(manifest):
+            self.tracker.log_artifact(manifest, "label_set")
+            return
+        import tempfile
+
+        with tempfile.TemporaryDirectory() as folder:
+            local = Path(folder) / labelset.MANIFEST_FILE
+            local.write_bytes(storage.read_bytes(manifest))
+            self.tracker.log_artifact(local, "label_set")
+
 
 # --------------------------------------------------------------------------- helpers
 
 
-def _clean_partial(root: Path, manifest: dict) -> tuple[dict, dict[str, str]]:
+def _storage_runtime_env(root: Path | str) -> dict[str, Any]:
+    """Ray options that give the actors and tasks writing to a URI the driver's S3
+    settings (:data:`umvs.io.storage.S3_ENV`: endpoint, region, credentials) where the
+    driver has them; none for a local folder."""
+    if not storage.is_uri(root):
+        return {}
+    env = {name: os.environ[name] for name in storage.S3_ENV if os.environ.get(name)}
+    return {"runtime_env": {"env_vars": env}} if env else {}
+
+
+def _clean_partial(root: Path | str, manifest: dict) -> tuple[dict, dict[str, str]]:
     """Drop what a killed run left, and the files of recorded scenes that are not the
     ones committed (forgetting their records); returns the manifest and those damaged
     scenes with what was wrong. Records from before SHA-256s were kept gain one."""

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import io
 import os
-import shutil
 import socket
 import time
 import zipfile
@@ -27,8 +26,7 @@ import numpy as np
 
 from labeling.report import uncertainty_histogram
 from umvs.errors import DatasetFormatError
-from umvs.io import labelset
-from umvs.io.atomic import atomic_write_bytes
+from umvs.io import labelset, storage
 
 __all__ = ["STAGING_DIR", "clear_staging", "finalize_scene", "stage_view", "staged_view_path"]
 
@@ -40,16 +38,20 @@ _ARRAYS = ("depth", "uncertainty", "aleatoric_var", "certain_mask", "src_views")
 _SCALARS = ("ref_view", "view_seed", "depth_min", "depth_max")
 
 
-def staged_view_path(root: str | Path, scene: str, ref_view: int) -> Path:
-    return Path(root) / STAGING_DIR / f"scene={scene}" / f"{int(ref_view):08d}.npz"
+def _staged_scene(root: str | Path, scene: str) -> Path | str:
+    return storage.join(root, STAGING_DIR, f"scene={scene}")
 
 
-def stage_view(root: str | Path, scene: str, row: Mapping[str, Any]) -> Path:
+def staged_view_path(root: str | Path, scene: str, ref_view: int) -> Path | str:
+    return storage.join(_staged_scene(root, scene), f"{int(ref_view):08d}.npz")
+
+
+def stage_view(root: str | Path, scene: str, row: Mapping[str, Any]) -> Path | str:
     """Write one labelled view (``row`` with the maps as arrays and the scalars of
-    :data:`_SCALARS`) to the staging area, atomically."""
+    :data:`_SCALARS`) to the staging area (the label set's filesystem), atomically."""
     buffer = io.BytesIO()
     np.savez(buffer, **{name: np.asarray(row[name]) for name in _ARRAYS + _SCALARS})
-    return atomic_write_bytes(staged_view_path(root, scene, int(row["ref_view"])), buffer.getvalue())
+    return storage.write_bytes(staged_view_path(root, scene, int(row["ref_view"])), buffer.getvalue())
 
 
 def finalize_scene(root: str, scene: str, ref_views: list[int], label: Mapping[str, Any], checkpoint_hash: str) -> dict[str, Any]:
@@ -84,7 +86,7 @@ def finalize_scene(root: str, scene: str, ref_views: list[int], label: Mapping[s
     )
     record = labelset.write_scene(root, labels)
     record.update(u_hist=uncertainty_histogram(labels.uncertainty), written_by=f"{socket.gethostname()}:{os.getpid()}")
-    shutil.rmtree(staged_view_path(root, scene, 0).parent, ignore_errors=True)
+    storage.remove(_staged_scene(root, scene))
     finite = np.isfinite(labels.uncertainty)
     stats = {
         "scene_views": len(labels),
@@ -98,17 +100,17 @@ def finalize_scene(root: str, scene: str, ref_views: list[int], label: Mapping[s
 
 def clear_staging(root: str | Path) -> bool:
     """Remove the staging area a stopped job left; True if there was one."""
-    folder = Path(root) / STAGING_DIR
-    if not folder.exists():
+    folder = storage.join(root, STAGING_DIR)
+    if not storage.exists(folder):
         return False
-    shutil.rmtree(folder)
+    storage.remove(folder)
     return True
 
 
 def _read_staged(root: str, scene: str, ref_view: int) -> dict[str, np.ndarray]:
     path = staged_view_path(root, scene, ref_view)
     try:
-        with np.load(path, allow_pickle=False) as data:
+        with np.load(io.BytesIO(storage.read_bytes(path)), allow_pickle=False) as data:
             return {name: data[name] for name in _ARRAYS + _SCALARS}
     except FileNotFoundError:
         raise DatasetFormatError(path, f"the staged labels of scene {scene}, view {ref_view}", found="no such file") from None

@@ -1,8 +1,8 @@
 """Shared fixtures, each built once per test session: one local Ray (small object
 store, no dashboard), one local head + worker cluster, the tiny synthetic dataset, and
 one run of the whole chain (``chain``) whose flow model, flow cache, checkpoints and
-label set the training, labelling, evaluation and pipeline tests read; and one torch
-thread for the model tests."""
+label set the training, labelling, evaluation and pipeline tests read; an
+S3-compatible server on loopback (``s3``); and one torch thread for the model tests."""
 
 from __future__ import annotations
 
@@ -159,6 +159,57 @@ def cluster(tmp_path_factory):
         root, num_gpus_head=LOGICAL_GPUS, num_gpus_worker=LOGICAL_GPUS, env={LOGICAL_GPUS_ENV: "1"}, tracking_server=True
     ) as running:
         yield running
+
+
+class S3Server:
+    """A moto S3 server on loopback with one bucket; :meth:`uri` names a new prefix."""
+
+    BUCKET = "umvs-test"
+
+    def __init__(self, endpoint: str):
+        self.endpoint = endpoint
+        self._count = 0
+
+    def uri(self, name: str) -> str:
+        self._count += 1
+        return f"s3://{self.BUCKET}/{self._count:03d}-{name}"
+
+
+@pytest.fixture(scope="session")
+def s3():
+    """An S3-compatible server (moto's server mode, a thread of this process) on
+    127.0.0.1, named to every S3 client of the session through ``AWS_ENDPOINT_URL``
+    (with dummy credentials), as a user points the project at MinIO or another
+    S3-compatible store; Ray actors get it through the label job's runtime env."""
+    import logging
+
+    import pyarrow.fs as pafs
+    from moto.server import ThreadedMotoServer
+
+    logging.getLogger("werkzeug").setLevel(logging.WARNING)  # a line per request otherwise
+    server = ThreadedMotoServer(ip_address="127.0.0.1", port=0, verbose=False)
+    server.start()
+    host, port = server.get_host_and_port()
+    settings = {
+        "AWS_ENDPOINT_URL": f"http://{host}:{port}",
+        "AWS_ACCESS_KEY_ID": "testing",
+        "AWS_SECRET_ACCESS_KEY": "testing",
+        "AWS_REGION": "us-east-1",
+    }
+    saved = {name: os.environ.get(name) for name in settings}
+    os.environ.update(settings)
+    pafs.S3FileSystem(endpoint_override=settings["AWS_ENDPOINT_URL"], region="us-east-1", allow_bucket_creation=True).create_dir(
+        S3Server.BUCKET
+    )
+    try:
+        yield S3Server(settings["AWS_ENDPOINT_URL"])
+    finally:
+        for name, value in saved.items():
+            if value is None:
+                os.environ.pop(name, None)
+            else:
+                os.environ[name] = value
+        server.stop()
 
 
 @pytest.fixture

@@ -40,7 +40,7 @@ from umvs.data.datasets import DatasetConfig, MVSDataset
 from umvs.data.labels import WithPseudoLabels
 from umvs.data.synthetic import generate, preset
 from umvs.errors import ConfigError, DatasetFormatError, MissingFileError, ShapeError
-from umvs.io import labelset
+from umvs.io import labelset, storage
 from umvs.losses.self_training import uncertainty_mask
 from umvs.models import CasMVSNetConfig, MVSNetConfig, build_model, mc_sample
 from umvs.train import ray_instance
@@ -165,6 +165,35 @@ def test_workers_0_labels_in_this_process_the_same_bytes_as_the_pool(uninterrupt
         assert mine.read_bytes() == pool.read_bytes(), scene
     assert result.content_checksum == uninterrupted.content_checksum
     assert not (result.root / STAGING_DIR).exists()
+
+
+def test_a_label_set_on_an_s3_server_is_written_by_the_actors_resumes_and_reads_there(s3, uninterrupted, data, checkpoint):
+    """``out`` an ``s3://`` URI (a real S3 server on loopback): the actors stage and write
+    there, the driver commits the manifest there, and the files are the bytes the same
+    job writes to disk; a resumed job relabels a damaged scene to the same bytes; the
+    post-training dataset reads the set from there."""
+    uri = s3.uri("labels")
+    result = run_label_job(checkpoint, data, uri, LabelJobConfig(T=T, workers=2, batch_size=2), dataset_overrides=OVERRIDES, progress=False)
+    assert result.root == uri and sorted(result.labelled) == list(SCENES) and result.workers == 2
+    driver = f"{os.uname().nodename}:{os.getpid()}"
+    assert driver not in {record["written_by"] for record in result.manifest["scenes"].values()}
+    local = {scene: labelset.scene_file(uninterrupted.root, scene).read_bytes() for scene in SCENES}
+    assert {scene: storage.read_bytes(labelset.scene_file(uri, scene)) for scene in SCENES} == local
+    assert result.content_checksum == uninterrupted.content_checksum and not storage.exists(storage.join(uri, STAGING_DIR))
+
+    damaged = labelset.scene_file(uri, "scan3")
+    storage.write_bytes(damaged, storage.read_bytes(damaged)[:-64] + bytes(64))
+    storage.write_bytes(storage.join(uri, STAGING_DIR, "scene=scan1", "00000000.npz"), b"left by a killed run")
+    in_process = LabelJobConfig(T=T, workers=0, batch_size=3)
+    resumed = run_label_job(checkpoint, data, uri, in_process, dataset_overrides=OVERRIDES, progress=False)
+    assert list(resumed.damaged) == ["scan3"] and resumed.labelled == ["scan3"] and sorted(resumed.skipped) == ["scan1", "scan2"]
+    assert {scene: storage.read_bytes(labelset.scene_file(uri, scene)) for scene in SCENES} == local
+    assert not storage.exists(storage.join(uri, STAGING_DIR))
+
+    wrapped = WithPseudoLabels(dataset(data, num_views=2), uri)
+    sample = wrapped[5]
+    label = labelset.LabelSet(uninterrupted.root).get(sample["scene"], sample["ref_view"])
+    np.testing.assert_array_equal(sample["pseudo_depth"].numpy(), label["depth"])
 
 
 def test_labels_equal_the_mc_sampler_run_directly(uninterrupted, data, checkpoint):

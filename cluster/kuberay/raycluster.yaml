@@ -17,8 +17,8 @@
 #
 # Shared storage: the PersistentVolumeClaim umvs-shared (ReadWriteMany: NFS, EFS,
 # Filestore, CephFS ...) is mounted at /shared on every pod, where the pipeline config's
-# `out` points (jobs/configs/mvsnet_dtu.yaml: /shared/umvs/...). An object-store URI
-# (s3://bucket/umvs, gs://bucket/umvs) as `out` works too; then drop the volume.
+# `out` points (jobs/configs/mvsnet_dtu.yaml: /shared/umvs/...). A pipeline's `out`
+# is a folder; a label set alone can go to an object store (umvs label --out s3://...).
 # The data set (data: /data/dtu) comes from the read-only claim umvs-data.
 apiVersion: v1
 kind: PersistentVolumeClaim

@@ -14,8 +14,9 @@
 #
 # Shared storage: checkpoints, flow caches and label sets go to the pipeline config's
 # `out` (jobs/configs/mvsnet_dtu.yaml: /shared/umvs/...). Every node must see it: mount an
-# NFS export (e.g. an EFS file system) at /shared with UMVS_SHARED below, or set `out` to
-# an object-store URI (s3://your-bucket/umvs) that the nodes' IAM role can write.
+# NFS export (e.g. an EFS file system) at /shared with UMVS_SHARED below. A label set
+# alone can go to an object store the nodes' IAM role can write
+# (umvs label --out s3://your-bucket/labels).
 
 cluster_name: umvs-gpu
 

@@ -24,7 +24,7 @@ from torch.utils.data import Dataset
 
 from umvs.data.datasets import MVSDataset
 from umvs.errors import DatasetFormatError, MissingFileError, ShapeError
-from umvs.io.labelset import DEFAULT_CACHED_SCENES, MANIFEST_FILE, LabelSet
+from umvs.io.labelset import DEFAULT_CACHED_SCENES, LabelSet
 
 __all__ = ["WithPseudoLabels", "expected_label_shape"]
 
@@ -67,7 +67,7 @@ class WithPseudoLabels(Dataset):
                 f" (+{len(missing) - 5} more)" if len(missing) > 5 else ""
             )
             raise MissingFileError(
-                self.labels.root / MANIFEST_FILE,
+                self.labels.manifest_path,
                 f"a pseudo label for every (scene, reference view) of the dataset at {dataset.config.root}",
                 found=f"{len(missing)} without: {shown}",
             )
@@ -86,7 +86,7 @@ class WithPseudoLabels(Dataset):
             recorded = self.labels.manifest["scenes"].get(scene, {}).get("depth_scale")
             if recorded is not None and abs(float(recorded) - self.depth_scale) > 1e-6:
                 raise DatasetFormatError(
-                    self.labels.root / MANIFEST_FILE,
+                    self.labels.manifest_path,
                     f"labels at scale {self.depth_scale:g} of the images (the final depth of the model trained on them)",
                     found=f"scene {scene} labelled at scale {float(recorded):g}",
                 )

@@ -41,8 +41,10 @@ checkpoint_hash     string                      SHA-256 of the model weights
 
 A scene is *committed* when the manifest lists it and its file has the SHA-256 the
 manifest records for it (label sets written before files had one: the recorded
-content checksum); files are written under ``.``-prefixed temp names and renamed, and
-:func:`remove_partial` deletes anything else. The content checksum depends only on the
+content checksum); files are written atomically (:func:`umvs.io.storage.write_bytes`:
+local files under ``.``-prefixed temp names, then renamed), and
+:func:`remove_partial` deletes anything else. ``root`` is a local folder or a URI
+that pyarrow knows (``s3://bucket/labels``): :mod:`umvs.io.storage`. The content checksum depends only on the
 labels, not on which run, worker, batch or Parquet writer made them; :class:`LabelSet`
 checks each file against the manifest before decoding it, and computes the set's
 checksum from the files.
@@ -67,7 +69,6 @@ import hashlib
 import json
 import os
 import re
-import shutil
 import time
 from collections import OrderedDict
 from pathlib import Path
@@ -79,7 +80,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from umvs.errors import DatasetFormatError, MissingFileError, ShapeError, UMVSError, first_line
-from umvs.io.atomic import atomic_path, atomic_write_text
+from umvs.io import storage
 
 __all__ = [
     "FORMAT_NAME",
@@ -338,42 +339,46 @@ def _combined_checksum(checksums: Mapping[str, str]) -> str:
 
 
 def file_sha256(path: str | os.PathLike) -> str:
-    """SHA-256 of a file's bytes."""
-    with open(path, "rb") as file:
-        return hashlib.file_digest(file, "sha256").hexdigest()
+    """SHA-256 of a file's bytes (a local path or a URI)."""
+    return storage.sha256(path)
 
 
 # --------------------------------------------------------------------------- files
 
 
-def scene_dir(root: str | os.PathLike, scene: str) -> Path:
-    """``root/scene=<name>`` (the name URI-encoded, as hive partitioning decodes it)."""
+def _scene_folder_name(scene: str) -> str:
+    """``scene=<name>`` (the name URI-encoded, as hive partitioning decodes it)."""
     _check_scene_name(scene)
-    return Path(root) / f"{SCENE_PREFIX}{quote(scene, safe='')}"
+    return f"{SCENE_PREFIX}{quote(scene, safe='')}"
 
 
-def scene_file(root: str | os.PathLike, scene: str) -> Path:
-    return scene_dir(root, scene) / PART_FILE
+def scene_dir(root: str | os.PathLike, scene: str) -> Path | str:
+    """``root/scene=<name>``: a :class:`Path` under a local root, a URI under a URI."""
+    return storage.join(root, _scene_folder_name(scene))
+
+
+def scene_file(root: str | os.PathLike, scene: str) -> Path | str:
+    return storage.join(root, _scene_folder_name(scene), PART_FILE)
 
 
 def write_scene(root: str | os.PathLike, labels: SceneLabels) -> dict[str, Any]:
-    """Write one scene's file atomically (temp name, then rename) and return its
-    manifest record (does not touch the manifest: see :func:`commit_scene`)."""
+    """Write one scene's file atomically and return its manifest record (does not
+    touch the manifest: see :func:`commit_scene`)."""
     labels.check()
     labels = labels.sorted()
-    path = scene_file(root, labels.scene)
-    with atomic_path(path) as tmp:
-        pq.write_table(labels.to_table(), tmp, compression=COMPRESSION)
-        sha256 = file_sha256(tmp)
+    sink = pa.BufferOutputStream()
+    pq.write_table(labels.to_table(), sink, compression=COMPRESSION)
+    data = sink.getvalue().to_pybytes()
+    storage.write_bytes(scene_file(root, labels.scene), data)
     return {
         "rows": len(labels),
         "checksum": content_checksum(labels),
-        "sha256": sha256,
-        "file": path.relative_to(Path(root)).as_posix(),
+        "sha256": hashlib.sha256(data).hexdigest(),
+        "file": f"{_scene_folder_name(labels.scene)}/{PART_FILE}",
         "ref_views": labels.ref_view.tolist(),
         "height": labels.height,
         "width": labels.width,
-        "bytes": path.stat().st_size,
+        "bytes": len(data),
     }
 
 
@@ -395,22 +400,22 @@ def read_scene(root: str | os.PathLike, scene: str, verify_checksum: str | None 
     return labels
 
 
-def _read_file(path: Path, scene: str) -> bytes:
+def _read_file(path: Path | str, scene: str) -> bytes:
     try:
-        return path.read_bytes()
+        return storage.read_bytes(path)
     except FileNotFoundError:
         raise MissingFileError(path, f"the label file of scene {scene}") from None
     except OSError as exc:
         raise DatasetFormatError(path, f"a readable label file of scene {scene}", found=exc.strerror or type(exc).__name__) from None
 
 
-def _check_sha256(path: Path, data: bytes, expected: str, source: str) -> None:
+def _check_sha256(path: Path | str, data: bytes, expected: str, source: str) -> None:
     actual = hashlib.sha256(data).hexdigest()
     if actual != expected:
         raise DatasetFormatError(path, f"{source}, {expected}", found=f"{actual} (the file was changed after it was committed)")
 
 
-def _decode_scene(path: Path, scene: str, data: bytes) -> SceneLabels:
+def _decode_scene(path: Path | str, scene: str, data: bytes) -> SceneLabels:
     """The labels in a scene file's bytes; :class:`UMVSError` for any bytes that are not
     a label file of ``scene``."""
     try:
@@ -428,7 +433,7 @@ def _decode_scene(path: Path, scene: str, data: bytes) -> SceneLabels:
     return labels
 
 
-def _check_columns(path: Path, table: pa.Table) -> None:
+def _check_columns(path: Path | str, table: pa.Table) -> None:
     """Every column :func:`read_scene` decodes is there, of its type, without nulls."""
     missing = [name for name in _FILE_COLUMNS if name not in table.column_names]
     if missing:
@@ -453,7 +458,7 @@ def _nested_nulls(chunk: pa.Array) -> int:
     return chunk.flatten().null_count if isinstance(chunk, pa.FixedSizeListArray) else 0
 
 
-def _labels_from_table(path: Path, table: pa.Table) -> SceneLabels:
+def _labels_from_table(path: Path | str, table: pa.Table) -> SceneLabels:
     maps = {}
     for name, dtype in TENSOR_COLUMNS.items():
         column = table[name].combine_chunks()
@@ -465,7 +470,7 @@ def _labels_from_table(path: Path, table: pa.Table) -> SceneLabels:
     src = table["src_views"].combine_chunks()
     width = src.type.list_size
     labels = SceneLabels(
-        scene=scenes.pop() if scenes else unquote(path.parent.name[len(SCENE_PREFIX) :]),
+        scene=scenes.pop() if scenes else unquote(str(path).rstrip("/").split("/")[-2][len(SCENE_PREFIX) :]),
         ref_view=table["ref_view"].to_numpy().astype(np.int64),
         src_views=src.flatten().to_numpy().astype(np.int64).reshape(len(src), width),
         depth=maps["depth"],
@@ -527,11 +532,13 @@ def read_manifest(root: str | os.PathLike) -> dict[str, Any]:
     """The manifest of the label set at ``root``; :class:`DatasetFormatError` unless it
     is one (JSON, this format and schema version, the fields readers use of their
     types), :class:`MissingFileError` when there is none."""
-    path = Path(root) / MANIFEST_FILE
-    if not path.is_file():
-        raise MissingFileError(path, f"a label set's {MANIFEST_FILE}")
+    path = storage.join(root, MANIFEST_FILE)
     try:
-        data = path.read_bytes()
+        data = storage.read_bytes(path)
+    except FileNotFoundError:
+        raise MissingFileError(path, f"a label set's {MANIFEST_FILE}") from None
+    except IsADirectoryError:
+        raise MissingFileError(path, f"a label set's {MANIFEST_FILE}", found="a folder") from None
     except OSError as exc:
         raise DatasetFormatError(path, f"a readable {MANIFEST_FILE}", found=exc.strerror or type(exc).__name__) from None
     try:
@@ -544,7 +551,7 @@ def read_manifest(root: str | os.PathLike) -> dict[str, Any]:
     return manifest
 
 
-def _check_manifest(path: Path, manifest: Any) -> None:
+def _check_manifest(path: Path | str, manifest: Any) -> None:
     if not isinstance(manifest, dict) or manifest.get("format") != FORMAT_NAME:
         found = manifest.get("format") if isinstance(manifest, dict) else type(manifest).__name__
         raise DatasetFormatError(path, f"a manifest with format {FORMAT_NAME!r}", found=_short(found))
@@ -565,7 +572,7 @@ def _check_manifest(path: Path, manifest: Any) -> None:
             raise DatasetFormatError(path, f"expected_scenes.{scene}: a view count", found=_short(rows))
 
 
-def _check_fields(path: Path, content: Mapping[str, Any], fields: Mapping[str, tuple[bool, str, Any]], prefix: str) -> None:
+def _check_fields(path: Path | str, content: Mapping[str, Any], fields: Mapping[str, tuple[bool, str, Any]], prefix: str) -> None:
     for name, (required, what, fits) in fields.items():
         if name not in content:
             if required:
@@ -620,13 +627,13 @@ def _is_number(value: Any) -> bool:
     return (isinstance(value, float) and np.isfinite(value)) or _is_int(value)
 
 
-def write_manifest(root: str | os.PathLike, manifest: Mapping[str, Any]) -> Path:
+def write_manifest(root: str | os.PathLike, manifest: Mapping[str, Any]) -> Path | str:
     """Rewrite the manifest atomically (``updated`` set to now)."""
     content = dict(manifest)
     content["updated"] = time.time()
     content["num_rows"] = sum(record["rows"] for record in content["scenes"].values())
     content["content_checksum"] = set_checksum(content)
-    return atomic_write_text(Path(root) / MANIFEST_FILE, _dumps(content) + "\n")
+    return storage.write_bytes(storage.join(root, MANIFEST_FILE), (_dumps(content) + "\n").encode("utf-8"))
 
 
 def open_label_set(
@@ -645,27 +652,28 @@ def open_label_set(
         DatasetFormatError: ``root`` is a file, or a non-empty folder that is not a
             label set.
     """
-    root = Path(root)
     identity = json.loads(json.dumps(identity, sort_keys=True))
-    if root.exists() and not root.is_dir():
+    if storage.is_file(root):
         raise DatasetFormatError(root, "a folder for the label set", found="a file")
-    if (root / MANIFEST_FILE).is_file():
+    manifest_path = storage.join(root, MANIFEST_FILE)
+    if storage.is_file(manifest_path):
         manifest = read_manifest(root)
         differences = _differences(manifest.get("identity", {}), identity)
         if differences:
             raise LabelSetMismatchError(
-                root / MANIFEST_FILE,
+                manifest_path,
                 "a label set made like this job's (choose another output folder, or delete this one)",
                 found="; ".join(differences),
             )
         manifest.update(json.loads(json.dumps(info, default=str)))
         return manifest
-    if root.is_dir():
-        for leftover in [p for p in root.iterdir() if p.is_file() and _is_temp(p.name)]:
-            leftover.unlink()  # a first manifest never renamed into place: a job killed at its start
-    if root.is_dir() and any(root.iterdir()):
+    for name, folder in storage.list_dir(root):
+        if not folder and _is_temp(name):  # a first manifest never renamed into place: a job killed at its start
+            storage.remove(storage.join(root, name))
+    if storage.list_dir(root):
         raise DatasetFormatError(root, f"an empty folder or an existing label set (with {MANIFEST_FILE})", found="other files")
-    root.mkdir(parents=True, exist_ok=True)
+    if not storage.is_uri(root):  # an object store has no folders
+        Path(root).mkdir(parents=True, exist_ok=True)
     manifest = {
         "format": FORMAT_NAME,
         "schema_version": SCHEMA_VERSION,
@@ -739,30 +747,29 @@ def add_missing_sha256(root: str | os.PathLike, manifest: Mapping[str, Any], sce
     return {**manifest, "scenes": records}
 
 
-def remove_partial(root: str | os.PathLike, manifest: Mapping[str, Any], committed: Iterable[str] | None = None) -> list[Path]:
+def remove_partial(root: str | os.PathLike, manifest: Mapping[str, Any], committed: Iterable[str] | None = None) -> list[Path | str]:
     """Delete what a killed job left: ``scene=`` folders not committed (``committed``,
     default :func:`committed_scenes`), and temp files (``.*.tmp*``, as
     :func:`umvs.io.atomic.atomic_path` names them) at the top and inside committed
     scenes. Returns what was removed. Nothing else is touched."""
-    root = Path(root)
     committed = committed_scenes(root, manifest) if committed is None else set(committed)
-    removed = []
-    for entry in sorted(root.iterdir()):
-        if _is_temp(entry.name) and entry.is_file():
+    removed: list[Path | str] = []
+    for name, folder in storage.list_dir(root):
+        entry = storage.join(root, name)
+        if _is_temp(name) and not folder:
             removed.append(entry)
-            entry.unlink()
+            storage.remove(entry)
             continue
-        if not (entry.is_dir() and entry.name.startswith(SCENE_PREFIX)):
+        if not (folder and name.startswith(SCENE_PREFIX)):
             continue
-        scene = unquote(entry.name[len(SCENE_PREFIX) :])
-        if scene not in committed:
+        if unquote(name[len(SCENE_PREFIX) :]) not in committed:
             removed.append(entry)
-            shutil.rmtree(entry)
+            storage.remove(entry)
             continue
-        for inner in sorted(entry.iterdir()):
-            if _is_temp(inner.name):
-                removed.append(inner)
-                shutil.rmtree(inner) if inner.is_dir() else inner.unlink()
+        for inner, _ in storage.list_dir(entry):
+            if _is_temp(inner):
+                removed.append(storage.join(entry, inner))
+                storage.remove(storage.join(entry, inner))
     return removed
 
 
@@ -782,7 +789,7 @@ class LabelSet:
     they use."""
 
     def __init__(self, root: str | os.PathLike, max_cached_scenes: int = DEFAULT_CACHED_SCENES):
-        self.root = Path(root)
+        self.root: Path | str = str(root).rstrip("/") if storage.is_uri(root) else Path(root)
         self.manifest = read_manifest(self.root)
         self.max_cached_scenes = max(1, int(max_cached_scenes))
         self._cache: OrderedDict[str, SceneLabels] = OrderedDict()
@@ -819,7 +826,7 @@ class LabelSet:
     def get(self, scene: str, ref_view: int) -> dict[str, Any]:
         """The label of one ``(scene, ref_view)`` as numpy (see :meth:`SceneLabels.row`)."""
         if not self.has(scene, ref_view):
-            raise MissingFileError(self.root / MANIFEST_FILE, f"a label for scene {scene}, reference view {ref_view}")
+            raise MissingFileError(self.manifest_path, f"a label for scene {scene}, reference view {ref_view}")
         return self.read_scene(scene).row(int(ref_view))
 
     def verify(self) -> dict[str, str]:
@@ -856,8 +863,8 @@ class LabelSet:
         return _combined_checksum(self.verify())
 
     @property
-    def manifest_path(self) -> Path:
-        return self.root / MANIFEST_FILE
+    def manifest_path(self) -> Path | str:
+        return storage.join(self.root, MANIFEST_FILE)
 
     def _read_verified(self, scene: str, content: bool) -> SceneLabels:
         """Decode ``scene``'s file after checking its bytes' SHA-256 (where recorded),
@@ -879,7 +886,7 @@ class LabelSet:
 
     def _record(self, scene: str) -> dict[str, Any]:
         if scene not in self.manifest["scenes"]:
-            raise MissingFileError(self.root / MANIFEST_FILE, f"scene {scene} in the label set", found="scenes " + ", ".join(self.scenes))
+            raise MissingFileError(self.manifest_path, f"scene {scene} in the label set", found="scenes " + ", ".join(self.scenes))
         return self.manifest["scenes"][scene]
 
     def __getstate__(self):

@@ -1,0 +1,194 @@
+"""Files on a local disk or on any filesystem pyarrow knows (``s3://``, ``gs://``,
+``hdfs://`` …), named by one string.
+
+A *target* is a local path (``str`` or ``os.PathLike``) or a URI. Local targets keep
+the behaviour of :mod:`pathlib` and :mod:`umvs.io.atomic` exactly (the same temp names
+and renames); a URI goes through ``pyarrow.fs``. :func:`join` keeps the kind: a
+:class:`~pathlib.Path` under a local root, a URI string under a URI.
+
+Writes are atomic either way: a local file is written under a temp name and renamed;
+an object store publishes an object only when its upload completes, so a reader sees
+the old object or the whole new one, never a part.
+
+S3 endpoints: where the URI's query gives none, ``AWS_ENDPOINT_URL_S3`` or
+``AWS_ENDPOINT_URL`` (the AWS SDKs' variables, which pyarrow itself does not read)
+name the server, e.g. a MinIO or moto server on loopback; ``AWS_REGION`` /
+``AWS_DEFAULT_REGION`` its region. Credentials come from the usual AWS sources.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import shutil
+from pathlib import Path
+from typing import Any, Union
+from urllib.parse import urlsplit
+
+from umvs.io.atomic import atomic_write_bytes
+
+__all__ = [
+    "Target",
+    "absolute",
+    "exists",
+    "filesystem",
+    "is_dir",
+    "is_file",
+    "is_uri",
+    "join",
+    "list_dir",
+    "read_bytes",
+    "remove",
+    "sha256",
+    "size",
+    "write_bytes",
+]
+
+Target = Union[str, "os.PathLike[str]"]
+
+#: Environment variables that name an S3 endpoint, first found wins.
+S3_ENDPOINT_ENV = ("AWS_ENDPOINT_URL_S3", "AWS_ENDPOINT_URL")
+#: Region when the environment names none (S3-compatible servers accept any).
+DEFAULT_S3_REGION = "us-east-1"
+#: AWS settings a process that writes to S3 needs from its driver's environment.
+S3_ENV = (*S3_ENDPOINT_ENV, "AWS_ACCESS_KEY_ID", "AWS_SECRET_ACCESS_KEY", "AWS_SESSION_TOKEN", "AWS_REGION", "AWS_DEFAULT_REGION")
+
+_FILESYSTEMS: dict[tuple, Any] = {}
+
+
+def is_uri(target: Target) -> bool:
+    """True for ``scheme://…`` other than ``file://`` (a local path)."""
+    return isinstance(target, str) and "://" in target and not target.startswith("file://")
+
+
+def absolute(target: Target) -> Path | str:
+    """A local target resolved to an absolute :class:`Path`; a URI as given, without
+    a trailing ``/``."""
+    if is_uri(target):
+        return str(target).rstrip("/")
+    text = os.fspath(target)
+    return Path(text[len("file://") :] if text.startswith("file://") else text).resolve()
+
+
+def join(root: Target, *names: str) -> Path | str:
+    """``root / name / …``: a :class:`Path` for a local root, a URI for a URI."""
+    if is_uri(root):
+        return "/".join([str(root).rstrip("/"), *(name.strip("/") for name in names)])
+    return Path(root).joinpath(*names)
+
+
+def filesystem(target: Target) -> tuple[Any, str]:
+    """``(pyarrow filesystem, path inside it)`` of a URI (one filesystem object per
+    scheme, host and endpoint); local targets get pyarrow's local filesystem."""
+    import pyarrow.fs as pafs
+
+    if not is_uri(target):
+        return pafs.LocalFileSystem(), str(absolute(target))
+    uri = str(target)
+    parts = urlsplit(uri)
+    path = (parts.netloc + parts.path).rstrip("/")
+    if parts.scheme == "s3" and not parts.query:
+        endpoint = next((os.environ[name] for name in S3_ENDPOINT_ENV if os.environ.get(name)), None)
+        region = os.environ.get("AWS_REGION") or os.environ.get("AWS_DEFAULT_REGION") or DEFAULT_S3_REGION
+        key = ("s3", endpoint, region, os.environ.get("AWS_ACCESS_KEY_ID"))
+        if key not in _FILESYSTEMS:
+            _FILESYSTEMS[key] = pafs.S3FileSystem(endpoint_override=endpoint, region=region)
+        return _FILESYSTEMS[key], path
+    return pafs.FileSystem.from_uri(uri)
+
+
+def _info(target: Target):
+    fs, path = filesystem(target)
+    return fs.get_file_info(path)
+
+
+def exists(target: Target) -> bool:
+    if not is_uri(target):
+        return Path(target).exists()
+    import pyarrow.fs as pafs
+
+    return _info(target).type != pafs.FileType.NotFound
+
+
+def is_file(target: Target) -> bool:
+    if not is_uri(target):
+        return Path(target).is_file()
+    import pyarrow.fs as pafs
+
+    return _info(target).type == pafs.FileType.File
+
+
+def is_dir(target: Target) -> bool:
+    """A folder; on an object store, a prefix that holds objects (or a bucket)."""
+    if not is_uri(target):
+        return Path(target).is_dir()
+    import pyarrow.fs as pafs
+
+    return _info(target).type == pafs.FileType.Directory
+
+
+def list_dir(target: Target) -> list[tuple[str, bool]]:
+    """``(name, is a folder)`` of each entry directly under ``target``, sorted by
+    name; empty where there is no such folder."""
+    if not is_uri(target):
+        folder = Path(target)
+        return sorted((p.name, p.is_dir()) for p in folder.iterdir()) if folder.is_dir() else []
+    import pyarrow.fs as pafs
+
+    fs, path = filesystem(target)
+    infos = fs.get_file_info(pafs.FileSelector(path, allow_not_found=True, recursive=False))
+    return sorted((info.base_name, info.type == pafs.FileType.Directory) for info in infos)
+
+
+def read_bytes(target: Target) -> bytes:
+    """The file's bytes; :class:`FileNotFoundError` when there is none."""
+    if not is_uri(target):
+        return Path(target).read_bytes()
+    fs, path = filesystem(target)
+    if not is_file(target):
+        raise FileNotFoundError(2, "No such file", str(target))
+    with fs.open_input_stream(path) as stream:
+        return stream.read()
+
+
+def write_bytes(target: Target, data: bytes) -> Path | str:
+    """Write ``data`` to ``target`` atomically (see the module docstring); returns it."""
+    if not is_uri(target):
+        return atomic_write_bytes(target, data)
+    fs, path = filesystem(target)
+    with fs.open_output_stream(path) as stream:
+        stream.write(data)
+    return str(target)
+
+
+def remove(target: Target) -> None:
+    """Delete a file or a whole folder; nothing when there is none."""
+    if not is_uri(target):
+        local = Path(target)
+        if local.is_dir():
+            shutil.rmtree(local)
+        elif local.exists():
+            local.unlink()
+        return
+    import pyarrow.fs as pafs
+
+    fs, path = filesystem(target)
+    kind = fs.get_file_info(path).type
+    if kind == pafs.FileType.Directory:
+        fs.delete_dir(path)
+    elif kind == pafs.FileType.File:
+        fs.delete_file(path)
+
+
+def size(target: Target) -> int:
+    if not is_uri(target):
+        return Path(target).stat().st_size
+    return int(_info(target).size)
+
+
+def sha256(target: Target) -> str:
+    """SHA-256 of a file's bytes."""
+    if not is_uri(target):
+        with open(target, "rb") as file:
+            return hashlib.file_digest(file, "sha256").hexdigest()
+    return hashlib.sha256(read_bytes(target)).hexdigest()
