@@ -92,11 +92,15 @@ def fixed_light(paths: DataPaths) -> dict:
 def out_paths(pipeline: PipelineConfig) -> OutPaths:
     """The output folder's rooms. ``out`` is a folder: a pipeline's checkpoints, flow
     cache and predictions are local files (shared storage on a cluster); an object-store
-    URI is refused here, not turned into a local folder named ``s3:``. A label set alone
-    goes to a URI: ``umvs label --out s3://…``."""
+    URI is refused here, not turned into a local folder named ``s3:``. A label set
+    goes to a URI (``umvs label --out s3://…``), and a stage's checkpoints
+    (``stages.<stage>.runtime.storage``)."""
     if storage.is_uri(pipeline.out):
         raise ConfigError(
-            "out", "a folder (shared storage on a cluster); object-store URIs hold label sets only so far (umvs label --out)", pipeline.out
+            "out",
+            "a folder (shared storage on a cluster); object-store URIs hold label sets (umvs label --out) and checkpoints"
+            " (stages.<stage>.runtime.storage) only so far",
+            pipeline.out,
         )
     return OutPaths(Path(pipeline.out).resolve())
 

@@ -689,11 +689,8 @@ class _Job:
 
 def _storage_runtime_env(root: Path | str) -> dict[str, Any]:
     """Ray options that give the actors and tasks writing to a URI the driver's S3
-    settings (:data:`umvs.io.storage.S3_ENV`: endpoint, region, credentials) where the
-    driver has them; none for a local folder."""
-    if not storage.is_uri(root):
-        return {}
-    env = {name: os.environ[name] for name in storage.S3_ENV if os.environ.get(name)}
+    settings (:func:`umvs.io.storage.forwarded_env`); none for a local folder."""
+    env = storage.forwarded_env(root)
     return {"runtime_env": {"env_vars": env}} if env else {}
 
 

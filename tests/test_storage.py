@@ -108,7 +108,7 @@ def test_a_pipeline_whose_out_is_a_uri_is_refused_not_written_to_a_folder_named_
 
     monkeypatch.chdir(tmp_path)
     pipeline = dataclasses.replace(load_pipeline_config("micro"), out="s3://bucket/umvs")
-    with pytest.raises(ConfigError, match=r"out.*label sets only.*s3://bucket/umvs"):
+    with pytest.raises(ConfigError, match=r"out.*label sets.*checkpoints.*only so far.*s3://bucket/umvs"):
         out_paths(pipeline)
     assert list(tmp_path.iterdir()) == []
 
@@ -122,3 +122,42 @@ def test_umvs_label_into_a_uri_needs_a_tracking_uri(monkeypatch, tmp_path):
         label_tracking_uri("s3://bucket/labels")
     assert label_tracking_uri("s3://bucket/labels", "http://127.0.0.1:5000") == "http://127.0.0.1:5000"
     assert label_tracking_uri(tmp_path / "labels").startswith("sqlite:///") and str(tmp_path) in label_tracking_uri(tmp_path / "labels")
+
+
+def test_a_checkpoint_on_s3_loads_verified_from_its_folder_or_file_and_a_changed_one_is_refused(s3, tmp_path):
+    import torch
+
+    from umvs.train.checkpoint import CHECKPOINT_FILE, DIGEST_SUFFIX, load_checkpoint, save_checkpoint
+    from umvs.train.loading import resolve_checkpoint
+
+    model = torch.nn.Linear(3, 2)
+    local = save_checkpoint(tmp_path / "ckpt", model=model, epoch=4, step=40, config={"stage": "pretrain"})
+    folder = s3.uri("runs") + "/pre/checkpoint_000004"
+    for name in (CHECKPOINT_FILE, CHECKPOINT_FILE + DIGEST_SUFFIX):
+        storage.write_bytes(storage.join(folder, name), (Path(local).parent / name).read_bytes())
+    for spec in (folder, storage.join(folder, CHECKPOINT_FILE)):
+        state = load_checkpoint(spec)
+        assert state["epoch"] == 4 and torch.equal(state["model"]["weight"], model.weight.detach())
+    resolved = resolve_checkpoint(folder)
+    assert resolved.path.is_file() and resolved.temporary and resolved.spec == folder
+    resolved.cleanup()
+    assert not resolved.path.parent.exists()
+
+    data = bytearray(storage.read_bytes(storage.join(folder, CHECKPOINT_FILE)))
+    data[len(data) // 2] ^= 0xFF
+    storage.write_bytes(storage.join(folder, CHECKPOINT_FILE), bytes(data))
+    with pytest.raises(DatasetFormatError, match=r"SHA-256 is in checkpoint.pt.sha256"):
+        load_checkpoint(folder)
+    with pytest.raises(MissingFileError, match=rf"{s3.BUCKET}/.*absent/checkpoint.pt"):
+        load_checkpoint(folder.replace("checkpoint_000004", "absent"))
+
+
+def test_training_in_one_process_refuses_a_uri_as_its_storage(s3, tmp_path):
+    from test_train import tiny_config
+
+    from umvs.errors import ConfigError
+    from umvs.train.trainer import _train_local
+
+    config = tiny_config(tmp_path, tmp_path, "pretrain", "local", runtime={"workers": 0, "storage": s3.uri("runs"), "mlflow_uri": None})
+    with pytest.raises(ConfigError, match=r"runtime.storage.*a URI needs Ray Train's workers"):
+        _train_local(config, None)

@@ -14,6 +14,7 @@ from mlflow.tracking import MlflowClient
 
 from umvs.config import to_dict
 from umvs.errors import ConfigError, MissingFileError
+from umvs.io import storage
 from umvs.train.checkpoint import load_checkpoint
 from umvs.train.config import TrainConfig, preset
 from umvs.train.loop import CRASH_MARKER
@@ -103,18 +104,24 @@ def test_semisupervised_stage_two_workers(ray_session, micro_data, tmp_path):
     assert 0.0 <= result.metrics["train/labeled_ratio"] <= 1.0
 
 
-def test_resumed_run_with_a_killed_worker_ends_in_the_uninterrupted_state(pretrained, micro_data):
+def test_resumed_run_with_a_killed_worker_ends_in_the_uninterrupted_state(pretrained, micro_data, s3):
     """Epoch 0, then a second call by the same run name resumes at epoch 1 in the same
     MLflow run; a worker killed at step 4 restarts the group from the last
-    checkpoint. The end state equals the uninterrupted run's, bit for bit."""
+    checkpoint. The end state equals the uninterrupted run's, bit for bit. The
+    checkpoints of this run live on an S3 server (``runtime.storage`` a URI), those of
+    the uninterrupted one on disk."""
     config, whole, tmp = pretrained
+    runs = s3.uri("runs")
     changes = {"loss": {"use_flow_depth": True}, "flow_checkpoint": config.flow_checkpoint}
-    first = train(tiny_config(micro_data, tmp, "pretrain", "split", schedule={"epochs": 1}, **changes))
-    assert first.metrics["epoch"] == 0
-    resumed = train(tiny_config(micro_data, tmp, "pretrain", "split", runtime={"crash_at_step": 4, "max_failures": 1}, **changes))
-    assert (tmp / "runs" / "split" / CRASH_MARKER).exists()
+    first = train(tiny_config(micro_data, tmp, "pretrain", "split", schedule={"epochs": 1}, runtime={"storage": runs}, **changes))
+    assert first.metrics["epoch"] == 0 and first.checkpoint == f"{runs}/split/checkpoint_000000"
+    crash = {"storage": runs, "crash_at_step": 4, "max_failures": 1}
+    resumed = train(tiny_config(micro_data, tmp, "pretrain", "split", runtime=crash, **changes))
+    assert storage.exists(storage.join(runs, "split", CRASH_MARKER))
     assert resumed.metrics["epoch"] == 1 and resumed.metrics["step"] == 6
     assert resumed.run_id == first.run_id  # the same MLflow run continues
+    assert resumed.checkpoint == f"{runs}/split/checkpoint_000001"
+    assert {"checkpoint_000000", "checkpoint_000001"} <= {name for name, _ in storage.list_dir(storage.join(runs, "split"))}
     a, b = load_checkpoint(whole.checkpoint), load_checkpoint(resumed.checkpoint)
     for key in a["model"]:
         assert torch.equal(a["model"][key], b["model"][key]), key

@@ -32,6 +32,7 @@ __all__ = [
     "absolute",
     "exists",
     "filesystem",
+    "forwarded_env",
     "is_dir",
     "is_file",
     "is_uri",
@@ -90,11 +91,29 @@ def filesystem(target: Target) -> tuple[Any, str]:
     if parts.scheme == "s3" and not parts.query:
         endpoint = next((os.environ[name] for name in S3_ENDPOINT_ENV if os.environ.get(name)), None)
         region = os.environ.get("AWS_REGION") or os.environ.get("AWS_DEFAULT_REGION") or DEFAULT_S3_REGION
-        key = ("s3", endpoint, region, os.environ.get("AWS_ACCESS_KEY_ID"))
+        keys = {
+            "access_key": os.environ.get("AWS_ACCESS_KEY_ID"),
+            "secret_key": os.environ.get("AWS_SECRET_ACCESS_KEY"),
+            "session_token": os.environ.get("AWS_SESSION_TOKEN"),
+        }
+        key = ("s3", endpoint, region, *keys.values())
         if key not in _FILESYSTEMS:
-            _FILESYSTEMS[key] = pafs.S3FileSystem(endpoint_override=endpoint, region=region)
+            # credentials given explicitly where the environment has them: the filesystem
+            # then carries them when pickled to Ray Train's controller and workers, whose
+            # nodes may lack them (else each process finds its own: its node's role)
+            given = {name: value for name, value in keys.items() if value} if keys["access_key"] and keys["secret_key"] else {}
+            _FILESYSTEMS[key] = pafs.S3FileSystem(endpoint_override=endpoint, region=region, **given)
         return _FILESYSTEMS[key], path
     return pafs.FileSystem.from_uri(uri)
+
+
+def forwarded_env(*targets: Target | None) -> dict[str, str]:
+    """The S3 settings of this process's environment (:data:`S3_ENV`: endpoint, region,
+    credentials) that a Ray worker reading or writing one of ``targets`` needs and its
+    node may lack; empty where none of them is a URI."""
+    if not any(target and is_uri(target) for target in targets):
+        return {}
+    return {name: os.environ[name] for name in S3_ENV if os.environ.get(name)}
 
 
 def _info(target: Target):

@@ -4,6 +4,8 @@ scheduler, epoch, step and config, loadable with ``torch.load(weights_only=True)
 The model entry uses the public MVSNet / CasMVSNet convention ``{'model': state_dict,
 ...}`` so a backbone checkpoint of ours loads where theirs does and vice versa. torch
 is imported lazily, so a job that only needs :data:`CHECKPOINT_FILE` does not load it.
+A checkpoint on an object store (``s3://…/checkpoint_000001``, where Ray Train's
+``storage`` is a URI) loads through :func:`fetched`: a temp copy of its file and record.
 
 Example:
     >>> import tempfile, torch
@@ -16,16 +18,19 @@ Example:
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import io
 import logging
 import os
 import re
 import shutil
+import tempfile
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Iterable
+from typing import TYPE_CHECKING, Any, Iterable, Iterator
 
 from umvs.errors import DatasetFormatError, MissingFileError, UMVSError
+from umvs.io import storage
 from umvs.io.atomic import atomic_dir, atomic_write_bytes, atomic_write_text
 
 if TYPE_CHECKING:
@@ -97,6 +102,9 @@ def load_checkpoint(path: str | os.PathLike, map_location: str | torch.device = 
     ``weights_only=True``."""
     import torch
 
+    if storage.is_uri(path):
+        with fetched(str(path)) as local:
+            return load_checkpoint(local, map_location)
     path = Path(path)
     if path.is_dir():
         path = path / CHECKPOINT_FILE
@@ -110,6 +118,33 @@ def load_checkpoint(path: str | os.PathLike, map_location: str | torch.device = 
     if not isinstance(content, dict) or "model" not in content:
         raise DatasetFormatError(path, "a checkpoint dict with a 'model' entry")
     return content
+
+
+def fetch(uri: str) -> Path:
+    """Copy the checkpoint at ``uri`` (its folder or its ``checkpoint.pt``, on any
+    filesystem :mod:`umvs.io.storage` knows) and its SHA-256 record into a new temp
+    folder; returns the folder (the caller removes it)."""
+    source = uri if storage.is_file(uri) else storage.join(uri, CHECKPOINT_FILE)
+    try:
+        data = storage.read_bytes(source)
+    except FileNotFoundError:
+        raise MissingFileError(source, f"a checkpoint file (a checkpoint folder holding {CHECKPOINT_FILE}, or the file)") from None
+    folder = Path(tempfile.mkdtemp(prefix="umvs-checkpoint-"))
+    (folder / CHECKPOINT_FILE).write_bytes(data)
+    record = f"{source}{DIGEST_SUFFIX}"
+    if storage.is_file(record):
+        (folder / f"{CHECKPOINT_FILE}{DIGEST_SUFFIX}").write_bytes(storage.read_bytes(record))
+    return folder
+
+
+@contextlib.contextmanager
+def fetched(uri: str) -> Iterator[Path]:
+    """:func:`fetch` for the ``with`` block: the temp folder is removed after it."""
+    folder = fetch(uri)
+    try:
+        yield folder
+    finally:
+        shutil.rmtree(folder, ignore_errors=True)
 
 
 def verify_digest(path: str | os.PathLike) -> None:
@@ -208,7 +243,9 @@ def checkpoint_hash(path: str | os.PathLike) -> str:
     return digest.hexdigest()
 
 
-def _file(path: str | os.PathLike) -> Path:
+def _file(path: str | os.PathLike) -> Path | str:
+    if storage.is_uri(path):
+        return str(path) if str(path).endswith(CHECKPOINT_FILE) else storage.join(path, CHECKPOINT_FILE)
     path = Path(path)
     return path / CHECKPOINT_FILE if path.is_dir() else path
 

@@ -5,7 +5,8 @@ consumer builds exactly the network that was trained, never one from its own con
 public MVSNet_pytorch / cascade-stereo checkpoint has no config: the caller names the
 backbone (``expect``) and gives its config.
 
-Specs: a ``checkpoint.pt`` file, a folder holding one, ``runs:/<run_id>[/<artifact
+Specs: a ``checkpoint.pt`` file, a folder holding one (either also as a URI such as
+``s3://bucket/runs/pre/checkpoint_000001``), ``runs:/<run_id>[/<artifact
 path>]``, a bare MLflow run id, or a registered model's version
 ``models:/<name>/<version>`` (also ``models:/<name>@<alias>`` and
 ``models:/<name>/latest``): the checkpoint file the MLflow model carries
@@ -34,9 +35,10 @@ import torch
 
 from umvs.config import from_dict, to_dict
 from umvs.errors import ConfigError, DatasetFormatError, MissingFileError
+from umvs.io import storage
 from umvs.models import BACKBONES, build_model, check_state_dict, load_backbone_checkpoint
 from umvs.models.pwcnet import PWCLite, PWCLiteConfig
-from umvs.train.checkpoint import CHECKPOINT_FILE, checkpoint_hash, load_checkpoint
+from umvs.train.checkpoint import CHECKPOINT_FILE, checkpoint_hash, fetch, load_checkpoint
 from umvs.train.tracking import MODEL_CHECKPOINT_FILE, TAG_CHECKPOINT, registry_client
 
 __all__ = [
@@ -202,6 +204,8 @@ def resolve_checkpoint(spec: str, tracking_uri: str | None = None) -> ResolvedCh
     spec = str(spec)
     if spec.startswith(MODELS_PREFIX):
         return _resolve_model_version(spec, tracking_uri)
+    if storage.is_uri(spec):  # a checkpoint on an object store (Ray Train storage given as a URI)
+        return ResolvedCheckpoint(fetch(spec) / CHECKPOINT_FILE, spec, temporary=True)
     run = parse_run_spec(spec)
     if run is None:
         path = Path(spec)

@@ -21,6 +21,7 @@ import numpy as np
 import torch
 
 from umvs.config import to_dict
+from umvs.io import storage
 from umvs.models.outputs import subsample_step
 from umvs.progress import Progress, configure_worker
 from umvs.train.checkpoint import CHECKPOINT_FILE, load_resumable, save_checkpoint, unwrap
@@ -55,9 +56,10 @@ def run_training(config: TrainConfig, runtime: LocalRuntime, tracker: NullTracke
     scaler = torch.amp.GradScaler(device.type, enabled=use_amp)
 
     start_epoch, global_step = 0, 0
-    with runtime.latest_checkpoint() as folder:
+    with runtime.latest_checkpoint() as latest:
+        folder: Path | str | None = latest
         if folder is None and config.runtime.resume_from:
-            folder = Path(config.runtime.resume_from)
+            folder = config.runtime.resume_from  # a folder or a URI: load_resumable reads either
         if folder is not None:
             state = load_resumable(folder, map_location=device)
             model.load_state_dict(state["model"])
@@ -235,11 +237,10 @@ def maybe_crash(config: TrainConfig, runtime, global_step: int) -> None:
     victim = 1 if runtime.world_size > 1 else 0
     if crash_at is None or global_step != crash_at or runtime.rank != victim:
         return
-    marker = Path(config.runtime.storage) / config.runtime.name / CRASH_MARKER
-    if marker.exists():
+    marker = storage.join(config.runtime.storage, config.runtime.name, CRASH_MARKER)
+    if storage.exists(marker):
         return
-    marker.parent.mkdir(parents=True, exist_ok=True)
-    marker.write_text(f"worker {runtime.rank} exited at step {global_step}\n")
+    storage.write_bytes(marker, f"worker {runtime.rank} exited at step {global_step}\n".encode())
     log.warning("fault injection: worker %d exits at step %d", runtime.rank, global_step)
     os._exit(1)
 

@@ -17,7 +17,8 @@ from typing import Any, Mapping
 
 from umvs.config import from_dict, to_dict
 from umvs.devices import expected_device_type
-from umvs.errors import MissingFileError, UMVSError
+from umvs.errors import ConfigError, MissingFileError, UMVSError
+from umvs.io import storage
 from umvs.train import ray_instance
 from umvs.train.config import TrainConfig
 from umvs.train.loading import checkpoint_lineage, is_mlflow_spec
@@ -48,7 +49,7 @@ class TrainResult:
     checkpoint, and its MLflow run id (``None`` without tracking)."""
 
     metrics: dict
-    checkpoint: Path | None
+    checkpoint: Path | str | None  # a URI where runtime.storage is one
     run_id: str | None
     config: TrainConfig
 
@@ -158,7 +159,9 @@ def check_inputs(config: TrainConfig) -> None:
         if value:
             required.append((field, value))
     for field, path in required:
-        if "://" not in path and not is_mlflow_spec(path) and not os.path.exists(path):
+        if is_mlflow_spec(path):
+            continue
+        if not (storage.exists(path) if storage.is_uri(path) else os.path.exists(path)):
             raise MissingFileError(path, f"the path given as {field}")
     # Building the datasets in the driver checks their layout and files too.
     from umvs.data.datasets import MVSDataset
@@ -175,6 +178,10 @@ def check_inputs(config: TrainConfig) -> None:
 
 
 def _train_local(config: TrainConfig, run_id: str | None) -> TrainResult:
+    if storage.is_uri(config.runtime.storage):
+        raise ConfigError(
+            "runtime.storage", "a folder where runtime.workers is 0 (a URI needs Ray Train's workers)", config.runtime.storage
+        )
     runtime = LocalRuntime(config.runtime.storage, config.runtime.name, config.runtime.num_to_keep)
     uri = config.runtime.mlflow_uri
     tracker = MLflowTracker(uri, run_id) if run_id and uri else NullTracker()
@@ -212,6 +219,8 @@ def _train_ray(config: TrainConfig, run_id: str | None, address: str | None) -> 
     ray_instance.check_fits(
         "runtime.gpus_per_worker / cpus_per_worker", resources["CPU"], resources.get("GPU", 0.0), f"stage {config.stage}"
     )
+    # a URI (s3://...): Ray Train writes and reads the checkpoints through its pyarrow filesystem
+    filesystem, storage_path = storage.filesystem(config.runtime.storage) if storage.is_uri(config.runtime.storage) else (None, None)
     trainer = TorchTrainer(
         _worker_entry,
         train_loop_config={"config": to_dict(config), "run_id": run_id},
@@ -220,7 +229,9 @@ def _train_ray(config: TrainConfig, run_id: str | None, address: str | None) -> 
         scaling_config=ray.train.ScalingConfig(num_workers=config.runtime.workers, use_gpu=use_gpu, resources_per_worker=resources),
         run_config=ray.train.RunConfig(
             name=config.runtime.name,
-            storage_path=config.runtime.storage,
+            storage_path=storage_path or config.runtime.storage,
+            storage_filesystem=filesystem,
+            worker_runtime_env=_storage_runtime_env(config),  # type: ignore[call-arg]  # Ray Train V2's RunConfig
             checkpoint_config=ray.train.CheckpointConfig(num_to_keep=config.runtime.num_to_keep),
             failure_config=ray.train.FailureConfig(max_failures=config.runtime.max_failures),
         ),
@@ -232,11 +243,23 @@ def _train_ray(config: TrainConfig, run_id: str | None, address: str | None) -> 
         if cause is None or cause is exc:
             raise
         raise cause from None
-    checkpoint = Path(result.checkpoint.path) if result.checkpoint is not None else None
+    checkpoint: Path | str | None = None
+    if result.checkpoint is not None and storage_path is not None:  # the URI of Ray's path inside the filesystem
+        checkpoint = config.runtime.storage.rstrip("/") + result.checkpoint.path[len(storage_path.rstrip("/")) :]
+    elif result.checkpoint is not None:
+        checkpoint = Path(result.checkpoint.path)
     metrics = dict(result.metrics or {})
     if isinstance(metrics.get("placement"), str):  # rank 0's report: where every worker ran
         metrics["placement"] = json.loads(metrics["placement"])
     return TrainResult(metrics, checkpoint, run_id, config)
+
+
+def _storage_runtime_env(config: TrainConfig) -> dict:
+    """The workers' runtime env where the stage reads or writes a URI: the driver's S3
+    settings (:func:`umvs.io.storage.forwarded_env`)."""
+    paths = (config.runtime.storage, config.data.label_set, config.init_checkpoint, config.flow_checkpoint, config.runtime.resume_from)
+    env = storage.forwarded_env(*paths)
+    return {"env_vars": env} if env else {}
 
 
 def _worker_entry(loop_config: dict) -> None:
