@@ -161,3 +161,20 @@ def test_training_in_one_process_refuses_a_uri_as_its_storage(s3, tmp_path):
     config = tiny_config(tmp_path, tmp_path, "pretrain", "local", runtime={"workers": 0, "storage": s3.uri("runs"), "mlflow_uri": None})
     with pytest.raises(ConfigError, match=r"runtime.storage.*a URI needs Ray Train's workers"):
         _train_local(config, None)
+
+
+def test_a_flow_cache_on_s3_reads_back_what_was_written(s3):
+    from umvs.io.flowcache import FlowCache
+
+    cache = FlowCache(s3.uri("flow_cache"))
+    fw = np.linspace(-3, 3, 2 * 4 * 5, dtype=np.float32).reshape(2, 4, 5)
+    assert not cache.has("scan1", 0, 1)
+    cache.write("scan1", 0, 1, fw, -fw)
+    cache.write_manifest(scale=0.25, dtype="float16", model_hash="ab", pairs=1)
+    back_fw, back_bw = cache.read("scan1", 0, 1)
+    np.testing.assert_allclose(back_fw, fw, atol=2e-3)
+    np.testing.assert_allclose(back_bw, -fw, atol=2e-3)
+    assert cache.has("scan1", 0, 1) and cache.manifest()["pairs"] == 1
+    assert storage.is_uri(cache.path("scan1", 0, 1)) and cache.path("scan1", 0, 1).endswith("scan1/00000000_00000001.npz")
+    with pytest.raises(MissingFileError, match=r"s3://.*scan1/00000001_00000000.npz.*rebuild the flow cache"):
+        cache.read("scan1", 1, 0)

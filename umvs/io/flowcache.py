@@ -6,6 +6,7 @@ Layout::
     {root}/manifest.json                          # scale, dtype, model hash, pair count
     {root}/{scene}/{ref:08d}_{src:08d}.npz        # fw, bw: (2, h, w) float16
 
+``root`` is a folder or a URI (``s3://bucket/flow_cache``: :mod:`umvs.io.storage`).
 Flows are stored at the depth map's resolution (``scale`` of the image, 1/4 for
 MVSNet) in pixels of that resolution, as float16 (half the size of float32; the
 error, < 0.01 px for flows under 16 px, is far below the flow's own accuracy).
@@ -30,7 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from umvs.errors import DatasetFormatError, MissingFileError
-from umvs.io.atomic import atomic_write_bytes, atomic_write_text
+from umvs.io import storage
 
 #: Bumped when the cache's layout changes.
 FLOW_CACHE_VERSION = 1
@@ -41,41 +42,47 @@ class FlowCache:
     """Read and write cached flows under ``root``."""
 
     def __init__(self, root: str | os.PathLike):
-        self.root = Path(root)
+        self.root: Path | str = storage.absolute(root) if storage.is_uri(root) else Path(root)
 
-    def path(self, scene: str, ref: int, src: int) -> Path:
-        return self.root / scene / f"{ref:08d}_{src:08d}.npz"
+    def path(self, scene: str, ref: int, src: int) -> Path | str:
+        return storage.join(self.root, scene, f"{ref:08d}_{src:08d}.npz")
 
     def has(self, scene: str, ref: int, src: int) -> bool:
-        return self.path(scene, ref, src).is_file()
+        return storage.is_file(self.path(scene, ref, src))
 
-    def write(self, scene: str, ref: int, src: int, flow_fw: np.ndarray, flow_bw: np.ndarray) -> Path:
+    def write(self, scene: str, ref: int, src: int, flow_fw: np.ndarray, flow_bw: np.ndarray) -> Path | str:
         """Store one pair's flows ``(2, h, w)`` as float16, atomically."""
         buffer = io.BytesIO()
         np.savez(buffer, fw=np.asarray(flow_fw, dtype=np.float16), bw=np.asarray(flow_bw, dtype=np.float16))
-        return atomic_write_bytes(self.path(scene, ref, src), buffer.getvalue())
+        return storage.write_bytes(self.path(scene, ref, src), buffer.getvalue())
 
     def read(self, scene: str, ref: int, src: int) -> tuple[np.ndarray, np.ndarray]:
         """One pair's ``(flow_fw, flow_bw)``, each float32 ``(2, h, w)``."""
         path = self.path(scene, ref, src)
-        if not path.is_file():
-            raise MissingFileError(path, f"cached flows of scene {scene} pair ({ref}, {src}); rebuild the flow cache")
+        try:
+            data_bytes = storage.read_bytes(path)
+        except (FileNotFoundError, IsADirectoryError):
+            raise MissingFileError(path, f"cached flows of scene {scene} pair ({ref}, {src}); rebuild the flow cache") from None
+        except OSError as exc:
+            raise DatasetFormatError(path, "a readable .npz of cached flows", found=f"{type(exc).__name__}: {exc}") from None
         try:  # the zip's CRC-32 finds a flipped byte
-            with np.load(path, allow_pickle=False) as data:
+            with np.load(io.BytesIO(data_bytes), allow_pickle=False) as data:
                 return data["fw"].astype(np.float32), data["bw"].astype(np.float32)
         except (KeyError, ValueError, OSError, EOFError, zipfile.BadZipFile) as exc:
             raise DatasetFormatError(path, "an .npz holding 'fw' and 'bw' flows", found=f"{type(exc).__name__}: {exc}") from None
 
-    def write_manifest(self, **fields) -> Path:
+    def write_manifest(self, **fields) -> Path | str:
         content = {"version": FLOW_CACHE_VERSION, **fields}
-        return atomic_write_text(self.root / MANIFEST, json.dumps(content, indent=2, sort_keys=True))
+        return storage.write_bytes(storage.join(self.root, MANIFEST), json.dumps(content, indent=2, sort_keys=True).encode("utf-8"))
 
     def manifest(self) -> dict:
-        path = self.root / MANIFEST
-        if not path.is_file():
-            raise MissingFileError(path, "a flow cache manifest (is this folder a flow cache?)")
+        path = storage.join(self.root, MANIFEST)
         try:
-            content = json.loads(path.read_bytes().decode("utf-8"))
+            raw = storage.read_bytes(path)
+        except (FileNotFoundError, IsADirectoryError):
+            raise MissingFileError(path, "a flow cache manifest (is this folder a flow cache?)") from None
+        try:
+            content = json.loads(raw.decode("utf-8"))
         except (UnicodeDecodeError, json.JSONDecodeError) as exc:
             raise DatasetFormatError(path, "a flow cache manifest in JSON", found=f"{type(exc).__name__}: {exc}") from None
         if not isinstance(content, dict) or content.get("version") != FLOW_CACHE_VERSION:
