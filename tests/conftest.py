@@ -196,20 +196,16 @@ def s3():
         "AWS_SECRET_ACCESS_KEY": "testing",
         "AWS_REGION": "us-east-1",
     }
-    saved = {name: os.environ.get(name) for name in settings}
-    os.environ.update(settings)
-    pafs.S3FileSystem(endpoint_override=settings["AWS_ENDPOINT_URL"], region="us-east-1", allow_bucket_creation=True).create_dir(
-        S3Server.BUCKET
-    )
-    try:
-        yield S3Server(settings["AWS_ENDPOINT_URL"])
-    finally:
-        for name, value in saved.items():
-            if value is None:
-                os.environ.pop(name, None)
-            else:
-                os.environ[name] = value
-        server.stop()
+    with pytest.MonkeyPatch.context() as environment:
+        for name, value in settings.items():
+            environment.setenv(name, value)
+        pafs.S3FileSystem(endpoint_override=settings["AWS_ENDPOINT_URL"], region="us-east-1", allow_bucket_creation=True).create_dir(
+            S3Server.BUCKET
+        )
+        try:
+            yield S3Server(settings["AWS_ENDPOINT_URL"])
+        finally:
+            server.stop()
 
 
 @pytest.fixture

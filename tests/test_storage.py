@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from test_labelset import H, W, make_labels
 
 from umvs.errors import DatasetFormatError, MissingFileError
 from umvs.io import labelset, storage
@@ -41,36 +42,18 @@ def test_files_folders_and_removal(where, tmp_path, request):
     storage.remove(storage.join(root, "absent"))  # nothing to remove: no error
 
 
-def labels_of(scene: str, seed: int) -> labelset.SceneLabels:
-    rng = np.random.default_rng(seed)
-    return labelset.SceneLabels.from_maps(
-        scene,
-        ref_view=[1, 0],
-        src_views=[[0], [1]],
-        depth=rng.uniform(425, 935, (2, 4, 6)),
-        uncertainty=rng.uniform(0, 2, (2, 4, 6)),
-        aleatoric_var=rng.uniform(0, 1, (2, 4, 6)),
-        xi=0.3,
-        depth_min=[425, 425],
-        depth_max=[935, 935],
-        T=2,
-        seed=0,
-        view_seed=[7, 8],
-        checkpoint_hash="ab12",
-    )
-
-
 def test_a_label_set_on_s3_has_the_bytes_of_one_on_disk_and_resumes_there(s3, tmp_path):
     uri, local = s3.uri("labels"), tmp_path / "labels"
     for root in (uri, local):
-        manifest = labelset.open_label_set(root, {"checkpoint_hash": "ab12"}, config={"T": 2})
+        manifest = labelset.open_label_set(root, {"checkpoint_hash": "c0ffee"}, config={"T": 4})
         for index, scene in enumerate(("scan1", "scan2")):
-            manifest = labelset.commit_scene(root, manifest, labels_of(scene, index))
+            manifest = labelset.commit_scene(root, manifest, make_labels(scene, seed=index))
     for scene in ("scan1", "scan2"):
         assert storage.read_bytes(labelset.scene_file(uri, scene)) == labelset.scene_file(local, scene).read_bytes()
     remote, disk = labelset.LabelSet(uri), labelset.LabelSet(local)
     assert remote.checksum() == disk.checksum() == remote.manifest["content_checksum"]
     np.testing.assert_array_equal(remote.get("scan2", 1)["depth"], disk.get("scan2", 1)["depth"])
+    assert remote.get("scan2", 1)["depth"].shape == (H, W)
 
     # what a killed job leaves, and a committed file changed afterwards
     storage.write_bytes(storage.join(uri, "scene=scan3", "part-0.parquet"), b"half")  # never committed
@@ -78,7 +61,7 @@ def test_a_label_set_on_s3_has_the_bytes_of_one_on_disk_and_resumes_there(s3, tm
     data = bytearray(storage.read_bytes(damaged_file))
     data[100:164] = bytes(64)
     storage.write_bytes(damaged_file, bytes(data))
-    manifest = labelset.open_label_set(uri, {"checkpoint_hash": "ab12"})
+    manifest = labelset.open_label_set(uri, {"checkpoint_hash": "c0ffee"})
     problems = labelset.check_committed(uri, manifest)
     assert list(problems) == ["scan2"] and "SHA-256" in problems["scan2"]
     removed = labelset.remove_partial(uri, manifest, set(manifest["scenes"]) - set(problems))
