@@ -16,6 +16,10 @@ stages:
     schedule: {epochs: 3}
   posttrain:
     schedule: {epochs: 2}
+    # No augmentation at this budget (36 steps): with the paper's, post-training left
+    # depth, accuracy and completeness worse than pre-training (bench/RESULTS.md, #14).
+    loss:
+      augment: {brightness: 0.0, contrast: 0.0, saturation: 0.0, gamma_range: [1.0, 1.0], noise_std: 0.0, mask_probability: 0.0}
   supervised:
     schedule: {epochs: 3}
 label:
