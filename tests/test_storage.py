@@ -19,6 +19,9 @@ def test_join_keeps_the_kind_of_the_root(tmp_path):
     assert storage.join("s3://bucket/run/", "labels", "x") == "s3://bucket/run/labels/x"
     assert storage.absolute("s3://bucket/run/") == "s3://bucket/run"
     assert storage.absolute(f"file://{tmp_path}/x") == tmp_path / "x"
+    storage.write_bytes(f"file://{tmp_path}/f.bin", b"1")
+    assert storage.read_bytes(tmp_path / "f.bin") == b"1" and storage.is_file(f"file://{tmp_path}/f.bin")
+    assert storage.join(f"file://{tmp_path}", "f.bin") == tmp_path / "f.bin"
     assert storage.is_uri("gs://b/p") and not storage.is_uri(str(tmp_path)) and not storage.is_uri(tmp_path)
 
 

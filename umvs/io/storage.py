@@ -62,20 +62,25 @@ def is_uri(target: Target) -> bool:
     return isinstance(target, str) and "://" in target and not target.startswith("file://")
 
 
+def _local(target: Target) -> Path:
+    """A local target as a :class:`Path` (``file://`` dropped)."""
+    text = os.fspath(target)
+    return Path(text[len("file://") :] if text.startswith("file://") else text)
+
+
 def absolute(target: Target) -> Path | str:
     """A local target resolved to an absolute :class:`Path`; a URI as given, without
     a trailing ``/``."""
     if is_uri(target):
         return str(target).rstrip("/")
-    text = os.fspath(target)
-    return Path(text[len("file://") :] if text.startswith("file://") else text).resolve()
+    return _local(target).resolve()
 
 
 def join(root: Target, *names: str) -> Path | str:
     """``root / name / …``: a :class:`Path` for a local root, a URI for a URI."""
     if is_uri(root):
         return "/".join([str(root).rstrip("/"), *(name.strip("/") for name in names)])
-    return Path(root).joinpath(*names)
+    return _local(root).joinpath(*names)
 
 
 def filesystem(target: Target) -> tuple[Any, str]:
@@ -123,7 +128,7 @@ def _info(target: Target):
 
 def exists(target: Target) -> bool:
     if not is_uri(target):
-        return Path(target).exists()
+        return _local(target).exists()
     import pyarrow.fs as pafs
 
     return _info(target).type != pafs.FileType.NotFound
@@ -131,7 +136,7 @@ def exists(target: Target) -> bool:
 
 def is_file(target: Target) -> bool:
     if not is_uri(target):
-        return Path(target).is_file()
+        return _local(target).is_file()
     import pyarrow.fs as pafs
 
     return _info(target).type == pafs.FileType.File
@@ -140,7 +145,7 @@ def is_file(target: Target) -> bool:
 def is_dir(target: Target) -> bool:
     """A folder; on an object store, a prefix that holds objects (or a bucket)."""
     if not is_uri(target):
-        return Path(target).is_dir()
+        return _local(target).is_dir()
     import pyarrow.fs as pafs
 
     return _info(target).type == pafs.FileType.Directory
@@ -150,7 +155,7 @@ def list_dir(target: Target) -> list[tuple[str, bool]]:
     """``(name, is a folder)`` of each entry directly under ``target``, sorted by
     name; empty where there is no such folder."""
     if not is_uri(target):
-        folder = Path(target)
+        folder = _local(target)
         return sorted((p.name, p.is_dir()) for p in folder.iterdir()) if folder.is_dir() else []
     import pyarrow.fs as pafs
 
@@ -162,7 +167,7 @@ def list_dir(target: Target) -> list[tuple[str, bool]]:
 def read_bytes(target: Target) -> bytes:
     """The file's bytes; :class:`FileNotFoundError` when there is none."""
     if not is_uri(target):
-        return Path(target).read_bytes()
+        return _local(target).read_bytes()
     fs, path = filesystem(target)
     if not is_file(target):
         raise FileNotFoundError(2, "No such file", str(target))
@@ -173,7 +178,7 @@ def read_bytes(target: Target) -> bytes:
 def write_bytes(target: Target, data: bytes) -> Path | str:
     """Write ``data`` to ``target`` atomically (see the module docstring); returns it."""
     if not is_uri(target):
-        return atomic_write_bytes(target, data)
+        return atomic_write_bytes(_local(target), data)
     fs, path = filesystem(target)
     with fs.open_output_stream(path) as stream:
         stream.write(data)
@@ -183,7 +188,7 @@ def write_bytes(target: Target, data: bytes) -> Path | str:
 def remove(target: Target) -> None:
     """Delete a file or a whole folder; nothing when there is none."""
     if not is_uri(target):
-        local = Path(target)
+        local = _local(target)
         if local.is_dir():
             shutil.rmtree(local)
         elif local.exists():
@@ -201,13 +206,13 @@ def remove(target: Target) -> None:
 
 def size(target: Target) -> int:
     if not is_uri(target):
-        return Path(target).stat().st_size
+        return _local(target).stat().st_size
     return int(_info(target).size)
 
 
 def sha256(target: Target) -> str:
     """SHA-256 of a file's bytes."""
     if not is_uri(target):
-        with open(target, "rb") as file:
+        with open(_local(target), "rb") as file:
             return hashlib.file_digest(file, "sha256").hexdigest()
     return hashlib.sha256(read_bytes(target)).hexdigest()
