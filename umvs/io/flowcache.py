@@ -42,7 +42,7 @@ class FlowCache:
     """Read and write cached flows under ``root``."""
 
     def __init__(self, root: str | os.PathLike):
-        self.root: Path | str = storage.absolute(root) if storage.is_uri(root) else Path(root)
+        self.root = storage.location(root)
 
     def path(self, scene: str, ref: int, src: int) -> Path | str:
         return storage.join(self.root, scene, f"{ref:08d}_{src:08d}.npz")

@@ -42,9 +42,9 @@ checkpoint_hash     string                      SHA-256 of the model weights
 A scene is *committed* when the manifest lists it and its file has the SHA-256 the
 manifest records for it (label sets written before files had one: the recorded
 content checksum); files are written atomically (:func:`umvs.io.storage.write_bytes`:
-local files under ``.``-prefixed temp names, then renamed), and
-:func:`remove_partial` deletes anything else. ``root`` is a local folder or a URI
-that pyarrow knows (``s3://bucket/labels``): :mod:`umvs.io.storage`. The content checksum depends only on the
+local files under ``.``-prefixed temp names, then renamed), and :func:`remove_partial`
+deletes anything else. ``root`` is a local folder or a URI that pyarrow knows
+(``s3://bucket/labels``: :mod:`umvs.io.storage`). The content checksum depends only on the
 labels, not on which run, worker, batch or Parquet writer made them; :class:`LabelSet`
 checks each file against the manifest before decoding it, and computes the set's
 checksum from the files.
@@ -667,10 +667,13 @@ def open_label_set(
             )
         manifest.update(json.loads(json.dumps(info, default=str)))
         return manifest
+    others = []
     for name, folder in storage.list_dir(root):
         if not folder and _is_temp(name):  # a first manifest never renamed into place: a job killed at its start
             storage.remove(storage.join(root, name))
-    if storage.list_dir(root):
+        else:
+            others.append(name)
+    if others:
         raise DatasetFormatError(root, f"an empty folder or an existing label set (with {MANIFEST_FILE})", found="other files")
     if not storage.is_uri(root):  # an object store has no folders
         Path(root).mkdir(parents=True, exist_ok=True)
@@ -789,7 +792,7 @@ class LabelSet:
     they use."""
 
     def __init__(self, root: str | os.PathLike, max_cached_scenes: int = DEFAULT_CACHED_SCENES):
-        self.root: Path | str = str(root).rstrip("/") if storage.is_uri(root) else Path(root)
+        self.root = storage.location(root)
         self.manifest = read_manifest(self.root)
         self.max_cached_scenes = max(1, int(max_cached_scenes))
         self._cache: OrderedDict[str, SceneLabels] = OrderedDict()

@@ -38,6 +38,7 @@ __all__ = [
     "is_uri",
     "join",
     "list_dir",
+    "location",
     "read_bytes",
     "remove",
     "sha256",
@@ -68,12 +69,15 @@ def _local(target: Target) -> Path:
     return Path(text[len("file://") :] if text.startswith("file://") else text)
 
 
-def absolute(target: Target) -> Path | str:
-    """A local target resolved to an absolute :class:`Path`; a URI as given, without
-    a trailing ``/``."""
-    if is_uri(target):
-        return str(target).rstrip("/")
-    return _local(target).resolve()
+def location(given: Target) -> Path | str:
+    """A local target as a :class:`Path`; a URI as given, without a trailing ``/``."""
+    return str(given).rstrip("/") if is_uri(given) else _local(given)
+
+
+def absolute(given: Target) -> Path | str:
+    """:func:`location`, a local one resolved to an absolute path."""
+    found = location(given)
+    return found if isinstance(found, str) else found.resolve()
 
 
 def join(root: Target, *names: str) -> Path | str:
@@ -169,9 +173,7 @@ def read_bytes(target: Target) -> bytes:
     if not is_uri(target):
         return _local(target).read_bytes()
     fs, path = filesystem(target)
-    if not is_file(target):
-        raise FileNotFoundError(2, "No such file", str(target))
-    with fs.open_input_stream(path) as stream:
+    with fs.open_input_stream(path) as stream:  # pyarrow raises FileNotFoundError for a missing object
         return stream.read()
 
 

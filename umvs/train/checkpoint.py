@@ -131,9 +131,10 @@ def fetch(uri: str) -> Path:
         raise MissingFileError(source, f"a checkpoint file (a checkpoint folder holding {CHECKPOINT_FILE}, or the file)") from None
     folder = Path(tempfile.mkdtemp(prefix="umvs-checkpoint-"))
     (folder / CHECKPOINT_FILE).write_bytes(data)
-    record = f"{source}{DIGEST_SUFFIX}"
-    if storage.is_file(record):
-        (folder / f"{CHECKPOINT_FILE}{DIGEST_SUFFIX}").write_bytes(storage.read_bytes(record))
+    try:
+        (folder / f"{CHECKPOINT_FILE}{DIGEST_SUFFIX}").write_bytes(storage.read_bytes(f"{source}{DIGEST_SUFFIX}"))
+    except FileNotFoundError:  # a checkpoint without the record (verify_digest lets it pass)
+        pass
     return folder
 
 
