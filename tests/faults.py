@@ -3,11 +3,16 @@
 Commit points are the project's atomic renames (``os.replace``/``os.rename``): a job run
 through :func:`run_killed_at` is SIGKILLed at the n-th one, just before or just after
 it takes effect, which is where a crash can leave a half-committed state.
+
+The killed jobs run as processes of their own, forked by :func:`run_python` from a
+server that has imported torch and the training code once (``python -c`` pays ~4 s of
+imports per run on the project's 2-core machine).
 """
 
 from __future__ import annotations
 
 import contextlib
+import multiprocessing
 import os
 import subprocess
 import sys
@@ -40,6 +45,46 @@ setattr(os, _call, _faulty)
 """
 
 
+#: What the fork server imports once, before it forks a process per :func:`run_python`.
+PRELOAD = ["torch", "umvs.train.trainer", "jobs.stage"]
+
+
+def run_python(
+    code: str, *, cwd: str | os.PathLike | None = None, env: dict[str, str] | None = None, timeout_s: float = 120
+) -> subprocess.CompletedProcess:
+    """``python -c code`` as a process forked from a server holding :data:`PRELOAD`:
+    its own pid, environment (``env``, default this one's) and working folder, its
+    output captured; ``returncode`` as :mod:`subprocess` gives it (-9: SIGKILLed).
+    Raises :class:`subprocess.TimeoutExpired` (the process killed) after ``timeout_s``."""
+    context = multiprocessing.get_context("forkserver")
+    context.set_forkserver_preload(PRELOAD)
+    with tempfile.TemporaryDirectory(prefix="umvs-run-") as folder:
+        out, err = Path(folder) / "stdout", Path(folder) / "stderr"
+        environment = dict(os.environ if env is None else env)
+        process = context.Process(target=_run_code, args=(code, str(cwd or os.getcwd()), environment, out, err))
+        process.start()
+        process.join(timeout_s)
+        if process.exitcode is None:
+            process.kill()
+            process.join()
+            raise subprocess.TimeoutExpired(["python", "-c", code], timeout_s)
+        return subprocess.CompletedProcess(["python", "-c", code], process.exitcode, out.read_text(), err.read_text())
+
+
+def _run_code(code: str, cwd: str, env: dict[str, str], out: Path, err: Path) -> None:
+    """The forked process: ``code`` run as ``python -c`` runs it, its output in files."""
+    os.chdir(cwd)
+    os.environ.clear()
+    os.environ.update(env)
+    for fd, path in ((1, out), (2, err)):
+        file = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC)
+        os.dup2(file, fd)
+        os.close(file)
+    sys.stdout, sys.stderr = open(1, "w", closefd=False), open(2, "w", buffering=1, closefd=False)
+    sys.argv = ["-c"]
+    exec(compile(code, "<string>", "exec"), {"__name__": "__main__"})
+
+
 def run_killed_at(
     code: str,
     *,
@@ -50,15 +95,13 @@ def run_killed_at(
     env: dict[str, str] | None = None,
     timeout_s: float = 120,
 ) -> subprocess.CompletedProcess:
-    """Run ``python -c code``; its n-th ``call`` (1-based) SIGKILLs it ``when`` ("before"
+    """Run ``code`` (:func:`run_python`); its n-th ``call`` (1-based) SIGKILLs it ``when`` ("before"
     or "after" the call takes effect). ``returncode`` is -9 where the kill happened."""
     if when not in ("before", "after"):
         raise ValueError(f"when must be 'before' or 'after', got {when!r}")
     name = call.removeprefix("os.")
     fault_env = dict(os.environ if env is None else env, UMVS_FAULT_CALL=name, UMVS_FAULT_N=str(n), UMVS_FAULT_WHEN=when)
-    return subprocess.run(
-        [sys.executable, "-c", _PRELUDE + code], cwd=cwd, env=fault_env, capture_output=True, text=True, timeout=timeout_s
-    )
+    return run_python(_PRELUDE + code, cwd=cwd, env=fault_env, timeout_s=timeout_s)
 
 
 def count_calls(code: str, *, call: str = "os.replace", cwd: str | os.PathLike | None = None, env: dict[str, str] | None = None) -> int:

@@ -11,8 +11,6 @@ import collections
 import logging
 import os
 import shutil
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -20,6 +18,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 import torch
+from faults import run_python
 from test_labelset import flip_64_bytes, without_sha256
 from torch.utils.data import DataLoader
 
@@ -240,7 +239,7 @@ def test_killed_job_resumes_with_every_view_once_and_identical_content(ray_sessi
         "print('not reached')\n"
     )
     env = {**os.environ, **ray_instance.private_env()}  # the session's Ray is private: its token
-    killed = subprocess.run([sys.executable, "-c", script], cwd=REPO, env=env, capture_output=True, text=True, timeout=180)
+    killed = run_python(script, cwd=REPO, env=env, timeout_s=180)
     assert killed.returncode == CRASH_EXIT_CODE, killed.stderr[-4000:]
     assert "not reached" not in killed.stdout
     first = labelset.read_manifest(out)

@@ -9,14 +9,13 @@ from __future__ import annotations
 import json
 import logging
 import subprocess
-import sys
 import textwrap
 from pathlib import Path
 from types import SimpleNamespace
 
 import pytest
 import torch
-from faults import count_calls, run_killed_at
+from faults import count_calls, run_killed_at, run_python
 
 from umvs.errors import DatasetFormatError
 from umvs.train.checkpoint import (
@@ -58,7 +57,7 @@ def training_code(data: Path, storage: Path, name: str) -> str:
 
 
 def run_to_end(code: str) -> subprocess.CompletedProcess:
-    done = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    done = run_python(code, cwd=ROOT)
     assert done.returncode == 0, done.stderr[-4000:]
     return done
 
@@ -248,7 +247,7 @@ def stage_code(data: Path, out: Path, crash_at_step: int | None) -> str:
 @pytest.mark.slow  # training subprocesses
 def test_a_stopped_stage_resumes_on_the_next_pipeline_run(micro_data, tmp_path):
     code = stage_code(micro_data, tmp_path, crash_at_step=1)  # exits at epoch 1's first step, once
-    crashed = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    crashed = run_python(code, cwd=ROOT)
     assert crashed.returncode == 1, crashed.stderr[-4000:]
     (first,) = checkpoint_folders(tmp_path / "runs" / "resume-supervised")
     committed = (first / CHECKPOINT_FILE).stat().st_ino
