@@ -53,7 +53,8 @@ def pytest_collection_modifyitems(config, items):
 
     Each test is put in the first of :data:`GROUPS` it has the marker of (an
     ``xdist_group``: one worker starts that fixture once), and the groups' tests run
-    first, so that the longest group starts at once."""
+    first, so that the longest group starts at once; within a group a test marked
+    ``beside_chain`` runs first, so that the session's chain is built while it runs."""
     for item in items:
         module = item.path.name
         fixtures = getattr(item, "fixturenames", ())
@@ -68,7 +69,7 @@ def pytest_collection_modifyitems(config, items):
     for item in items:
         if group(item) < len(GROUPS):
             item.add_marker(pytest.mark.xdist_group(GROUPS[group(item)]))
-    items.sort(key=group)  # stable: each group keeps its order
+    items.sort(key=lambda item: (group(item), item.get_closest_marker("beside_chain") is None))  # stable otherwise
 
 
 @pytest.fixture(scope="session")
@@ -141,6 +142,22 @@ def chain(cluster, tmp_path_factory):
     outcome = json.loads((root / "pipeline" / "pipeline.json").read_text())
     times = {"started_at": started_at, "finished_at": time.time(), "nodes": nodes}
     return {**outcome, **times, "table": final_table(outcome), "root": root, "printed": log.getvalue(), "job": job}
+
+
+@pytest.fixture(scope="session")
+def pretrained(ray_session, chain, micro_data, tmp_path_factory):
+    """A micro pre-training on the session's Ray with flows from the chain's RGB2Flow
+    computed on the fly (no cache), 2 epochs x 3 steps on 2 workers: ``(config, result,
+    folder)``. The uninterrupted run that the resumed run and the run through node loss
+    end equal to (``test_train.tiny_config`` names the settings)."""
+    from test_train import tiny_config
+
+    from umvs.train.trainer import train
+
+    folder = tmp_path_factory.mktemp("pretrain")
+    flow = chain["steps"]["flow"]["checkpoint"]
+    config = tiny_config(micro_data, folder, "pretrain", "pre0", loss={"use_flow_depth": True}, flow_checkpoint=flow)
+    return config, train(config), folder
 
 
 @pytest.fixture(scope="session")

@@ -32,9 +32,10 @@ REPO = Path(__file__).resolve().parents[1]
 T = 32
 #: Seconds the node stays dead before it is started again.
 DEAD_S = 3.0
-#: The training killed: epochs of a micro pre-training (3 steps each, L_fc off), and
-#: the worker-group restarts it may use.
-TRAIN_EPOCHS, TRAIN_MAX_FAILURES = 2, 3
+#: The training killed: the session's ``pretrained`` run (2 epochs of 3 steps of a micro
+#: pre-training, L_fc with on-the-fly flows) on the cluster, and the worker-group
+#: restarts it may use.
+TRAIN_MAX_FAILURES = 3
 #: A driver that trains one run on the cluster and prints its outcome as JSON.
 TRAIN_DRIVER = """
 import json, os, sys
@@ -42,8 +43,8 @@ from pathlib import Path
 sys.path.insert(0, {tests!r})
 from test_train import tiny_config
 from umvs.train.trainer import train
-config = tiny_config(Path({data!r}), Path({tmp!r}), "pretrain", {name!r}, schedule={{"epochs": {epochs}}},
-                     runtime={{"max_failures": {max_failures}}}, loss={{"use_flow_depth": False}})
+config = tiny_config(Path({data!r}), Path({tmp!r}), "pretrain", {name!r}, runtime={{"max_failures": {max_failures}}},
+                     loss={{"use_flow_depth": True}}, flow_checkpoint={flow!r})
 result = train(config, address=os.environ["RAY_ADDRESS"])
 print("OUTCOME", json.dumps({{"checkpoint": str(result.checkpoint / "checkpoint.pt"), "epoch": result.metrics["epoch"],
                               "placement": result.metrics["placement"]}}))
@@ -51,7 +52,7 @@ print("OUTCOME", json.dumps({{"checkpoint": str(result.checkpoint / "checkpoint.
 
 
 @pytest.mark.slow
-def test_labelling_survives_the_loss_of_the_worker_node(cluster, ray_session, micro_data, tmp_path):
+def test_labelling_survives_the_loss_of_the_worker_node(cluster, micro_data, tmp_path):
     checkpoint = mvsnet_checkpoint(tmp_path / "checkpoint", seed=1)
     data = micro_data / "test"
     out = tmp_path / "labels"
@@ -70,7 +71,8 @@ def test_labelling_survives_the_loss_of_the_worker_node(cluster, ray_session, mi
     assert sorted(pairs.values()) == [1] * 10  # every (scene, view) exactly once
     assert not (out / STAGING_DIR).exists()
 
-    reference = run_label_job(checkpoint, data, tmp_path / "reference", LabelJobConfig(T=T, workers=2), progress=False)
+    # the same job uninterrupted, in this process (the same bytes as on actors: test_labeling)
+    reference = run_label_job(checkpoint, data, tmp_path / "reference", LabelJobConfig(T=T, workers=0), progress=False)
     ours = labelset.read_manifest(out)
     assert ours["label_set_id"] == reference.label_set_id and ours["content_checksum"] == reference.manifest["content_checksum"]
     for scene in reference.manifest["scenes"]:
@@ -101,7 +103,7 @@ def _kill_the_worker_node_during(cluster, driver: subprocess.Popen, done: Callab
     return printed, killed, done_at_kill, time.monotonic() - killed_at
 
 
-def _train_on_the_cluster(cluster, micro_data, tmp_path, name: str) -> subprocess.Popen:
+def _train_on_the_cluster(cluster, micro_data, tmp_path, name: str, flow_checkpoint: str) -> subprocess.Popen:
     script = tmp_path / f"train_{name}.py"
     script.write_text(
         TRAIN_DRIVER.format(
@@ -109,8 +111,8 @@ def _train_on_the_cluster(cluster, micro_data, tmp_path, name: str) -> subproces
             data=str(micro_data),
             tmp=str(tmp_path),
             name=name,
-            epochs=TRAIN_EPOCHS,
             max_failures=TRAIN_MAX_FAILURES,
+            flow=flow_checkpoint,
         )
     )
     env = {**cluster.driver_env(), "RAY_ADDRESS": cluster.address}
@@ -122,24 +124,24 @@ def _outcome(printed: str) -> dict:
 
 
 @pytest.mark.slow
-def test_training_survives_the_loss_of_the_worker_node(cluster, micro_data, tmp_path):
+def test_training_survives_the_loss_of_the_worker_node(cluster, pretrained, micro_data, tmp_path):
     """Two Ray Train workers, one per node; the worker node dies once the first epoch's
     checkpoint is committed and is back after :data:`DEAD_S`. The run ends every epoch
-    with the weights, optimizer and scheduler of the same run never interrupted."""
+    with the weights, optimizer and scheduler of the same run never interrupted (the
+    session's ``pretrained``, on the session's Ray)."""
+    config, whole, _ = pretrained
+    epochs = config.schedule.epochs
     runs = tmp_path / "runs"
-    driver = _train_on_the_cluster(cluster, micro_data, tmp_path, "killed")
+    driver = _train_on_the_cluster(cluster, micro_data, tmp_path, "killed", config.flow_checkpoint)
     printed, killed, committed_at_kill, recovery_s = _kill_the_worker_node_during(
         cluster, driver, lambda: len(checkpoint_folders(runs / "killed"))
     )
-    assert killed and committed_at_kill < TRAIN_EPOCHS, (killed, committed_at_kill)  # epochs were left at the kill
+    assert killed and committed_at_kill < epochs, (killed, committed_at_kill)  # epochs were left at the kill
     outcome = _outcome(printed)
-    assert outcome["epoch"] == TRAIN_EPOCHS - 1
+    assert outcome["epoch"] == epochs - 1
     assert len({w["node_id"] for w in outcome["placement"]}) == 2  # the restarted group spans both nodes again
 
-    reference = _train_on_the_cluster(cluster, micro_data, tmp_path, "whole")
-    printed_reference, _ = reference.communicate(timeout=600)
-    assert reference.returncode == 0, printed_reference[-4000:]
-    a, b = load_checkpoint(_outcome(printed_reference)["checkpoint"]), load_checkpoint(outcome["checkpoint"])
+    a, b = load_checkpoint(whole.checkpoint), load_checkpoint(outcome["checkpoint"])
     for key in a["model"]:
         assert torch.equal(a["model"][key], b["model"][key]), key
     assert a["optimizer"]["state"][0]["step"] == b["optimizer"]["state"][0]["step"] and a["scheduler"] == b["scheduler"]

@@ -27,6 +27,7 @@ REPO = Path(__file__).resolve().parents[1]
 
 @pytest.mark.cluster  # asks for the session's chain at run time, which the markers can't see
 @pytest.mark.ray
+@pytest.mark.beside_chain
 def test_a_local_training_beside_the_cluster_chain_and_the_chain_both_finish(request, micro_data, tmp_path):
     """A Ray Train stage on a private local Ray runs while the session's chain runs on
     the two-node cluster (and the test process holds a third instance): none of them

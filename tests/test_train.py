@@ -60,17 +60,6 @@ def test_flow_and_supervised_stages_on_two_workers(chain):
         assert any(k.startswith(weights) for k in state["model"]), (name, sorted(state["model"])[:3])
 
 
-@pytest.fixture(scope="module")
-def pretrained(chain, micro_data, tmp_path_factory):
-    """Pre-training with flows from the chain's RGB2Flow computed on the fly (no cache),
-    2 epochs x 3 steps on 2 workers: the uninterrupted run the resume test matches."""
-    tmp = tmp_path_factory.mktemp("pretrain")
-    config = tiny_config(
-        micro_data, tmp, "pretrain", "pre0", loss={"use_flow_depth": True}, flow_checkpoint=chain["steps"]["flow"]["checkpoint"]
-    )
-    return config, train(config), tmp
-
-
 def test_pretrain_with_on_the_fly_flows_and_mlflow(pretrained):
     config, result, _ = pretrained
     assert result.metrics["ddp/params_in_sync"] == 1.0
