@@ -16,6 +16,7 @@ import logging
 import sys
 import time
 from collections import defaultdict
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -46,32 +47,70 @@ from umvs.train.config import TrainConfig
 from umvs.train.loading import load_model
 from umvs.train.ray_instance import placement
 from umvs.train.stages import GT_SCALE, make_task, to_device
-from umvs.train.tracking import MLflowTracker, closing_run, open_run
+from umvs.train.tracking import MLflowTracker, close_run, closing_run, open_run
 
 log = logging.getLogger(__name__)
 
 
 def run(pipeline: PipelineConfig, models: dict[str, str], *, parent_run_id: str | None = None, address: str | None = None) -> dict:
-    """Evaluate every ``name -> checkpoint`` and return ``name -> metrics``."""
-    results = {}
-    for name, checkpoint in models.items():
-        results[name] = evaluate_model(pipeline, name, checkpoint, parent_run_id=parent_run_id, address=address)
+    """Evaluate every ``name -> checkpoint`` and return ``name -> metrics`` (with
+    ``placement``: where each task ran, and ``figures``). Each model is one MLflow run.
+
+    Every model is loaded here first (a bad checkpoint fails before any task starts);
+    then the prediction tasks of all models run (one per model and scan, with the
+    ``evaluate`` step's CPUs and GPUs), then their fusion tasks (one per model and scan,
+    CPUs only); the driver schedules, collects and logs. Two rounds of tasks, not two
+    per model: Ray gives a CPU task no worker that ran a GPU task, so each round starts
+    its workers afresh."""
+    uri = tracking_uri(pipeline)
+    resources = pipeline.resources_for("evaluate")
+    evaluations: list[_Evaluation] = []
+    closed: set[str] = set()
+    try:
+        for name, checkpoint in models.items():
+            evaluations.append(_prepare(pipeline, name, checkpoint, parent_run_id))
+        calls = [call for evaluation in evaluations for call in evaluation.predict_calls]
+        predicted = iter(run_calls(predict_scan, calls, resources, what="predict", field="resources.evaluate", address=address))
+        calls = [call for evaluation in evaluations for call in _fuse_calls(pipeline, evaluation)]
+        cpu_only = Resources(workers=resources.workers, gpus=0.0, cpus=resources.cpus)
+        fused = iter(run_calls(fuse_scan, calls, cpu_only, what="fuse", field="resources.evaluate", address=address))
+        results = {}
+        for evaluation in evaluations:
+            count = len(evaluation.scans)
+            closed.add(evaluation.run_id)
+            with closing_run(uri, evaluation.run_id):
+                mine = [next(predicted) for _ in range(count)], [next(fused) for _ in range(count)]
+                results[evaluation.name] = _finish(pipeline, evaluation, *mine)
+    except BaseException as exc:
+        status = "KILLED" if isinstance(exc, KeyboardInterrupt) else "FAILED"
+        for evaluation in evaluations:
+            if evaluation.run_id not in closed:
+                close_run(uri, evaluation.run_id, status)
+        raise
     record(pipeline, "evaluate", results)
     return results
 
 
-def evaluate_model(
-    pipeline: PipelineConfig, name: str, checkpoint: str, *, parent_run_id: str | None = None, address: str | None = None
-) -> dict:
-    """Predict, score, fuse and evaluate one model; returns its metrics, with
-    ``placement`` (where each task ran). Prediction with MC sampling is one task per
-    scan with the ``evaluate`` step's CPUs and GPUs; fusion and the DTU metric one
-    task per scan with its CPUs; the driver only schedules, collects and logs."""
-    started = time.perf_counter()
+@dataclass
+class _Evaluation:
+    """One model's evaluation under way: its open MLflow run, its scans and where its
+    predictions and figures go, and its prediction tasks' arguments."""
+
+    name: str
+    run_id: str
+    scans: list[str]
+    predictions: Path
+    figures: Path
+    predict_calls: list[dict]
+
+
+def _prepare(pipeline: PipelineConfig, name: str, checkpoint: str, parent_run_id: str | None) -> _Evaluation:
+    """Load model ``name`` (a bad checkpoint fails here), choose its test views and
+    open its run. View ``i`` of the whole test set is MC-seeded ``i``."""
     paths = data_paths(pipeline)
     settings = pipeline.evaluate
     uri = tracking_uri(pipeline)
-    loaded = load_model(checkpoint, tracking_uri=uri)  # here too: a bad checkpoint fails before any task starts
+    loaded = load_model(checkpoint, tracking_uri=uri)
     train_config = network_train_config(loaded)
     # the model's data settings (hypotheses, sizes), the pipeline's evaluation scans
     scans = stage_config(pipeline, "pretrain").data.test
@@ -89,8 +128,7 @@ def evaluate_model(
         dataset_config = replace(dataset_config, scans=settings.scans)
     dataset = build_dataset(dataset_config)
     predictions = out_paths(pipeline).predictions(name)
-    figures = figures_dir(pipeline, name)
-    first_items: dict[str, int] = {}  # MC seeds: the view's index in the whole test set
+    first_items: dict[str, int] = {}
     for index, item in enumerate(dataset.items):
         first_items.setdefault(item.scene, index)
     run_id = open_run(
@@ -102,48 +140,51 @@ def evaluate_model(
         tags={"umvs.evaluated_model": name},
         parent_run_id=parent_run_id,
     )
-    tracker = MLflowTracker(uri, run_id)
-    resources = pipeline.resources_for("evaluate")
-    with closing_run(uri, run_id):
-        predict_calls = [
-            {
-                "checkpoint": checkpoint,
-                "tracking_uri": uri,
-                "dataset": to_dict(replace(dataset_config, scans=[scan], scan_list=None)),
-                "predictions": str(predictions),
-                "mc_samples": settings.mc_samples,
-                "gpus": resources.gpus,
-                "panel": index == 0,
-                "first_seed": first_items[scan],
-            }
-            for index, scan in enumerate(dataset.scans)
-        ]
-        per_scan = run_calls(predict_scan, predict_calls, resources, what=f"predict {name}", field="resources.evaluate", address=address)
-        scored = pool_scores(per_scan)
-        saved: dict = {"panels": [], "sparsification": None}
-        for scan_result in per_scan:
-            if scan_result["panel"] is not None:
-                saved["panels"].append(str(save_png(figures / Path(scan_result["panel_name"]).name, scan_result["panel"])))
-                tracker.log_image(scan_result["panel"], key=f"depth_panel/{Path(scan_result['panel_name']).stem}", step=0)
-        metrics = summarise_depth(scored)
-        fused = fuse_and_score(pipeline, dataset.scans, predictions, paths, tracker, resources, address=address, figures=figures)
-        metrics.update(fused["metrics"])
-        if scored["errors"] and settings.mc_samples:
-            curve = sparsification(np.concatenate(scored["errors"]), np.concatenate(scored["uncertainty"]))
-            metrics["ause"] = float(curve["ause"])
-            plot = plot_sparsification(
-                {f"{name}: U (Eq. 10)": curve}, figures / f"sparsification_{name}.png", title=f"Sparsification, {name}"
-            )
-            tracker.log_artifact(plot, "plots")
-            saved["sparsification"] = str(plot)
-        metrics["seconds"] = round(time.perf_counter() - started, 1)
-        where = {"predict": [r["placement"] for r in per_scan], "fuse": fused["placement"]}
-        tracker.log_metrics({k: v for k, v in metrics.items() if isinstance(v, (int, float))}, step=0)
-        tracker.log_dict(metrics, "metrics.json")
-        tracker.log_dict(where, "placement.json")
-    metrics["run_id"] = run_id
+    gpus = pipeline.resources_for("evaluate").gpus
+    calls = [
+        {
+            "checkpoint": checkpoint,
+            "tracking_uri": uri,
+            "dataset": to_dict(replace(dataset_config, scans=[scan], scan_list=None)),
+            "predictions": str(predictions),
+            "mc_samples": settings.mc_samples,
+            "gpus": gpus,
+            "panel": index == 0,
+            "first_seed": first_items[scan],
+        }
+        for index, scan in enumerate(dataset.scans)
+    ]
+    return _Evaluation(name, run_id, list(dataset.scans), predictions, figures_dir(pipeline, name), calls)
+
+
+def _finish(pipeline: PipelineConfig, evaluation: _Evaluation, per_scan: list[dict], fused: list[dict]) -> dict:
+    """Score one model from its tasks' results, log them to its run and return its
+    metrics with ``placement`` and ``figures``."""
+    name, figures = evaluation.name, evaluation.figures
+    tracker = MLflowTracker(tracking_uri(pipeline), evaluation.run_id)
+    scored = pool_scores(per_scan)
+    saved: dict = {"panels": [], "sparsification": None}
+    for scan_result in per_scan:
+        if scan_result["panel"] is not None:
+            saved["panels"].append(str(save_png(figures / Path(scan_result["panel_name"]).name, scan_result["panel"])))
+            tracker.log_image(scan_result["panel"], key=f"depth_panel/{Path(scan_result['panel_name']).stem}", step=0)
+    metrics = summarise_depth(scored)
+    clouds = _log_fused(evaluation.scans, fused, tracker)
+    metrics.update(clouds["metrics"])
+    if scored["errors"] and pipeline.evaluate.mc_samples:
+        curve = sparsification(np.concatenate(scored["errors"]), np.concatenate(scored["uncertainty"]))
+        metrics["ause"] = float(curve["ause"])
+        plot = plot_sparsification({f"{name}: U (Eq. 10)": curve}, figures / f"sparsification_{name}.png", title=f"Sparsification, {name}")
+        tracker.log_artifact(plot, "plots")
+        saved["sparsification"] = str(plot)
+    metrics["task_seconds"] = round(sum(result["seconds"] for result in per_scan + fused), 1)  # its tasks' own time
+    where = {"predict": [r["placement"] for r in per_scan], "fuse": [r["placement"] for r in fused]}
+    tracker.log_metrics({k: v for k, v in metrics.items() if isinstance(v, (int, float))}, step=0)
+    tracker.log_dict(metrics, "metrics.json")
+    tracker.log_dict(where, "placement.json")
+    metrics["run_id"] = evaluation.run_id
     print(f"[evaluate] {name}: " + ", ".join(f"{k} {v:.4g}" for k, v in metrics.items() if isinstance(v, float)), flush=True)
-    return {**metrics, "placement": where, "figures": {**saved, "previews": fused["previews"], "error_clouds": fused["error_clouds"]}}
+    return {**metrics, "placement": where, "figures": {**saved, "previews": clouds["previews"], "error_clouds": clouds["error_clouds"]}}
 
 
 def figures_dir(pipeline: PipelineConfig, name: str) -> Path:
@@ -159,6 +200,7 @@ def predict_scan(
     prediction layout; returns the per-view depth errors, the pooled (error, U)
     pairs, the first view's depth panel (``panel``), and ``placement``. View ``i``'s
     MC-Dropout passes are seeded ``first_seed + i``."""
+    started = time.perf_counter()
     device = worker_device(gpus, "an evaluation task")
     loaded = load_model(checkpoint, tracking_uri=tracking_uri)
     model = loaded.model.to(device).eval()
@@ -197,6 +239,7 @@ def predict_scan(
                 sigma = uncertainty.sqrt().numpy() if uncertainty is not None else None
                 scored["panel"] = depth_panel(reference, depth.numpy(), gt.numpy(), sigma, mask.numpy())
                 scored["panel_name"] = f"images/{scene}_{view:04d}.png"
+    scored["seconds"] = time.perf_counter() - started
     return dict(scored)
 
 
@@ -226,35 +269,27 @@ def summarise_depth(scored: dict) -> dict:
     return metrics
 
 
-def fuse_and_score(
-    pipeline: PipelineConfig,
-    scans,
-    predictions: Path,
-    paths,
-    tracker,
-    resources: Resources,
-    *,
-    address: str | None = None,
-    figures: Path,
-) -> dict:
-    """Fuse every scan into a PLY, score it where DTU's evaluation files exist and
-    render its preview: one task per scan with the ``evaluate`` step's CPUs. Returns
-    ``metrics``, ``placement``, ``previews`` (scan -> PNG) and ``error_clouds``
-    (scan -> its two PLYs)."""
-    cpu_only = Resources(workers=resources.workers, gpus=0.0, cpus=resources.cpus)
-    calls = [
+def _fuse_calls(pipeline: PipelineConfig, evaluation: _Evaluation) -> list[dict]:
+    """The arguments of :func:`fuse_scan` for each of one model's scans."""
+    paths = data_paths(pipeline)
+    return [
         {
             "test_root": str(paths.test_root),
             "scan": scan,
-            "predictions": str(predictions),
+            "predictions": str(evaluation.predictions),
             "fusion": to_dict(pipeline.evaluate.fusion),
             "eval_root": None if paths.eval_root is None else str(paths.eval_root),
             "dtu": to_dict(pipeline.evaluate.dtu),
-            "figures": str(figures),
+            "figures": str(evaluation.figures),
         }
-        for scan in scans
+        for scan in evaluation.scans
     ]
-    fused = run_calls(fuse_scan, calls, cpu_only, what="fuse", field="resources.evaluate", address=address)
+
+
+def _log_fused(scans: list[str], fused: list[dict], tracker) -> dict:
+    """Log one model's fused clouds, error clouds and previews (:func:`fuse_scan`'s
+    results, in ``scans``' order); returns ``metrics`` (pooled over the scans),
+    ``previews`` (scan -> PNG) and ``error_clouds`` (scan -> its two PLYs)."""
     per_scan = defaultdict(list)
     previews, error_clouds = {}, {}
     for scan, result in zip(scans, fused):
@@ -277,13 +312,14 @@ def fuse_and_score(
     for key in ("accuracy", "completeness", "overall"):
         if per_scan[key]:
             metrics[f"cloud/{key}"] = float(np.nanmean(per_scan[key]))
-    return {"metrics": metrics, "placement": [result["placement"] for result in fused], "previews": previews, "error_clouds": error_clouds}
+    return {"metrics": metrics, "previews": previews, "error_clouds": error_clouds}
 
 
 def fuse_scan(test_root: str, scan: str, predictions: str, fusion: dict, eval_root: str | None, dtu: dict, figures: str) -> dict:
     """One task: fuse one scan's predictions into its PLY, then DTU's accuracy /
     completeness / overall and error clouds where ``eval_root`` has the scan's files,
     then the preview PNG of the cloud (and its error clouds) in ``figures``."""
+    started = time.perf_counter()
     fused = fuse_scene(Path(test_root), scan, Path(predictions), from_dict(FusionConfig, fusion))
     result = {
         "num_points": fused["num_points"],
@@ -293,8 +329,10 @@ def fuse_scan(test_root: str, scan: str, predictions: str, fusion: dict, eval_ro
         "preview": None,
         "error_clouds": [],
         "placement": placement("cpu"),  # fusion, scoring and previews: numpy and open3d on the CPU
+        "seconds": 0.0,
     }
     if not fused["num_points"]:
+        result["seconds"] = time.perf_counter() - started
         return result
     dtu_config = from_dict(DTUMetricConfig, dtu)
     if eval_root is not None:
@@ -314,6 +352,7 @@ def fuse_scan(test_root: str, scan: str, predictions: str, fusion: dict, eval_ro
     world_to_cams = [read_cam(layout.cam(scan, view)).world_to_cam for view in layout.views(scan)]
     hints = hints_from_cameras(np.stack(world_to_cams), fused["points"]) if world_to_cams else {}
     result["preview"] = str(write_preview(Path(figures) / "previews" / f"{scan}.png", clouds, **hints))
+    result["seconds"] = time.perf_counter() - started
     return result
 
 

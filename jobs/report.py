@@ -89,7 +89,7 @@ def build_report(
 
     Args:
         table: the final table as printed.
-        evaluation: ``model -> metrics`` (:func:`jobs.evaluate.evaluate_model`'s, with
+        evaluation: ``model -> metrics`` (:func:`jobs.evaluate.run`'s, with
             ``figures``: ``panels``, ``sparsification``, ``previews``, ``error_clouds``).
         labels: ``model -> row label`` of the final table.
         root: the folder the report is written to (links are relative to it).
