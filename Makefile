@@ -16,11 +16,10 @@ setup: $(VENV)/.installed
 demo: $(VENV)/.installed
 	$(VENV)/bin/umvs demo
 
-#: pytest-xdist workers of `make test` (0: one process). On this project's 2-core
-#: machine two workers were slower than one process (the tests are CPU-bound); on a
-#: bigger machine `make test TEST_WORKERS=4` runs the cluster and Ray groups beside
-#: the rest.
-TEST_WORKERS ?= 0
+#: pytest-xdist workers of `make test` (0: one process). Two: the cluster group (the
+#: session's two-node cluster and its chain) on one, the session's Ray and the rest on
+#: the other; `make test TEST_WORKERS=0` runs everything in this process.
+TEST_WORKERS ?= 2
 
 test: $(VENV)/.installed
 	$(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadgroup umvs jobs cluster labeling tests
