@@ -31,9 +31,10 @@ def chain_placements(chain) -> dict[str, tuple[list[dict], dict]]:
     found = {stage: (steps[stage]["placement"], ASKED) for stage in ("flow", "pretrain", "posttrain", "supervised") if stage in steps}
     found["flow_cache"] = (steps["flow"]["flow_cache_placement"], ASKED)
     found["label"] = (steps["label"]["placement"], ASKED)
-    for model, metrics in chain["evaluation"].items():
-        found[f"evaluate {model}: predict"] = (metrics["placement"]["predict"], ASKED)
-        found[f"evaluate {model}: fuse"] = (metrics["placement"]["fuse"], ASKED_CPU_ONLY)
+    # evaluation: one round of prediction tasks for all models, then one of fusion tasks
+    evaluated = chain["evaluation"].values()
+    found["evaluate: predict"] = ([r for metrics in evaluated for r in metrics["placement"]["predict"]], ASKED)
+    found["evaluate: fuse"] = ([r for metrics in evaluated for r in metrics["placement"]["fuse"]], ASKED_CPU_ONLY)
     return found
 
 

@@ -222,7 +222,8 @@ def test_the_pipeline_log_shows_tagged_progress_and_no_redraws(chain):
     epochs = [line for line in printed.splitlines() if "[pretrain rank 0] pretrain epoch " in line]
     assert epochs and all("loss" in line and "samples/s" in line for line in epochs), printed[-3000:]
     assert not any("[pretrain rank 1]" in line and "epoch" in line for line in printed.splitlines()), "only rank 0 shows progress"
-    assert "label scenes: 2/2 scene (100%)" in printed and "fuse: 2/2 scene (100%)" in printed, "the driver's own progress"
+    # the driver's own progress: 2 scenes, and fusion of 3 models x 2 scans in one round
+    assert "label scenes: 2/2 scene (100%)" in printed and "fuse: 6/6 scene (100%)" in printed, "the driver's own progress"
     silenced = ("PreemptionWatcher", "Failed to query Ray Train Controller actor state", "Found multiple active Ray instances")
     for noise in (*silenced, "Progress bars disabled"):
         assert noise not in printed
