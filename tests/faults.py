@@ -5,8 +5,8 @@ through :func:`run_killed_at` is SIGKILLed at the n-th one, just before or just 
 it takes effect, which is where a crash can leave a half-committed state.
 
 The killed jobs run as processes of their own, forked by :func:`run_python` from a
-server that has imported torch and the training code once (``python -c`` pays ~4 s of
-imports per run on the project's 2-core machine).
+server that has imported torch and the training code once, not imported again by a
+fresh ``python -c`` for every run.
 """
 
 from __future__ import annotations
