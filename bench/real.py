@@ -125,7 +125,7 @@ def run_set(name: str, folder: Path, args) -> dict:
             ellipsoid=imported.get("ellipsoid"),
             coverage_scale=depth_scale,
         )
-        models[model] = {**scores, "coverage_scale": depth_scale, "evaluate_seconds": metrics.get("seconds")}
+        models[model] = {**scores, "coverage_scale": depth_scale, "evaluate_task_seconds": metrics["task_seconds"]}
     return {
         "scene": scene,
         "num_views": imported["num_views"],
