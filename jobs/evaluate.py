@@ -12,6 +12,7 @@ clouds as PLY; the report (:mod:`jobs.report`) shows them.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import sys
 import time
@@ -47,7 +48,7 @@ from umvs.train.config import TrainConfig
 from umvs.train.loading import load_model
 from umvs.train.ray_instance import placement
 from umvs.train.stages import GT_SCALE, make_task, to_device
-from umvs.train.tracking import MLflowTracker, close_run, closing_run, open_run
+from umvs.train.tracking import MLflowTracker, closing_run, open_run
 
 log = logging.getLogger(__name__)
 
@@ -64,29 +65,25 @@ def run(pipeline: PipelineConfig, models: dict[str, str], *, parent_run_id: str 
     its workers afresh."""
     uri = tracking_uri(pipeline)
     resources = pipeline.resources_for("evaluate")
-    evaluations: list[_Evaluation] = []
-    closed: set[str] = set()
-    try:
+    evaluations: list[tuple[_Evaluation, contextlib.ExitStack]] = []
+    with contextlib.ExitStack() as unfinished:  # a failure ends each run not yet logged FAILED (KILLED)
         for name, checkpoint in models.items():
-            evaluations.append(_prepare(pipeline, name, checkpoint, parent_run_id))
-        calls = [call for evaluation in evaluations for call in evaluation.predict_calls]
+            evaluation = _prepare(pipeline, name, checkpoint, parent_run_id)
+            ending = contextlib.ExitStack()
+            ending.enter_context(closing_run(uri, evaluation.run_id))
+            unfinished.push(ending)
+            evaluations.append((evaluation, ending))
+        calls = [call for evaluation, _ in evaluations for call in evaluation.predict_calls]
         predicted = iter(run_calls(predict_scan, calls, resources, what="predict", field="resources.evaluate", address=address))
-        calls = [call for evaluation in evaluations for call in _fuse_calls(pipeline, evaluation)]
+        calls = [call for evaluation, _ in evaluations for call in _fuse_calls(pipeline, evaluation)]
         cpu_only = Resources(workers=resources.workers, gpus=0.0, cpus=resources.cpus)
         fused = iter(run_calls(fuse_scan, calls, cpu_only, what="fuse", field="resources.evaluate", address=address))
         results = {}
-        for evaluation in evaluations:
+        for evaluation, ending in evaluations:
             count = len(evaluation.scans)
-            closed.add(evaluation.run_id)
-            with closing_run(uri, evaluation.run_id):
+            with ending:  # the run ends once its results are logged
                 mine = [next(predicted) for _ in range(count)], [next(fused) for _ in range(count)]
                 results[evaluation.name] = _finish(pipeline, evaluation, *mine)
-    except BaseException as exc:
-        status = "KILLED" if isinstance(exc, KeyboardInterrupt) else "FAILED"
-        for evaluation in evaluations:
-            if evaluation.run_id not in closed:
-                close_run(uri, evaluation.run_id, status)
-        raise
     record(pipeline, "evaluate", results)
     return results
 
@@ -329,7 +326,6 @@ def fuse_scan(test_root: str, scan: str, predictions: str, fusion: dict, eval_ro
         "preview": None,
         "error_clouds": [],
         "placement": placement("cpu"),  # fusion, scoring and previews: numpy and open3d on the CPU
-        "seconds": 0.0,
     }
     if not fused["num_points"]:
         result["seconds"] = time.perf_counter() - started
