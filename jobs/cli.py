@@ -287,7 +287,12 @@ def _import(args: argparse.Namespace) -> int:
 
 def _demo(args: argparse.Namespace) -> int:
     from jobs import demo
+    from umvs.io import storage
 
+    if storage.is_uri(args.out):
+        raise ConfigError(
+            "--out", "a folder: the demo writes its scenes there (python -m jobs.pipeline --data DIR --out URI writes to a store)", args.out
+        )
     demo.run(out_dir=Path(args.out), preset=args.preset, data=args.data, workers=args.workers, address=args.address, settings=args.set)
     return 0
 

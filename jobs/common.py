@@ -17,6 +17,7 @@ from jobs.config import ALL_SCANS, PipelineConfig, load_pipeline_config, parse_s
 from umvs.config import replace, to_dict
 from umvs.errors import ConfigError, DatasetFormatError, MissingFileError, UMVSError
 from umvs.io import storage
+from umvs.io.flowcache import MANIFEST as FLOW_MANIFEST
 from umvs.io.layouts import DTU_STANDARD_LIGHT, DTUTrainLayout, detect_layout
 from umvs.train.config import TrainConfig, preset
 from umvs.train.tracking import local_tracking_uri
@@ -36,28 +37,34 @@ class DataPaths:
 
 @dataclasses.dataclass(frozen=True)
 class OutPaths:
-    """The output folder's rooms."""
+    """The output folder's rooms: paths, or URIs where ``out`` is one."""
 
-    root: Path
-
-    @property
-    def runs(self) -> Path:
-        return self.root / "runs"
+    root: Path | str
 
     @property
-    def flow_cache(self) -> Path:
-        return self.root / "flow_cache"
+    def runs(self) -> Path | str:
+        return storage.join(self.root, "runs")
 
     @property
-    def labels(self) -> Path:
-        return self.root / "labels"
-
-    def predictions(self, model: str) -> Path:
-        return self.root / "predictions" / model
+    def flow_cache(self) -> Path | str:
+        return storage.join(self.root, "flow_cache")
 
     @property
-    def results(self) -> Path:
-        return self.root / "results.json"
+    def labels(self) -> Path | str:
+        return storage.join(self.root, "labels")
+
+    def predictions(self, model: str) -> Path | str:
+        return storage.join(self.root, "predictions", model)
+
+    def figures(self, model: str | None = None) -> Path | str:
+        return storage.join(self.root, "figures", *([model] if model else []))
+
+    @property
+    def results(self) -> Path | str:
+        return storage.join(self.root, "results.json")
+
+    def file(self, name: str) -> Path | str:
+        return storage.join(self.root, name)
 
 
 def data_paths(pipeline: PipelineConfig) -> DataPaths:
@@ -90,28 +97,34 @@ def fixed_light(paths: DataPaths) -> dict:
 
 
 def out_paths(pipeline: PipelineConfig) -> OutPaths:
-    """The output folder's rooms. ``out`` is a folder: a pipeline's checkpoints, flow
-    cache and predictions are local files (shared storage on a cluster); an object-store
-    URI is refused here, not turned into a local folder named ``s3:``. A label set
-    goes to a URI (``umvs label --out s3://…``), and a stage's checkpoints
-    (``stages.<stage>.runtime.storage``)."""
-    if storage.is_uri(pipeline.out):
-        raise ConfigError(
-            "out",
-            "a folder (shared storage on a cluster); object-store URIs hold label sets (umvs label --out) and checkpoints"
-            " (stages.<stage>.runtime.storage) only so far",
-            pipeline.out,
-        )
-    return OutPaths(Path(pipeline.out).resolve())
+    """The output folder's rooms. ``out`` is a folder (shared storage on a cluster) or
+    a URI of any filesystem pyarrow knows (``s3://bucket/run``): checkpoints, flow
+    cache, label set, predictions, clouds, figures and records all go there."""
+    return OutPaths(storage.absolute(pipeline.out))
 
 
 def tracking_uri(pipeline: PipelineConfig) -> str:
     """The config's ``mlflow_uri``, else the environment's ``MLFLOW_TRACKING_URI`` (on a
     cluster, its tracking server: ``umvs cluster up`` and the cluster manifests set it on
-    every node), else the SQLite store under ``out``."""
+    every node), else the SQLite store under a local ``out``.
+
+    Raises:
+        ConfigError: ``out`` is a URI and no tracking store is named (SQLite needs a
+            local file).
+    """
     import os
 
-    return pipeline.mlflow_uri or os.environ.get("MLFLOW_TRACKING_URI") or local_tracking_uri(out_paths(pipeline).root)
+    given = pipeline.mlflow_uri or os.environ.get("MLFLOW_TRACKING_URI")
+    if given:
+        return given
+    root = out_paths(pipeline).root
+    if storage.is_uri(root):
+        raise ConfigError(
+            "mlflow_uri",
+            f"a tracking URI (a server's http://…, or sqlite:///<local file>) where out is a URI ({root}): the default"
+            " SQLite store needs a local folder; or set MLFLOW_TRACKING_URI",
+        )
+    return local_tracking_uri(root)
 
 
 def run_name(pipeline: PipelineConfig, step: str) -> str:
@@ -185,24 +198,34 @@ def flow_cache_changes(pipeline: PipelineConfig, stage: str) -> dict:
     from jobs.config import uses_flow_depth
 
     cache = out_paths(pipeline).flow_cache
-    if (cache / "manifest.json").is_file():
+    if storage.is_file(storage.join(cache, FLOW_MANIFEST)):
         return {"data": {"flow_cache": str(cache)}}
     if uses_flow_depth(pipeline.stage_configs()[stage]):
         raise MissingFileError(
-            cache / "manifest.json",
+            storage.join(cache, FLOW_MANIFEST),
             f"the flow cache of the flow step for the L_fc of {stage} (or lambda_fc: 0 in the config to train without it)",
         )
     return {}
 
 
-def write_json(path: Path, content: dict) -> Path:
-    from umvs.io.atomic import atomic_write_text
+def write_json(path: Path | str, content: dict) -> Path | str:
+    """``content`` as indented JSON at ``path`` (a file or a URI), atomically."""
+    return storage.write_bytes(path, json.dumps(content, indent=2, sort_keys=True, default=str).encode("utf-8"))
 
-    return atomic_write_text(path, json.dumps(content, indent=2, sort_keys=True, default=str))
 
-
-def read_json(path: Path) -> dict:
-    return json.loads(Path(path).read_text()) if Path(path).is_file() else {}
+def read_json(path: Path | str) -> dict:
+    """The JSON object at ``path`` (a file or a URI); ``{}`` where there is none."""
+    try:
+        raw = storage.read_bytes(path)
+    except FileNotFoundError:
+        return {}
+    try:
+        content = json.loads(raw)
+    except ValueError as exc:
+        raise DatasetFormatError(path, "a JSON object (a step record the pipeline wrote)", found=str(exc)) from None
+    if not isinstance(content, dict):
+        raise DatasetFormatError(path, "a JSON object (a step record the pipeline wrote)", found=type(content).__name__)
+    return content
 
 
 def job_parser(description: str) -> argparse.ArgumentParser:

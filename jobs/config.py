@@ -134,9 +134,11 @@ class PipelineConfig:
     """Everything ``jobs/`` needs.
 
     Attributes:
-        out: shared output folder (runs/, flow_cache/, labels/, predictions/, the local
-            MLflow store): on a cluster, a path every node sees (NFS).
-        mlflow_uri: tracking URI; ``None``: ``$MLFLOW_TRACKING_URI`` (a cluster's tracking server), else ``sqlite:///<out>/mlflow.db``.
+        out: shared output folder (runs/, flow_cache/, labels/, predictions/, figures/,
+            the local MLflow store): on a cluster, a path every node sees (NFS); or a
+            URI (``s3://bucket/run``) where every output but the MLflow store goes.
+        mlflow_uri: tracking URI; ``None``: ``$MLFLOW_TRACKING_URI`` (a cluster's tracking server), else ``sqlite:///<out>/mlflow.db``
+            (a local ``out`` only).
         name: prefix of run names (``<name>-flow``, ``<name>-pretrain``, ...).
         workers, gpus_per_worker, cpus_per_worker: the resources of every step's
             workers, actors and tasks (``workers: 0``: one process, no Ray);

@@ -38,10 +38,11 @@ from umvs.eval.plots import depth_panel, plot_sparsification, save_png
 from umvs.eval.pointcloud import dtu_metrics, error_cloud_paths
 from umvs.eval.preview import hints_from_cameras, write_preview
 from umvs.eval.uncertainty import sparsification
+from umvs.io import storage
 from umvs.io.cams import read_cam
 from umvs.io.layouts import TestLayout, scan_number
 from umvs.io.ply import read_ply
-from umvs.io.predictions import write_depth_predictions
+from umvs.io.predictions import PredictionLayout, write_depth_predictions
 from umvs.models.mc_dropout import mc_sample
 from umvs.models.outputs import at_scale
 from umvs.train.config import TrainConfig
@@ -74,10 +75,13 @@ def run(pipeline: PipelineConfig, models: dict[str, str], *, parent_run_id: str 
             unfinished.push(ending)
             evaluations.append((evaluation, ending))
         calls = [call for evaluation, _ in evaluations for call in evaluation.predict_calls]
-        predicted = iter(run_calls(predict_scan, calls, resources, what="predict", field="resources.evaluate", address=address))
+        targets = [out_paths(pipeline).root]  # predictions and figures: a URI's tasks need the S3 settings
+        predicted = iter(
+            run_calls(predict_scan, calls, resources, what="predict", field="resources.evaluate", address=address, targets=targets)
+        )
         calls = [call for evaluation, _ in evaluations for call in _fuse_calls(pipeline, evaluation)]
         cpu_only = Resources(workers=resources.workers, gpus=0.0, cpus=resources.cpus)
-        fused = iter(run_calls(fuse_scan, calls, cpu_only, what="fuse", field="resources.evaluate", address=address))
+        fused = iter(run_calls(fuse_scan, calls, cpu_only, what="fuse", field="resources.evaluate", address=address, targets=targets))
         results = {}
         for evaluation, ending in evaluations:
             count = len(evaluation.scans)
@@ -96,8 +100,8 @@ class _Evaluation:
     name: str
     run_id: str
     scans: list[str]
-    predictions: Path
-    figures: Path
+    predictions: Path | str  # a URI where the pipeline's out is one
+    figures: Path | str
     predict_calls: list[dict]
 
 
@@ -161,19 +165,22 @@ def _finish(pipeline: PipelineConfig, evaluation: _Evaluation, per_scan: list[di
     tracker = MLflowTracker(tracking_uri(pipeline), evaluation.run_id)
     scored = pool_scores(per_scan)
     saved: dict = {"panels": [], "sparsification": None}
-    for scan_result in per_scan:
-        if scan_result["panel"] is not None:
-            saved["panels"].append(str(save_png(figures / Path(scan_result["panel_name"]).name, scan_result["panel"])))
-            tracker.log_image(scan_result["panel"], key=f"depth_panel/{Path(scan_result['panel_name']).stem}", step=0)
     metrics = summarise_depth(scored)
     clouds = _log_fused(evaluation.scans, fused, tracker)
     metrics.update(clouds["metrics"])
-    if scored["errors"] and pipeline.evaluate.mc_samples:
-        curve = sparsification(np.concatenate(scored["errors"]), np.concatenate(scored["uncertainty"]))
-        metrics["ause"] = float(curve["ause"])
-        plot = plot_sparsification({f"{name}: U (Eq. 10)": curve}, figures / f"sparsification_{name}.png", title=f"Sparsification, {name}")
-        tracker.log_artifact(plot, "plots")
-        saved["sparsification"] = str(plot)
+    with storage.staged(figures) as local:  # published under a URI figures when the block ends
+        for scan_result in per_scan:
+            if scan_result["panel"] is not None:
+                panel = save_png(local / Path(scan_result["panel_name"]).name, scan_result["panel"])
+                saved["panels"].append(str(storage.rebase(panel, local, figures)))
+                tracker.log_image(scan_result["panel"], key=f"depth_panel/{Path(scan_result['panel_name']).stem}", step=0)
+        if scored["errors"] and pipeline.evaluate.mc_samples:
+            curve = sparsification(np.concatenate(scored["errors"]), np.concatenate(scored["uncertainty"]))
+            metrics["ause"] = float(curve["ause"])
+            title = f"Sparsification, {name}"
+            plot = plot_sparsification({f"{name}: U (Eq. 10)": curve}, local / f"sparsification_{name}.png", title=title)
+            tracker.log_artifact(plot, "plots")
+            saved["sparsification"] = str(storage.rebase(plot, local, figures))
     metrics["task_seconds"] = round(sum(result["seconds"] for result in per_scan + fused), 1)  # its tasks' own time
     where = {"predict": [r["placement"] for r in per_scan], "fuse": [r["placement"] for r in fused]}
     tracker.log_metrics({k: v for k, v in metrics.items() if isinstance(v, (int, float))}, step=0)
@@ -184,9 +191,9 @@ def _finish(pipeline: PipelineConfig, evaluation: _Evaluation, per_scan: list[di
     return {**metrics, "placement": where, "figures": {**saved, "previews": clouds["previews"], "error_clouds": clouds["error_clouds"]}}
 
 
-def figures_dir(pipeline: PipelineConfig, name: str) -> Path:
+def figures_dir(pipeline: PipelineConfig, name: str) -> Path | str:
     """Where the figures of model ``name`` go: ``<out>/figures/<name>/``."""
-    return out_paths(pipeline).root / "figures" / name
+    return out_paths(pipeline).figures(name)
 
 
 @torch.no_grad()
@@ -194,9 +201,10 @@ def predict_scan(
     checkpoint: str, tracking_uri: str, dataset: dict, predictions: str, mc_samples: int, gpus: float, panel: bool, first_seed: int
 ) -> dict:
     """One task: depth, confidence and U of every view of one scan, written in the
-    prediction layout; returns the per-view depth errors, the pooled (error, U)
-    pairs, the first view's depth panel (``panel``), and ``placement``. View ``i``'s
-    MC-Dropout passes are seeded ``first_seed + i``."""
+    prediction layout under ``predictions`` (a folder, or a URI: uploaded when the scan
+    is done); returns the per-view depth errors, the pooled (error, U) pairs, the first
+    view's depth panel (``panel``), and ``placement``. View ``i``'s MC-Dropout passes
+    are seeded ``first_seed + i``."""
     started = time.perf_counter()
     device = worker_device(gpus, "an evaluation task")
     loaded = load_model(checkpoint, tracking_uri=tracking_uri)
@@ -205,37 +213,38 @@ def predict_scan(
     scan_set = build_dataset(from_dict(DatasetConfig, dataset))
     scored: dict = defaultdict(list)
     scored.update(panel=None, panel_name=None, placement=placement(device))
-    for index in range(len(scan_set)):
-        sample = scan_set[index]
-        batch = to_device(torch.utils.data.default_collate([sample]), device)
-        out = task.predict(model, batch)
-        depth, confidence = out["depth"][0].float().cpu(), out["confidence"][0].float().cpu()  # at the model's depth_scale
-        uncertainty = None
-        if mc_samples:
-            result = mc_sample(
-                model, batch["images"], batch["K"], batch["world_to_cam"], batch["depth_values"], T=mc_samples, seed=first_seed + index
-            )
-            uncertainty = result.uncertainty[0].float().cpu()
-        scene, view = sample["scene"], int(sample["ref_view"])
-        write_depth_predictions(Path(predictions), scene, view, depth, confidence, uncertainty)
-        if bool(sample.get("has_gt", False)):
-            # scored at the ground truth's resolution (``depth_gt`` is at ¼)
-            at_gt = at_scale({"depth": depth, "uncertainty": uncertainty}, task.depth_scale, GT_SCALE)
-            depth, uncertainty = at_gt["depth"], at_gt["uncertainty"]
-            gt, mask = sample["depth_gt"], sample["mask_gt"] > 0
-            interval = float(sample["depth_values"][1] - sample["depth_values"][0])
-            errors = depth_errors(depth, gt, mask, interval=interval)
-            if errors["count"]:
-                scored["views"].append(errors)
-                valid = mask & (gt > 0)
-                scored["errors"].append((depth - gt)[valid].abs().numpy())
-                if uncertainty is not None:
-                    scored["uncertainty"].append(uncertainty[valid].numpy())
-            if panel and index == 0:
-                reference = sample["images"][0].permute(1, 2, 0).numpy()
-                sigma = uncertainty.sqrt().numpy() if uncertainty is not None else None
-                scored["panel"] = depth_panel(reference, depth.numpy(), gt.numpy(), sigma, mask.numpy())
-                scored["panel_name"] = f"images/{scene}_{view:04d}.png"
+    with storage.staged(predictions) as written:  # a URI's files are uploaded when the scan is done
+        for index in range(len(scan_set)):
+            sample = scan_set[index]
+            batch = to_device(torch.utils.data.default_collate([sample]), device)
+            out = task.predict(model, batch)
+            depth, confidence = out["depth"][0].float().cpu(), out["confidence"][0].float().cpu()  # at the model's depth_scale
+            uncertainty = None
+            if mc_samples:
+                result = mc_sample(
+                    model, batch["images"], batch["K"], batch["world_to_cam"], batch["depth_values"], T=mc_samples, seed=first_seed + index
+                )
+                uncertainty = result.uncertainty[0].float().cpu()
+            scene, view = sample["scene"], int(sample["ref_view"])
+            write_depth_predictions(written, scene, view, depth, confidence, uncertainty)
+            if bool(sample.get("has_gt", False)):
+                # scored at the ground truth's resolution (``depth_gt`` is at ¼)
+                at_gt = at_scale({"depth": depth, "uncertainty": uncertainty}, task.depth_scale, GT_SCALE)
+                depth, uncertainty = at_gt["depth"], at_gt["uncertainty"]
+                gt, mask = sample["depth_gt"], sample["mask_gt"] > 0
+                interval = float(sample["depth_values"][1] - sample["depth_values"][0])
+                errors = depth_errors(depth, gt, mask, interval=interval)
+                if errors["count"]:
+                    scored["views"].append(errors)
+                    valid = mask & (gt > 0)
+                    scored["errors"].append((depth - gt)[valid].abs().numpy())
+                    if uncertainty is not None:
+                        scored["uncertainty"].append(uncertainty[valid].numpy())
+                if panel and index == 0:
+                    reference = sample["images"][0].permute(1, 2, 0).numpy()
+                    sigma = uncertainty.sqrt().numpy() if uncertainty is not None else None
+                    scored["panel"] = depth_panel(reference, depth.numpy(), gt.numpy(), sigma, mask.numpy())
+                    scored["panel_name"] = f"images/{scene}_{view:04d}.png"
     scored["seconds"] = time.perf_counter() - started
     return dict(scored)
 
@@ -315,9 +324,28 @@ def _log_fused(scans: list[str], fused: list[dict], tracker) -> dict:
 def fuse_scan(test_root: str, scan: str, predictions: str, fusion: dict, eval_root: str | None, dtu: dict, figures: str) -> dict:
     """One task: fuse one scan's predictions into its PLY, then DTU's accuracy /
     completeness / overall and error clouds where ``eval_root`` has the scan's files,
-    then the preview PNG of the cloud (and its error clouds) in ``figures``."""
+    then the preview PNG of the cloud (and its error clouds) in ``figures``. Where
+    ``predictions`` and ``figures`` are URIs, the scan's maps are read from a local
+    copy and what it writes is uploaded when it is done; the paths it returns are the
+    published ones."""
     started = time.perf_counter()
-    fused = fuse_scene(Path(test_root), scan, Path(predictions), from_dict(FusionConfig, fusion))
+    with storage.local_folder(predictions, scan) as maps, storage.staged(predictions) as clouds, storage.staged(figures) as pictures:
+        result = _fuse_and_score(test_root, scan, maps, clouds, from_dict(FusionConfig, fusion), eval_root, dtu, pictures)
+    ply, preview = result["ply_path"], result["preview"]
+    result["ply_path"] = None if ply is None else str(storage.rebase(ply, clouds, predictions))
+    result["preview"] = None if preview is None else str(storage.rebase(preview, pictures, figures))
+    result["error_clouds"] = [str(storage.rebase(path, pictures, figures)) for path in result["error_clouds"]]
+    result["seconds"] = time.perf_counter() - started
+    return result
+
+
+def _fuse_and_score(
+    test_root: str, scan: str, maps: Path, clouds: Path, fusion: FusionConfig, eval_root: str | None, dtu: dict, figures: Path
+) -> dict:
+    """:func:`fuse_scan` on local folders: the predictions read from ``maps``, the PLY
+    written to ``clouds``, the error clouds and the preview to ``figures``."""
+    ply_path = PredictionLayout(clouds).point_cloud(scan)
+    fused = fuse_scene(Path(test_root), scan, maps, fusion, ply_path=ply_path)
     result = {
         "num_points": fused["num_points"],
         "ply_path": None if fused["ply_path"] is None else str(fused["ply_path"]),
@@ -328,11 +356,10 @@ def fuse_scan(test_root: str, scan: str, predictions: str, fusion: dict, eval_ro
         "placement": placement("cpu"),  # fusion, scoring and previews: numpy and open3d on the CPU
     }
     if not fused["num_points"]:
-        result["seconds"] = time.perf_counter() - started
         return result
     dtu_config = from_dict(DTUMetricConfig, dtu)
     if eval_root is not None:
-        errors_dir = Path(figures) / "error_clouds"
+        errors_dir = figures / "error_clouds"
         try:
             scores = dtu_metrics(
                 fused["points"], scan_number(scan), Path(eval_root), dtu_config, name=str(fused["ply_path"]), error_clouds=errors_dir
@@ -341,14 +368,13 @@ def fuse_scan(test_root: str, scan: str, predictions: str, fusion: dict, eval_ro
             result["error_clouds"] = [str(path) for path in error_cloud_paths(errors_dir, scan_number(scan))]
         except UMVSError as exc:  # e.g. a poor model's few points all outside the observed volume
             result["unscored"] = str(exc)
-    clouds = {f"{scan}: fused cloud, {fused['num_points']} points": (fused["points"], fused["colors"])}
+    shown = {f"{scan}: fused cloud, {fused['num_points']} points": (fused["points"], fused["colors"])}
     for caption, cloud in zip(ERROR_CLOUD_CAPTIONS, result["error_clouds"]):
-        clouds[caption.format(max_dist=dtu_config.max_dist)] = read_ply(cloud)
+        shown[caption.format(max_dist=dtu_config.max_dist)] = read_ply(cloud)
     layout = TestLayout(test_root)
     world_to_cams = [read_cam(layout.cam(scan, view)).world_to_cam for view in layout.views(scan)]
     hints = hints_from_cameras(np.stack(world_to_cams), fused["points"]) if world_to_cams else {}
-    result["preview"] = str(write_preview(Path(figures) / "previews" / f"{scan}.png", clouds, **hints))
-    result["seconds"] = time.perf_counter() - started
+    result["preview"] = str(write_preview(figures / "previews" / f"{scan}.png", shown, **hints))
     return result
 
 

@@ -16,7 +16,8 @@ from jobs.stage import record, run_stage
 from umvs.config import from_dict, replace, to_dict
 from umvs.data.datasets import DatasetConfig, build_dataset
 from umvs.devices import worker_device
-from umvs.io.flowcache import FlowCache
+from umvs.io import storage
+from umvs.io.flowcache import MANIFEST, FlowCache
 from umvs.models.outputs import flow_scale
 from umvs.train.checkpoint import checkpoint_hash
 from umvs.train.flows import build_flow_cache, write_flow_manifest
@@ -38,7 +39,7 @@ def run(pipeline: PipelineConfig, *, parent_run_id: str | None = None, address: 
     return outcome
 
 
-def ensure_flow_cache(pipeline: PipelineConfig, checkpoint: str, *, address: str | None = None) -> tuple[Path, list[dict]]:
+def ensure_flow_cache(pipeline: PipelineConfig, checkpoint: str, *, address: str | None = None) -> tuple[Path | str, list[dict]]:
     """Flows of every (reference, source) training pair, computed once per model: one
     task per scene with the ``flow_cache`` step's resources (in this process with
     ``workers: 0``). Returns the cache folder and where each task ran (none when the
@@ -46,7 +47,7 @@ def ensure_flow_cache(pipeline: PipelineConfig, checkpoint: str, *, address: str
     root = out_paths(pipeline).flow_cache
     model_hash = checkpoint_hash(checkpoint)
     cache = FlowCache(root)
-    if (root / "manifest.json").is_file() and cache.manifest().get("model_hash") == model_hash:
+    if storage.is_file(storage.join(root, MANIFEST)) and cache.manifest().get("model_hash") == model_hash:
         return root, []
     config = stage_config(pipeline, "pretrain")
     train = replace(config.data.train, **fixed_light(data_paths(pipeline)), load_gt=False)
@@ -66,7 +67,7 @@ def ensure_flow_cache(pipeline: PipelineConfig, checkpoint: str, *, address: str
         }
         for scene in scenes
     ]
-    shards = run_calls(cache_scene, calls, resources, what="flow cache", field="resources.flow_cache", address=address)
+    shards = run_calls(cache_scene, calls, resources, what="flow cache", field="resources.flow_cache", address=address, targets=[root])
     write_flow_manifest(str(root), scale, model_hash, sum(s["pairs_written"] + s["pairs_skipped"] for s in shards))
     return root, [shard["placement"] for shard in shards]
 

@@ -46,6 +46,8 @@ from umvs.train.tracking import (
 
 log = logging.getLogger(__name__)
 
+#: The record of a finished pipeline in its ``out`` (:func:`run`'s outcome).
+PIPELINE_FILE = "pipeline.json"
 #: Rows of the final table: the model of each step that is evaluated.
 EVALUATED = {"pretrain": "after pre-training (L'_ssp)", "posttrain": "after post-training (U-MVS)", "supervised": "supervised reference"}
 
@@ -69,7 +71,7 @@ def run(pipeline: PipelineConfig, *, address: str | None = None) -> dict:
         "tracking_uri": uri,
         "model": model,
     }
-    write_json(out_paths(pipeline).root / "pipeline.json", outcome)
+    write_json(out_paths(pipeline).file(PIPELINE_FILE), outcome)
     return outcome
 
 

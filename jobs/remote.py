@@ -16,6 +16,7 @@ import logging
 from typing import Any, Callable, Sequence
 
 from jobs.config import Resources
+from umvs.io import storage
 from umvs.progress import Progress, configure_worker
 
 log = logging.getLogger(__name__)
@@ -29,10 +30,14 @@ def run_calls(
     what: str,
     field: str,
     address: str | None = None,
+    targets: Sequence[Any] = (),
 ) -> list[Any]:
     """``[fn(**call) for call in calls]``, as Ray tasks, or here where
     ``resources.workers`` is 0; results in the order of ``calls``. The finished calls
-    are counted in a progress display named ``what``.
+    are counted in a progress display named ``what``. ``targets``: the outputs and
+    inputs the calls write or read; where one is a URI, the tasks get this process's
+    S3 settings in their runtime env (:func:`umvs.io.storage.forwarded_env`: the
+    nodes may lack them).
 
     Raises:
         the project's error a task raised (not Ray's wrapper);
@@ -51,7 +56,9 @@ def run_calls(
 
     ray_instance.connect(address, include_dashboard=False)
     ray_instance.check_fits(field, resources.cpus, resources.gpus, what)
+    env = storage.forwarded_env(*targets)
     remote = ray.remote(_tagged_call).options(
+        runtime_env={"env_vars": env} if env else None,
         num_cpus=resources.cpus,
         num_gpus=resources.gpus,
         scheduling_strategy="SPREAD",

@@ -26,7 +26,7 @@ from jobs.common import out_paths, read_json, run_main, tracking_uri
 from jobs.config import PipelineConfig
 from umvs.errors import MissingFileError, first_line
 from umvs.eval.plots import plot_loss_curves
-from umvs.io.atomic import atomic_write_bytes
+from umvs.io import storage
 from umvs.train.tracking import MLflowTracker, mlflow_client, viewing_hint
 
 log = logging.getLogger(__name__)
@@ -42,34 +42,37 @@ LOSS_KEYS = ("step/total", "epoch/train/total")
 PANEL_TILES = "reference image · predicted depth · ground-truth depth · |error| · uncertainty σ = √U"
 
 
-def write_report(pipeline: PipelineConfig, steps: Mapping, *, parent_run_id: str | None = None) -> Path:
+def write_report(pipeline: PipelineConfig, steps: Mapping, *, parent_run_id: str | None = None) -> Path | str:
     """Write ``<out>/report.html`` for the pipeline's ``steps`` (what
-    :func:`jobs.pipeline.run_steps` returned) and log it to ``parent_run_id``'s run."""
+    :func:`jobs.pipeline.run_steps` returned) and log it to ``parent_run_id``'s run;
+    returns where it is (a URI where ``out`` is one)."""
     from jobs.pipeline import EVALUATED, final_table  # here: jobs.pipeline imports this module
 
-    root = out_paths(pipeline).root
+    outputs = out_paths(pipeline)
+    root = outputs.root
     uri = tracking_uri(pipeline)
     curves = loss_curves(uri, steps)
-    loss_plot = None
-    if curves:
-        axes = {title: "epoch" if "(epoch/" in title else "step" for title in curves}
-        loss_plot = plot_loss_curves(curves, root / "figures" / "loss_curves.png", xlabel=axes)
     evaluation = steps.get("evaluate", {})
-    page = build_report(
-        title=f"U-MVS report: {pipeline.name}",
-        table=final_table({"evaluation": evaluation}),
-        evaluation={name: evaluation[name] for name in EVALUATED if name in evaluation},
-        labels=EVALUATED,
-        loss_plot=loss_plot,
-        root=root,
-        facts={
-            "experiment": pipeline.experiment,
-            "pipeline run": parent_run_id or "-",
-            "tracking": viewing_hint(uri),
-            "written": time.strftime("%Y-%m-%d %H:%M:%S %Z"),
-        },
-    )
-    path = atomic_write_bytes(root / REPORT_FILE, page.encode("utf-8"))
+    with storage.staged(outputs.figures()) as figures:  # published under a URI out when the block ends
+        loss_plot = None
+        if curves:
+            axes = {title: "epoch" if "(epoch/" in title else "step" for title in curves}
+            loss_plot = plot_loss_curves(curves, figures / "loss_curves.png", xlabel=axes)
+        page = build_report(
+            title=f"U-MVS report: {pipeline.name}",
+            table=final_table({"evaluation": evaluation}),
+            evaluation={name: evaluation[name] for name in EVALUATED if name in evaluation},
+            labels=EVALUATED,
+            loss_plot=loss_plot,
+            root=root,
+            facts={
+                "experiment": pipeline.experiment,
+                "pipeline run": parent_run_id or "-",
+                "tracking": viewing_hint(uri),
+                "written": time.strftime("%Y-%m-%d %H:%M:%S %Z"),
+            },
+        )
+    path = storage.write_bytes(outputs.file(REPORT_FILE), page.encode("utf-8"))
     if parent_run_id:
         MLflowTracker(uri, parent_run_id).log_artifact(path)
     return path
@@ -82,7 +85,7 @@ def build_report(
     evaluation: Mapping[str, Mapping],
     labels: Mapping[str, str],
     loss_plot: Path | None,
-    root: Path,
+    root: Path | str,
     facts: Mapping[str, str],
 ) -> str:
     """The report's HTML.
@@ -92,7 +95,8 @@ def build_report(
         evaluation: ``model -> metrics`` (:func:`jobs.evaluate.run`'s, with
             ``figures``: ``panels``, ``sparsification``, ``previews``, ``error_clouds``).
         labels: ``model -> row label`` of the final table.
-        root: the folder the report is written to (links are relative to it).
+        root: the folder (or URI) the report is written to (links are relative to
+            it); the figures named in ``evaluation`` are files or URIs.
         facts: shown under the title.
     """
     parts = [
@@ -155,14 +159,14 @@ def _metrics_table(evaluation: Mapping[str, Mapping], labels: Mapping[str, str])
     return f'<div class="wide"><table id="metrics"><thead>{head}</thead><tbody>{"".join(rows)}</tbody></table></div>'
 
 
-def _model_section(name: str, label: str, metrics: Mapping, root: Path) -> str:
+def _model_section(name: str, label: str, metrics: Mapping, root: Path | str) -> str:
     figures = metrics.get("figures") or {}
     parts = [f'<section class="model" id="model-{_text(name)}">', f"<h2>{_text(label)}</h2>"]
     parts.append("<h3>Depth and uncertainty</h3>")
-    panels = [Path(p) for p in figures.get("panels") or []]
+    panels = [str(p) for p in figures.get("panels") or []]
     if panels:
         parts.append(f'<p class="legend">{_text(PANEL_TILES)}</p>')
-        parts += [_image(panel, f"{name}: {panel.stem}", None, css_class="panel") for panel in panels]
+        parts += [_image(panel, f"{name}: {_base_name(panel).rsplit('.', 1)[0]}", None, css_class="panel") for panel in panels]
     else:
         parts.append("<p>No view with ground truth was scored.</p>")
     parts.append("<h3>Point clouds</h3>")
@@ -170,26 +174,27 @@ def _model_section(name: str, label: str, metrics: Mapping, root: Path) -> str:
     if not previews:
         parts.append("<p>No scan was fused into a point cloud.</p>")
     for scan, preview in previews.items():
-        parts.append(f"<figure>{_image(Path(preview), f'{name}: {scan}', None)}<figcaption>{_text(scan)}")
+        parts.append(f"<figure>{_image(preview, f'{name}: {scan}', None)}<figcaption>{_text(scan)}")
         for cloud in (figures.get("error_clouds") or {}).get(scan, []):
-            parts.append(f' · <a href="{_text(_relative(Path(cloud), root))}">{_text(Path(cloud).name)}</a>')
+            parts.append(f' · <a href="{_text(_relative(str(cloud), root))}">{_text(_base_name(cloud))}</a>')
         parts.append("</figcaption></figure>")
     parts.append("<h3>Sparsification</h3>")
     if figures.get("sparsification"):
         ause = metrics.get("ause")
         if _is_number(ause):
             parts.append(f"<p>AUSE {_number(ause)}: the area between the uncertainty's curve and the oracle's.</p>")
-        parts.append(_image(Path(figures["sparsification"]), f"{name}: sparsification curve", None))
+        parts.append(_image(figures["sparsification"], f"{name}: sparsification curve", None))
     else:
         parts.append("<p>No uncertainty was sampled (mc_samples: 0), or no view had ground truth.</p>")
     parts.append("</section>")
     return "\n".join(parts)
 
 
-def _image(path: Path, alt: str, element_id: str | None, css_class: str | None = None) -> str:
-    """An ``<img>`` with the PNG at ``path`` inline; a note where the file is missing."""
+def _image(path: Path | str, alt: str, element_id: str | None, css_class: str | None = None) -> str:
+    """An ``<img>`` with the PNG at ``path`` (a file or a URI) inline; a note where the
+    file is missing."""
     try:
-        data = path.read_bytes()
+        data = storage.read_bytes(path)
     except OSError:
         return f'<p class="missing">{_text(alt)}: {_text(str(path))} is missing</p>'
     encoded = base64.b64encode(data).decode("ascii")
@@ -198,11 +203,20 @@ def _image(path: Path, alt: str, element_id: str | None, css_class: str | None =
     return f'<img{ident} alt="{_text(alt)}" src="data:image/png;base64,{encoded}">'
 
 
-def _relative(path: Path, root: Path) -> str:
+def _relative(path: str, root: Path | str) -> str:
+    """``path`` relative to the report's ``root``: both files, or both URIs of one store."""
+    if storage.is_uri(path) or storage.is_uri(root):
+        prefix = str(root).rstrip("/") + "/"
+        return path[len(prefix) :] if path.startswith(prefix) else path
     try:
         return os.path.relpath(path, root)
     except ValueError:  # another drive
-        return path.as_uri()
+        return Path(path).as_uri()
+
+
+def _base_name(path: Path | str) -> str:
+    """The file name of a path or a URI."""
+    return str(path).rstrip("/").replace(os.sep, "/").rsplit("/", 1)[-1]
 
 
 def _is_number(value) -> bool:
@@ -261,8 +275,10 @@ _PAGE = """<!DOCTYPE html>
 def regenerate(pipeline: PipelineConfig, *, address: str | None = None) -> Path:
     """Write the report of a finished pipeline again, from its ``pipeline.json``
     (``address`` is unused: the report needs no cluster)."""
-    recorded = out_paths(pipeline).root / "pipeline.json"
-    if not recorded.is_file():
+    from jobs.pipeline import PIPELINE_FILE  # here: jobs.pipeline imports this module
+
+    recorded = out_paths(pipeline).file(PIPELINE_FILE)
+    if not storage.is_file(recorded):
         raise MissingFileError(recorded, "the record of a finished pipeline (python -m jobs.pipeline writes it)")
     outcome = read_json(recorded)
     path = write_report(pipeline, outcome.get("steps", {}), parent_run_id=outcome.get("parent_run_id"))

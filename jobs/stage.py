@@ -5,11 +5,11 @@ from __future__ import annotations
 
 import logging
 import time
-from pathlib import Path
 
 from jobs.common import out_paths, read_json, stage_config, write_json
 from jobs.config import PipelineConfig
 from umvs.config import replace
+from umvs.io import storage
 from umvs.train.checkpoint import CHECKPOINT_FILE, checkpoint_folders, newest_intact
 from umvs.train.trainer import train
 
@@ -23,11 +23,11 @@ def run_stage(pipeline: PipelineConfig, stage: str, *, parent_run_id: str | None
     stage found again keeps the store it was trained with, which a re-run elsewhere
     (a cluster's run re-run locally) may not share."""
     config = stage_config(pipeline, stage, parent_run_id=parent_run_id, **changes)
-    found = newest_intact(checkpoint_folders(Path(config.runtime.storage) / config.runtime.name))
+    found = newest_intact(checkpoint_folders(storage.join(config.runtime.storage, config.runtime.name)))
     if found is not None and found[1]["epoch"] >= config.schedule.epochs - 1:
         previous = read_json(out_paths(pipeline).results).get(stage, {})
         log.info("%s: finished run found at %s, skipping", stage, found[0])
-        return {**previous, "checkpoint": str(found[0] / CHECKPOINT_FILE), "skipped": True}
+        return {**previous, "checkpoint": str(storage.join(found[0], CHECKPOINT_FILE)), "skipped": True}
     if found is not None:
         print(f"[{stage}] resuming from {found[0]} ({found[1]['epoch'] + 1} of {config.schedule.epochs} epochs done)", flush=True)
         # the loop's fallback where Ray Train's own list of the run's checkpoints is lost
@@ -40,7 +40,7 @@ def run_stage(pipeline: PipelineConfig, stage: str, *, parent_run_id: str | None
     )
     result = train(config, address=address)
     outcome = {
-        "checkpoint": str(result.checkpoint / "checkpoint.pt") if result.checkpoint else None,
+        "checkpoint": str(storage.join(result.checkpoint, CHECKPOINT_FILE)) if result.checkpoint else None,
         "run_id": result.run_id,
         "tracking_uri": config.runtime.mlflow_uri,
         "metrics": {k: v for k, v in result.metrics.items() if isinstance(v, (int, float))},

@@ -18,6 +18,7 @@ import torch
 from faults import count_calls, run_killed_at, run_python
 
 from umvs.errors import DatasetFormatError
+from umvs.io import storage
 from umvs.train.checkpoint import (
     CHECKPOINT_FILE,
     checkpoint_folders,
@@ -213,12 +214,14 @@ def test_epoch_seeds_do_not_depend_on_the_start_epoch():
 # --------------------------------------------------------------------------- a pipeline stage
 
 
-def stage_code(data: Path, out: Path, crash_at_step: int | None) -> str:
-    """``python -c`` code running the ``supervised`` stage of a tiny pipeline."""
+def stage_code(data: Path, out: Path | str, crash_at_step: int | None, mlflow_uri: str | None = None) -> str:
+    """``python -c`` code running the ``supervised`` stage of a tiny pipeline (its
+    ``out`` a folder or a URI)."""
     recipe = {
         "preset": "tiny_cpu",
         "data": str(data),
         "out": str(out),
+        "mlflow_uri": mlflow_uri,
         "name": "resume",
         "workers": 0,
         "steps": ["supervised"],
@@ -244,15 +247,28 @@ def stage_code(data: Path, out: Path, crash_at_step: int | None) -> str:
     )
 
 
+def committed_at(path) -> object:
+    """What changes when a file is written again: a local file's inode (each commit
+    renames a new one in), an object's modification time."""
+    if storage.is_uri(path):
+        fs, inner = storage.filesystem(path)
+        return fs.get_file_info(inner).mtime
+    return Path(path).stat().st_ino
+
+
 @pytest.mark.slow  # training subprocesses
-def test_a_stopped_stage_resumes_on_the_next_pipeline_run(micro_data, tmp_path):
-    code = stage_code(micro_data, tmp_path, crash_at_step=1)  # exits at epoch 1's first step, once
+@pytest.mark.parametrize("where", ["local", "s3"])
+def test_a_stopped_stage_resumes_on_the_next_pipeline_run(where, micro_data, tmp_path, request):
+    out = tmp_path if where == "local" else request.getfixturevalue("s3").uri("pipeline")
+    tracking = f"sqlite:///{tmp_path / 'mlflow.db'}"  # a URI out has no folder for the default store
+    code = stage_code(micro_data, out, crash_at_step=1, mlflow_uri=tracking)  # exits at epoch 1's first step, once
     crashed = run_python(code, cwd=ROOT)
     assert crashed.returncode == 1, crashed.stderr[-4000:]
-    (first,) = checkpoint_folders(tmp_path / "runs" / "resume-supervised")
-    committed = (first / CHECKPOINT_FILE).stat().st_ino
+    (first,) = checkpoint_folders(storage.join(out, "runs", "resume-supervised"))
+    committed = committed_at(storage.join(first, CHECKPOINT_FILE))
     again = run_to_end(code)
     assert "[supervised] resuming from" in again.stdout and "1 of 2 epochs done" in again.stdout
     outcome = json.loads(again.stdout.splitlines()[-1])
     assert outcome["metrics"]["step"] == 2 and outcome["metrics"]["train/steps"] == 1
-    assert (first / CHECKPOINT_FILE).stat().st_ino == committed  # epoch 0 was not trained again
+    assert outcome["checkpoint"] == str(storage.join(out, "runs", "resume-supervised", "checkpoint_000001", CHECKPOINT_FILE))
+    assert committed_at(storage.join(first, CHECKPOINT_FILE)) == committed  # epoch 0 was not trained again

@@ -18,7 +18,7 @@
 # Shared storage: the PersistentVolumeClaim umvs-shared (ReadWriteMany: NFS, EFS,
 # Filestore, CephFS ...) is mounted at /shared on every pod, where the pipeline config's
 # `out` points (jobs/configs/mvsnet_dtu.yaml: /shared/umvs/...). A pipeline's `out`
-# is a folder; a label set alone can go to an object store (umvs label --out s3://...).
+# can be an object store instead (--out s3://bucket/run: every output goes there).
 # The data set (data: /data/dtu) comes from the read-only claim umvs-data.
 apiVersion: v1
 kind: PersistentVolumeClaim

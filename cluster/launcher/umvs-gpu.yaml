@@ -14,9 +14,9 @@
 #
 # Shared storage: checkpoints, flow caches and label sets go to the pipeline config's
 # `out` (jobs/configs/mvsnet_dtu.yaml: /shared/umvs/...). Every node must see it: mount an
-# NFS export (e.g. an EFS file system) at /shared with UMVS_SHARED below. A label set
-# alone can go to an object store the nodes' IAM role can write
-# (umvs label --out s3://your-bucket/labels).
+# NFS export (e.g. an EFS file system) at /shared with UMVS_SHARED below. Or give the
+# pipeline an object store the nodes' IAM role can write as its out
+# (--out s3://your-bucket/run: every output goes there).
 
 cluster_name: umvs-gpu
 

@@ -10,6 +10,11 @@ Writes are atomic either way: a local file is written under a temp name and rena
 an object store publishes an object only when its upload completes, so a reader sees
 the old object or the whole new one, never a part.
 
+Code that writes or reads whole folders of local files (PFMs, PLYs, PNGs) works on a
+URI through :func:`staged` (files written in a local folder, published under the URI
+when the block ends) and :func:`local_folder` / :func:`local_file` (a local copy to
+read); on a local target both are the target itself.
+
 S3 endpoints: where the URI's query gives none, ``AWS_ENDPOINT_URL_S3`` or
 ``AWS_ENDPOINT_URL`` (the AWS SDKs' variables, which pyarrow itself does not read)
 name the server, e.g. a MinIO or moto server on loopback; ``AWS_REGION`` /
@@ -18,11 +23,13 @@ name the server, e.g. a MinIO or moto server on loopback; ``AWS_REGION`` /
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import os
 import shutil
+import tempfile
 from pathlib import Path
-from typing import Any, Union
+from typing import Any, Iterator, Union
 from urllib.parse import urlsplit
 
 from umvs.io.atomic import atomic_write_bytes
@@ -38,11 +45,15 @@ __all__ = [
     "is_uri",
     "join",
     "list_dir",
+    "local_file",
+    "local_folder",
     "location",
     "read_bytes",
+    "rebase",
     "remove",
     "sha256",
     "size",
+    "staged",
     "write_bytes",
 ]
 
@@ -218,3 +229,84 @@ def sha256(target: Target) -> str:
         with open(_local(target), "rb") as file:
             return hashlib.file_digest(file, "sha256").hexdigest()
     return hashlib.sha256(read_bytes(target)).hexdigest()
+
+
+def _files_under(folder: Path) -> list[Path]:
+    return sorted(path for path in folder.rglob("*") if path.is_file())
+
+
+@contextlib.contextmanager
+def staged(target: Target) -> Iterator[Path]:
+    """A local folder in which to write the files of folder ``target``.
+
+    A local ``target`` is itself the folder (created; its writers' own atomic writes
+    apply). For a URI it is a new temp folder: when the block ends without an error,
+    each file in it is uploaded to the same relative name under ``target`` (each
+    object published whole, see the module docstring) and the temp folder is removed;
+    on an error nothing is uploaded. Files already under ``target`` stay.
+    """
+    if not is_uri(target):
+        folder = _local(target)
+        folder.mkdir(parents=True, exist_ok=True)
+        yield folder
+        return
+    folder = Path(tempfile.mkdtemp(prefix="umvs-staged-"))
+    try:
+        yield folder
+        for path in _files_under(folder):
+            write_bytes(join(target, *path.relative_to(folder).parts), path.read_bytes())
+    finally:
+        shutil.rmtree(folder, ignore_errors=True)
+
+
+def rebase(path: Target, folder: Target, target: Target) -> Path | str:
+    """Where ``path``, a file under the :func:`staged` ``folder`` of ``target``, ends
+    up: the same relative name under ``target``."""
+    return join(target, *Path(path).relative_to(folder).parts)
+
+
+def _download(target: str, folder: Path) -> None:
+    """Copy every file under the URI ``target`` into ``folder`` (same relative names)."""
+    import pyarrow.fs as pafs
+
+    fs, root = filesystem(target)
+    for info in fs.get_file_info(pafs.FileSelector(root, allow_not_found=True, recursive=True)):
+        if info.type == pafs.FileType.File:
+            local = folder.joinpath(*info.path[len(root) :].strip("/").split("/"))
+            local.parent.mkdir(parents=True, exist_ok=True)
+            with fs.open_input_stream(info.path) as stream:
+                local.write_bytes(stream.read())
+
+
+@contextlib.contextmanager
+def local_folder(target: Target, *names: str) -> Iterator[Path]:
+    """Folder ``target`` (only its subfolders ``names``, where given) as a local folder
+    for the ``with`` block: a local ``target`` itself, else a temp copy of its files
+    (removed after the block). A name with no files gives no folder."""
+    if not is_uri(target):
+        yield _local(target)
+        return
+    folder = Path(tempfile.mkdtemp(prefix="umvs-fetched-"))
+    try:
+        for name in names or ("",):
+            _download(str(join(target, name)) if name else str(target), folder / name if name else folder)
+        yield folder
+    finally:
+        shutil.rmtree(folder, ignore_errors=True)
+
+
+@contextlib.contextmanager
+def local_file(target: Target) -> Iterator[Path]:
+    """File ``target`` as a local file for the ``with`` block: a local ``target``
+    itself, else a temp copy with the same name (removed after the block);
+    :class:`FileNotFoundError` when there is none."""
+    if not is_uri(target):
+        yield _local(target)
+        return
+    folder = Path(tempfile.mkdtemp(prefix="umvs-fetched-"))
+    try:
+        local = folder / str(target).rstrip("/").rsplit("/", 1)[-1]
+        local.write_bytes(read_bytes(target))
+        yield local
+    finally:
+        shutil.rmtree(folder, ignore_errors=True)

@@ -189,15 +189,18 @@ def load_resumable(path: str | os.PathLike, map_location: str | torch.device = "
     return content
 
 
-def checkpoint_folders(run_folder: str | os.PathLike) -> list[Path]:
-    """The committed checkpoint folders of a run, oldest first."""
+def checkpoint_folders(run_folder: str | os.PathLike) -> list[Path | str]:
+    """The committed checkpoint folders of a run, oldest first: paths, or URIs where
+    ``run_folder`` is one (Ray Train's ``storage_path`` given as a URI)."""
+    if storage.is_uri(run_folder):
+        return [storage.join(run_folder, name) for name, folder in storage.list_dir(run_folder) if folder and CHECKPOINT_DIR.match(name)]
     folder = Path(run_folder)
     if not folder.is_dir():
         return []
     return sorted(p for p in folder.iterdir() if CHECKPOINT_DIR.match(p.name) and p.is_dir())
 
 
-def newest_intact(folders: Iterable[Path], map_location: str | torch.device = "cpu") -> tuple[Path, dict] | None:
+def newest_intact(folders: Iterable[Path | str], map_location: str | torch.device = "cpu") -> tuple[Path | str, dict] | None:
     """The newest of ``folders`` (oldest first) whose checkpoint loads for resuming,
     with its content; each newer one is skipped with a warning naming it and why."""
     for folder in reversed(list(folders)):
@@ -208,10 +211,17 @@ def newest_intact(folders: Iterable[Path], map_location: str | torch.device = "c
     return None
 
 
-def commit_checkpoint(source: str | os.PathLike, target: str | os.PathLike) -> Path:
+def commit_checkpoint(source: str | os.PathLike, target: str | os.PathLike) -> Path | str:
     """Copy the folder ``source`` to ``target`` in one rename: a hidden temp folder
     beside ``target`` is filled, then renamed (a crash leaves the old ``target`` or the
-    new one, never a part)."""
+    new one, never a part). On an object store (``target`` a URI) each file is uploaded
+    whole, :data:`CHECKPOINT_FILE` last: a folder without it is no checkpoint, and one
+    with it has its SHA-256 record beside it (:func:`newest_intact` skips any other)."""
+    if storage.is_uri(target):
+        files = sorted((p for p in Path(source).rglob("*") if p.is_file()), key=lambda p: (p.name == CHECKPOINT_FILE, str(p)))
+        for path in files:
+            storage.write_bytes(storage.join(target, *path.relative_to(source).parts), path.read_bytes())
+        return storage.location(target)
     with atomic_dir(target) as tmp:
         shutil.copytree(source, tmp, dirs_exist_ok=True)
     return Path(target)
@@ -219,7 +229,10 @@ def commit_checkpoint(source: str | os.PathLike, target: str | os.PathLike) -> P
 
 def remove_uncommitted(run_folder: str | os.PathLike) -> None:
     """Remove what a crash in :func:`commit_checkpoint` left in ``run_folder``; only
-    the run's single writer may call it, before it writes."""
+    the run's single writer may call it, before it writes. (An object store keeps no
+    temp folders: :func:`commit_checkpoint` uploads in place.)"""
+    if storage.is_uri(run_folder):
+        return
     folder = Path(run_folder)
     if folder.is_dir():
         for leftover in folder.glob(".checkpoint_*"):

@@ -9,7 +9,6 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import logging
-import shutil
 from pathlib import Path
 from typing import Iterator
 
@@ -18,6 +17,7 @@ from torch.utils.data import DataLoader, Dataset, DistributedSampler, RandomSamp
 
 from umvs.devices import worker_device
 from umvs.errors import DatasetFormatError
+from umvs.io import storage as storage_io  # __init__'s argument 'storage' is a folder or a URI
 from umvs.train.checkpoint import (
     CHECKPOINT_FILE,
     checkpoint_folders,
@@ -33,8 +33,9 @@ log = logging.getLogger(__name__)
 
 class LocalRuntime:
     """One process, no Ray: checkpoints under ``storage/name/checkpoint_{epoch:06d}``,
-    each committed by one rename, the last ``num_to_keep`` kept; resume takes the
-    newest that loads."""
+    each committed by one rename (on an object store, ``storage`` a URI: uploaded file
+    by file, :func:`commit_checkpoint`), the last ``num_to_keep`` kept; resume takes
+    the newest that loads."""
 
     rank = 0
     world_size = 1
@@ -42,12 +43,12 @@ class LocalRuntime:
     remote = False
 
     def __init__(self, storage: str, name: str, num_to_keep: int = 2, device: str | None = None):
-        self.folder = Path(storage) / name
+        self.folder = storage_io.join(storage, name)
         self.num_to_keep = num_to_keep
         self.device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
 
     @contextlib.contextmanager
-    def latest_checkpoint(self) -> Iterator[Path | None]:
+    def latest_checkpoint(self) -> Iterator[Path | str | None]:
         remove_uncommitted(self.folder)
         found = newest_intact(checkpoint_folders(self.folder))
         yield found[0] if found else None
@@ -66,9 +67,9 @@ class LocalRuntime:
     def report(self, metrics: dict, checkpoint_dir: Path | None, epoch: int) -> None:
         if checkpoint_dir is None:
             return
-        commit_checkpoint(checkpoint_dir, self.folder / f"checkpoint_{epoch:06d}")
+        commit_checkpoint(checkpoint_dir, storage_io.join(self.folder, f"checkpoint_{epoch:06d}"))
         for old in checkpoint_folders(self.folder)[: -self.num_to_keep]:
-            shutil.rmtree(old, ignore_errors=True)
+            storage_io.remove(old)
 
     def all_reduce_mean(self, values: dict[str, float]) -> dict[str, float]:
         return values
@@ -197,7 +198,7 @@ def _intact_predecessor(checkpoint, problem: str) -> Path:
     """
     damaged = Path(checkpoint.path)
     local = getattr(checkpoint.filesystem, "type_name", None) == "local"
-    older = [f for f in checkpoint_folders(damaged.parent) if f.name < damaged.name] if local else []
+    older = [Path(f) for f in checkpoint_folders(damaged.parent) if Path(f).name < damaged.name] if local else []
     found = newest_intact(older)
     if found is None:
         where = "" if local else f" (storage {checkpoint.filesystem.type_name}: older checkpoints are not searched)"
@@ -205,7 +206,7 @@ def _intact_predecessor(checkpoint, problem: str) -> Path:
             damaged / CHECKPOINT_FILE, f"an intact checkpoint to resume from, or an intact older one beside it{where}", found=problem
         )
     log.warning("Ray Train's latest checkpoint %s is damaged (%s): resuming from %s", damaged / CHECKPOINT_FILE, problem, found[0])
-    return found[0]
+    return Path(found[0])
 
 
 def parameter_digest(model: torch.nn.Module) -> str:

@@ -60,6 +60,7 @@ import numpy as np
 
 from umvs.config import flatten
 from umvs.errors import UMVSError
+from umvs.io import storage
 
 log = logging.getLogger(__name__)
 
@@ -388,6 +389,15 @@ class MLflowTracker(NullTracker):
             )
 
     def log_artifact(self, path: str | os.PathLike, artifact_path: str | None = None) -> None:
+        """Log the file ``path``: a local file, or one on an object store (a URI, copied
+        here first)."""
+        if storage.is_uri(path):
+            try:
+                with storage.local_file(path) as local:
+                    self.log_artifact(local, artifact_path)
+            except OSError as exc:  # the store, not the tracking: warned, as a failed log is
+                log.warning("%s was not logged to run %s: it could not be read (%s)", path, self._run, exc)
+            return
         self._call(f"logging {Path(path).name}", lambda: self.client.log_artifact(self._run, str(path), artifact_path))
 
     def log_dict(self, content: dict, artifact_file: str) -> None:

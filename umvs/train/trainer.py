@@ -17,7 +17,7 @@ from typing import Any, Mapping
 
 from umvs.config import from_dict, to_dict
 from umvs.devices import expected_device_type
-from umvs.errors import ConfigError, MissingFileError, UMVSError
+from umvs.errors import MissingFileError, UMVSError
 from umvs.io import storage
 from umvs.train import ray_instance
 from umvs.train.config import TrainConfig
@@ -178,10 +178,6 @@ def check_inputs(config: TrainConfig) -> None:
 
 
 def _train_local(config: TrainConfig, run_id: str | None) -> TrainResult:
-    if storage.is_uri(config.runtime.storage):
-        raise ConfigError(
-            "runtime.storage", "a folder where runtime.workers is 0 (a URI needs Ray Train's workers)", config.runtime.storage
-        )
     runtime = LocalRuntime(config.runtime.storage, config.runtime.name, config.runtime.num_to_keep)
     uri = config.runtime.mlflow_uri
     tracker = MLflowTracker(uri, run_id) if run_id and uri else NullTracker()
