@@ -13,9 +13,9 @@ For each of ``dtu_scan37`` (20 DTU views, 1600x1200, object masks, IDR/NeuS came
 3. score each model's fused cloud with :mod:`umvs.eval.real_scores`: the point count;
    the share of points inside the object's bounding sphere (DTU: NeuS's ``scale_mat``)
    or box (Middlebury: its README's); and on DTU, with its masks (used for scoring
-   only), visual-hull consistency (masks dilated by 3 px, at 1600x1200) and mask
-   coverage (at the depth maps' resolution: a cloud fused from 160x120 depth maps can
-   hit at most 1/100 of a 1600x1200 mask's pixels).
+   only), the evaluation's own visual-hull consistency (masks dilated by 3 px, at
+   1600x1200) and mask coverage (at the depth maps' resolution: a cloud fused from
+   160x120 depth maps can hit at most 1/100 of a 1600x1200 mask's pixels).
 
 The budget, stated: the demo's (``jobs/configs/tiny_cpu.yaml``): RGB2Flow 2 epochs,
 pre-training 3, post-training 2, an epoch every reference view once (batch 1 per
@@ -60,10 +60,10 @@ from jobs import pipeline as pipeline_job  # noqa: E402
 from jobs.common import out_paths  # noqa: E402
 from jobs.config import load_pipeline_config, parse_settings  # noqa: E402
 from jobs.demo import USER_DATA_MAX_SIZE  # noqa: E402
+from jobs.evaluate import REAL_SCORES  # noqa: E402
 from umvs.config import deep_merge, replace  # noqa: E402
-from umvs.eval.real_scores import read_scan_views, real_scores  # noqa: E402
+from umvs.eval.real_scores import real_scores  # noqa: E402
 from umvs.io.importers import import_middlebury, import_neus, read_middlebury_bbox, read_neus_cameras  # noqa: E402
-from umvs.io.pfm import read_pfm  # noqa: E402
 from umvs.io.ply import read_ply  # noqa: E402
 from umvs.io.predictions import PredictionLayout  # noqa: E402
 from umvs.train.config import STAGES  # noqa: E402
@@ -110,27 +110,18 @@ def run_set(name: str, folder: Path, args) -> dict:
     pipeline = chain_config(data, folder / "pipeline", args, name)
     outcome = pipeline_job.run(pipeline)
     scene = imported["scene"]
-    views = read_scan_views(data, scene)
     models = {}
     for model, metrics in outcome["evaluation"].items():
-        predictions = out_paths(pipeline).predictions(model)
-        points, _ = read_ply(PredictionLayout(predictions).point_cloud(scene))
-        depth_scale = _depth_scale(predictions, scene, views)
-        scores = real_scores(
-            points,
-            views["K"],
-            views["world_to_cam"],
-            views["masks"],
-            box=imported.get("box"),
-            ellipsoid=imported.get("ellipsoid"),
-            coverage_scale=depth_scale,
-        )
-        models[model] = {**scores, "coverage_scale": depth_scale, "evaluate_task_seconds": metrics["task_seconds"]}
+        points, _ = read_ply(PredictionLayout(out_paths(pipeline).predictions(model)).point_cloud(scene))
+        # the bounds' shares here; the masks' scores are the evaluation's own (jobs.evaluate)
+        scores = real_scores(points, box=imported.get("box"), ellipsoid=imported.get("ellipsoid"))
+        scores.update({key: metrics[f"cloud/{key}"] for key in REAL_SCORES if f"cloud/{key}" in metrics})
+        models[model] = {**scores, "evaluate_task_seconds": metrics["task_seconds"]}
     return {
         "scene": scene,
         "num_views": imported["num_views"],
         "image_size": imported["image_size"],
-        "masks": views["masks"] is not None,
+        "masks": any("mask_coverage" in scores for scores in models.values()),
         "models": models,
         "pipeline_seconds": outcome["seconds"],
         "seconds": round(time.perf_counter() - started, 1),
@@ -215,13 +206,6 @@ def _link(target: Path, link: Path) -> None:
     if link.is_symlink() or link.exists():
         link.unlink()
     os.symlink(target.resolve(), link)
-
-
-def _depth_scale(predictions: Path, scene: str, views: dict) -> float:
-    """Width of the predicted depth maps over the images' (the coverage's scale)."""
-    layout = PredictionLayout(predictions)
-    depth = read_pfm(layout.depth(scene, layout.views(scene)[0]))
-    return float(depth.shape[1] / views["image_sizes"][0][1])
 
 
 def _size(text: str) -> tuple[int, int]:

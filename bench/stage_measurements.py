@@ -24,25 +24,16 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from umvs import geometry
 from umvs.config import replace
 from umvs.data import synthetic
 from umvs.data.datasets import build_dataset
+from umvs.eval import flow_metrics
 from umvs.eval.depth_metrics import depth_errors
-from umvs.io.layouts import DTUTrainLayout
-from umvs.io.pfm import read_pfm
 from umvs.models.outputs import at_scale, flow_scale
 from umvs.train.config import preset
-from umvs.train.flows import flows_for_views
 from umvs.train.loading import load_model
 from umvs.train.stages import GT_SCALE, make_task, to_device
 from umvs.train.trainer import train
-
-#: Relative depth agreement for "visible in the source view" (GT occlusion test).
-VISIBLE_REL_TOL = 0.01
-
-#: GT flow magnitudes (1/4-resolution pixels) by which the end-point error is also reported.
-FLOW_BINS_PX = ((0.0, 2.0), (2.0, 4.0), (4.0, 6.0), (6.0, math.inf))
 
 
 def main() -> None:
@@ -105,49 +96,12 @@ def stage_config(stage, data: Path, out: Path, name: str, steps: int, **changes)
 
 def flow_epe(checkpoint: Path, config) -> dict:
     """Mean end-point error (1/4-resolution pixels) of the trained flow and of zero
-    flow against Depth2Flow of GT depth, on source-visible pixels."""
+    flow against Depth2Flow of GT depth, on source-visible pixels, overall and by GT
+    flow magnitude (:func:`umvs.eval.flow_metrics.flow_epe`)."""
     model = load_model(checkpoint, kind="flow").model
-    dataset = build_dataset(replace(config.data.train, load_gt=True, light="random"))
-    layout = DTUTrainLayout(config.data.train.root)
-    errors, zero = [], []
-    for index in range(len(dataset)):
-        sample = dataset[index]
-        images = sample["images"].unsqueeze(0)
-        flow_fw, _ = flows_for_views(model, images, flow_scale(config.model.name))
-        K = sample["K_stages"][0]
-        for j in range(1, images.shape[1]):
-            gt, visible = gt_flow(sample, K, j, layout)
-            epe = torch.linalg.norm(flow_fw[0, j - 1] - gt, dim=0)[visible]
-            errors.append(epe.numpy())
-            zero.append(torch.linalg.norm(gt, dim=0)[visible].numpy())
-    errors, zero = np.concatenate(errors), np.concatenate(zero)
-    epe, zero_epe = float(errors.mean()), float(zero.mean())
-    figures = {"flow_epe_px": round(epe, 4), "zero_flow_epe_px": round(zero_epe, 4), "flow_epe_ratio": round(zero_epe / max(epe, 1e-9), 2)}
-    for low, high in FLOW_BINS_PX:
-        selected = (zero >= low) & (zero < high)
-        name = f"flow_epe_gt_{low:g}_{high:g}px" if math.isfinite(high) else f"flow_epe_gt_over_{low:g}px"
-        figures[name] = round(float(errors[selected].mean()), 3) if selected.any() else None
-        figures[name.replace("flow_epe", "flow_share")] = round(float(selected.mean()), 3)
-    return figures
-
-
-def gt_flow(sample: dict, K: torch.Tensor, j: int, layout: DTUTrainLayout) -> tuple[torch.Tensor, torch.Tensor]:
-    """GT flow ref→source j at 1/4 resolution, and where the GT geometry says the
-    source view sees the point (it lands inside, in front, and the source's own GT
-    depth there agrees within :data:`VISIBLE_REL_TOL`)."""
-    depth = sample["depth_gt"].unsqueeze(0).double()
-    world_to_cam = sample["world_to_cam"].double()
-    ref_to_src = geometry.relative_transform(world_to_cam[0], world_to_cam[j]).unsqueeze(0)
-    K_ref, K_src = K[0].double().unsqueeze(0), K[j].double().unsqueeze(0)
-    flow = geometry.depth_to_flow(depth, K_ref, K_src, ref_to_src)[0]
-    pixels, z = geometry.project_to_source(depth, K_ref, K_src, ref_to_src)
-    src_depth = torch.from_numpy(read_pfm(layout.depth(sample["scene"], int(sample["src_views"][j - 1])))).double()
-    height, width = src_depth.shape
-    u, v = pixels[0]
-    inside = (depth[0] > 0) & (z[0] > 0) & (u >= 0) & (u <= width - 1) & (v >= 0) & (v <= height - 1)
-    seen = src_depth[v.round().clamp(0, height - 1).long(), u.round().clamp(0, width - 1).long()]
-    agrees = (seen - z[0]).abs() < VISIBLE_REL_TOL * z[0]
-    return flow.float(), inside & agrees
+    data = replace(config.data.train, load_gt=True, light="random")
+    found = flow_metrics.flow_epe(model, build_dataset(data), flow_scale(config.model.name), flow_metrics.gt_depth_reader(data))
+    return {f"flow_{key}": value if key == "pixels" else round(value, 4) for key, value in found.items()}
 
 
 @torch.no_grad()

@@ -88,6 +88,15 @@ def data_paths(pipeline: PipelineConfig) -> DataPaths:
     return DataPaths(train_root, layout, test_root, eval_root)
 
 
+def has_ground_truth(pipeline: PipelineConfig) -> bool:
+    """Does the training set have GT depth (the supervised reference and the flow
+    stage's EPE need it)?"""
+    paths = data_paths(pipeline)
+    if paths.train_layout == "dtu_train":
+        return (paths.train_root / "Depths").is_dir()
+    return any(paths.train_root.glob("*/depth_gt"))
+
+
 def fixed_light(paths: DataPaths) -> dict:
     """Dataset overrides for one fixed lighting of the training set: DTU's standard
     light where it exists, else the lowest on disk; none for the test layout."""

@@ -57,6 +57,8 @@ def run(
         data_dir = Path(data)
         print(f"running the U-MVS chain on {data_dir}", flush=True)
     pipeline = demo_pipeline(out_dir, data_dir, preset, user_data=data is not None, workers=workers, settings=settings)
+    if data is not None:
+        print(describe_data(pipeline), flush=True)
     outcome = pipeline_job.run(pipeline, address=address)
     table = pipeline_job.final_table(outcome)
     print()
@@ -86,6 +88,35 @@ def demo_pipeline(
     if workers is not None:
         changes["workers"] = workers
     return replace(pipeline, **changes)
+
+
+def describe_data(pipeline: PipelineConfig) -> str:
+    """What the chain does with a user's test-layout images, one line per scan: its
+    views, their size on disk and the size the stages read them at, the depth range of
+    its cameras (their units), and whether object masks score the clouds."""
+    from jobs.common import data_paths, stage_config
+    from umvs.data.datasets import target_size
+    from umvs.io.cams import read_cam
+    from umvs.io.images import header_size
+    from umvs.io.layouts import TestLayout
+
+    layout = TestLayout(data_paths(pipeline).test_root)
+    test = stage_config(pipeline, "pretrain").data.test
+    lines = []
+    for scan in layout.scenes():
+        views = layout.views(scan)
+        if not views:
+            continue
+        native = header_size(layout.image(scan, views[0]))
+        used = target_size(native, test)
+        cameras = [read_cam(layout.cam(scan, view)) for view in views]
+        near, far = min(c.depth_min for c in cameras), max(c.depth_max for c in cameras)
+        masks = all(layout.object_mask(scan, view).is_file() for view in views)
+        lines.append(
+            f"  {scan}: {len(views)} views, {native[1]}x{native[0]} images read at {used[1]}x{used[0]},"
+            f" depth {near:.4g}..{far:.4g}, {'object masks (scoring only)' if masks else 'no object masks'}"
+        )
+    return "\n".join([f"data: {layout.root} ({len(lines)} scan(s))", *lines])
 
 
 def ensure_synthetic(config, data_dir: Path) -> dict:

@@ -37,10 +37,12 @@ from umvs.eval.fusion import fuse_scene
 from umvs.eval.plots import depth_panel, plot_sparsification, save_png
 from umvs.eval.pointcloud import dtu_metrics, error_cloud_paths
 from umvs.eval.preview import hints_from_cameras, write_preview
+from umvs.eval.real_scores import read_scan_views, real_scores
 from umvs.eval.uncertainty import sparsification
 from umvs.io import storage
 from umvs.io.cams import read_cam
 from umvs.io.layouts import TestLayout, scan_number
+from umvs.io.pfm import read_pfm
 from umvs.io.ply import read_ply
 from umvs.io.predictions import PredictionLayout, write_depth_predictions
 from umvs.models.mc_dropout import mc_sample
@@ -312,10 +314,10 @@ def _log_fused(scans: list[str], fused: list[dict], tracker) -> dict:
         if result["unscored"]:
             log.warning("no DTU metrics for %s: %s", scan, result["unscored"])
             per_scan["unscored_scans"].append(scan)
-        for key, value in result["scores"].items():
+        for key, value in {**result["scores"], **result.get("real", {})}.items():
             per_scan[key].append(value)
     metrics = {"cloud/num_points": float(np.sum(per_scan["points"])), "cloud/unscored_scans": float(len(per_scan["unscored_scans"]))}
-    for key in ("accuracy", "completeness", "overall"):
+    for key in ("accuracy", "completeness", "overall", *REAL_SCORES):
         if per_scan[key]:
             metrics[f"cloud/{key}"] = float(np.nanmean(per_scan[key]))
     return {"metrics": metrics, "previews": previews, "error_clouds": error_clouds}
@@ -353,6 +355,7 @@ def _fuse_and_score(
         "unscored": None,
         "preview": None,
         "error_clouds": [],
+        "real": {},
         "placement": placement("cpu"),  # fusion, scoring and previews: numpy and open3d on the CPU
     }
     if not fused["num_points"]:
@@ -368,6 +371,7 @@ def _fuse_and_score(
             result["error_clouds"] = [str(path) for path in error_cloud_paths(errors_dir, scan_number(scan))]
         except UMVSError as exc:  # e.g. a poor model's few points all outside the observed volume
             result["unscored"] = str(exc)
+    result["real"] = _real_scores(test_root, scan, maps, fused["points"])
     shown = {f"{scan}: fused cloud, {fused['num_points']} points": (fused["points"], fused["colors"])}
     for caption, cloud in zip(ERROR_CLOUD_CAPTIONS, result["error_clouds"]):
         shown[caption.format(max_dist=dtu_config.max_dist)] = read_ply(cloud)
@@ -377,6 +381,25 @@ def _fuse_and_score(
     result["preview"] = str(write_preview(figures / "previews" / f"{scan}.png", shown, **hints))
     return result
 
+
+def _real_scores(test_root: str, scan: str, maps: Path, points: np.ndarray) -> dict:
+    """The scores of a cloud that need no ground truth, where the scan has an object
+    mask for every view (:func:`umvs.eval.real_scores.real_scores`, masks used for
+    scoring only): ``hull_consistency``, ``hull_seen`` and ``mask_coverage`` (at the
+    depth maps' resolution: a cloud fused from small depth maps cannot hit every pixel
+    of a full-size mask); ``{}`` without masks."""
+    views = read_scan_views(test_root, scan)
+    if views["masks"] is None:
+        return {}
+    layout = PredictionLayout(maps)
+    depth_width = read_pfm(layout.depth(scan, layout.views(scan)[0])).shape[1]
+    scale = depth_width / views["image_sizes"][0][1]
+    scores = real_scores(points, views["K"], views["world_to_cam"], views["masks"], coverage_scale=scale)
+    return {key: scores[key] for key in REAL_SCORES}
+
+
+#: The scores of :func:`_real_scores`, logged as ``cloud/<name>`` (the mean over scans).
+REAL_SCORES = ("hull_consistency", "hull_seen", "mask_coverage")
 
 #: Captions of the error clouds' rows in a preview, in :func:`error_cloud_paths`' order.
 ERROR_CLOUD_CAPTIONS = (

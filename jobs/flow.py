@@ -9,13 +9,14 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from jobs.common import data_paths, fixed_light, out_paths, run_main, stage_config, tracking_uri
+from jobs.common import data_paths, fixed_light, has_ground_truth, out_paths, run_main, stage_config, tracking_uri
 from jobs.config import PipelineConfig
 from jobs.remote import run_calls
 from jobs.stage import record, run_stage
 from umvs.config import from_dict, replace, to_dict
 from umvs.data.datasets import DatasetConfig, build_dataset
 from umvs.devices import worker_device
+from umvs.eval.flow_metrics import flow_epe, gt_depth_reader
 from umvs.io import storage
 from umvs.io.flowcache import MANIFEST, FlowCache
 from umvs.models.outputs import flow_scale
@@ -25,9 +26,14 @@ from umvs.train.loading import load_model
 from umvs.train.ray_instance import placement
 from umvs.train.tracking import TAG_FLOW_CACHE, TAG_FLOW_CACHE_MODEL_HASH, MLflowTracker
 
+#: Training items whose flows the EPE after stage 0 is measured on (the first ones).
+EPE_ITEMS = 32
+
 
 def run(pipeline: PipelineConfig, *, parent_run_id: str | None = None, address: str | None = None) -> dict:
     outcome = run_stage(pipeline, "flow", parent_run_id=parent_run_id, address=address)
+    if not outcome.get("skipped") and has_ground_truth(pipeline):
+        outcome["metrics"].update(measure_flow(pipeline, outcome["checkpoint"], outcome.get("run_id")))
     cache, where = ensure_flow_cache(pipeline, outcome["checkpoint"], address=address)
     outcome["flow_cache"] = str(cache)
     if outcome.get("run_id"):  # the cache's lineage on the run whose model wrote it
@@ -37,6 +43,28 @@ def run(pipeline: PipelineConfig, *, parent_run_id: str | None = None, address: 
         outcome["flow_cache_placement"] = where
     record(pipeline, "flow", outcome)
     return outcome
+
+
+def measure_flow(pipeline: PipelineConfig, checkpoint: str, run_id: str | None) -> dict:
+    """RGB2Flow's EPE against the GT flow and zero flow's on the first
+    :data:`EPE_ITEMS` training items (:func:`umvs.eval.flow_metrics.flow_epe`),
+    printed and logged to the flow run as ``flow/epe_px``, ``flow/zero_epe_px`` and
+    ``flow/epe_ratio``; returns those metrics."""
+    config = stage_config(pipeline, "flow")
+    data = replace(config.data.train, **fixed_light(data_paths(pipeline)), load_gt=True)
+    model = load_model(checkpoint, kind="flow", tracking_uri=tracking_uri(pipeline)).model
+    dataset = build_dataset(data)
+    found = flow_epe(model, dataset, flow_scale(config.model.name), gt_depth_reader(data), max_items=EPE_ITEMS)
+    metrics = {"flow/epe_px": found["epe_px"], "flow/zero_epe_px": found["zero_epe_px"], "flow/epe_ratio": found["ratio"]}
+    print(
+        f"[flow] RGB2Flow's end-point error against the GT flow: {found['epe_px']:.3g} px against zero flow's"
+        f" {found['zero_epe_px']:.3g} px, ratio {found['ratio']:.2f} (1: no better than zero flow;"
+        f" {found['pixels']} visible pixels, {min(EPE_ITEMS, len(dataset))} training views)",
+        flush=True,
+    )
+    if run_id:
+        MLflowTracker(tracking_uri(pipeline), run_id).log_metrics(metrics, step=0)
+    return metrics
 
 
 def ensure_flow_cache(pipeline: PipelineConfig, checkpoint: str, *, address: str | None = None) -> tuple[Path | str, list[dict]]:

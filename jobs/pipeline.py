@@ -16,7 +16,7 @@ import time
 from jobs import evaluate, flow, label, posttrain, pretrain, report
 from jobs.common import (
     config_params,
-    data_paths,
+    has_ground_truth,
     job_parser,
     out_paths,
     pipeline_from_args,
@@ -153,33 +153,32 @@ def tag_evaluations(uri: str, steps: dict) -> None:
             MLflowTracker(uri, result["run_id"]).set_tags(tags)
 
 
-def has_ground_truth(pipeline: PipelineConfig) -> bool:
-    """Does the training set have GT depth (the supervised reference needs it)?"""
-    paths = data_paths(pipeline)
-    if paths.train_layout == "dtu_train":
-        return (paths.train_root / "Depths").is_dir()
-    return any(paths.train_root.glob("*/depth_gt"))
+#: The final table's columns: (metric, title). A column no evaluated model has (DTU's
+#: without its evaluation files, depth errors without ground truth, the mask scores
+#: without object masks) is left out, so a real photograph's row shows what it has.
+TABLE_COLUMNS = (
+    ("depth/mean_abs", "depth MAE"),
+    ("depth/pct_within_2_intervals", "<2 int %"),
+    ("cloud/accuracy", "acc."),
+    ("cloud/completeness", "comp."),
+    ("cloud/overall", "overall"),
+    ("ause", "AUSE"),
+    ("cloud/hull_consistency", "in hull"),
+    ("cloud/mask_coverage", "mask cov."),
+    ("cloud/num_points", "points"),
+)
 
 
 def final_table(outcome: dict) -> str:
-    """The comparison printed at the end: depth error and point-cloud metrics per model."""
-    columns = [
-        ("depth/mean_abs", "depth MAE"),
-        ("depth/pct_within_2_intervals", "<2 int %"),
-        ("cloud/accuracy", "acc."),
-        ("cloud/completeness", "comp."),
-        ("cloud/overall", "overall"),
-        ("ause", "AUSE"),
-        ("cloud/num_points", "points"),
-    ]
+    """The comparison printed at the end: depth error and point-cloud metrics per model
+    (the columns of :data:`TABLE_COLUMNS` some model has; the point count always)."""
     evaluation = outcome.get("evaluation", {})
+    rows = {name: evaluation[name] for name in EVALUATED if name in evaluation}
+    columns = [(key, title) for key, title in TABLE_COLUMNS if key == "cloud/num_points" or any(key in m for m in rows.values())]
     lines = [f"{'model':32s}" + "".join(f"{title:>11s}" for _, title in columns)]
-    for name, label_text in EVALUATED.items():
-        if name not in evaluation:
-            continue
-        metrics = evaluation[name]
+    for name, metrics in rows.items():
         cells = "".join(f"{_cell(metrics.get(key)):>11s}" for key, _ in columns)
-        lines.append(f"{label_text:32s}{cells}")
+        lines.append(f"{EVALUATED[name]:32s}{cells}")
     return "\n".join(lines)
 
 

@@ -270,3 +270,43 @@ def test_config_round_trips_through_a_dict():
     assert from_dict(FlowLossConfig, to_dict(config)) == config
     with pytest.raises(ConfigError, match="w_censuss"):
         from_dict(FlowLossConfig, {"w_censuss": 1.0})
+
+
+@pytest.fixture(scope="module")
+def flow_data(micro_data):
+    """The micro set's training views with GT depth, as the flow stage reads them."""
+    from test_train import tiny_config
+
+    from umvs.config import replace
+    from umvs.data.datasets import build_dataset
+    from umvs.io.layouts import DTUTrainLayout
+
+    config = tiny_config(micro_data, micro_data, "flow", "epe").data.train
+    config = replace(config, load_gt=True, light=DTUTrainLayout(config.root).standard_light())
+    return build_dataset(config), config
+
+
+def test_flow_epe_of_zero_flow_is_the_baseline_and_of_the_gt_flow_is_zero(flow_data, monkeypatch):
+    from umvs.eval import flow_metrics
+
+    dataset, config = flow_data
+    reader = flow_metrics.gt_depth_reader(config)
+    model = PWCLite(PWCLiteConfig(pyramid_channels=(8, 8, 16, 16, 24, 24)))
+
+    def zero(flow_model, images, scale):
+        shape = (images.shape[0], images.shape[1] - 1, 2, images.shape[-2] // 4, images.shape[-1] // 4)
+        return torch.zeros(shape), torch.zeros(shape)
+
+    monkeypatch.setattr(flow_metrics, "flows_for_views", zero)
+    baseline = flow_metrics.flow_epe(model, dataset, 0.25, reader, max_items=3)
+    assert baseline["pixels"] > 1000 and baseline["zero_epe_px"] > 1.0 and baseline["ratio"] == pytest.approx(1.0)
+    assert sum(baseline[f"share_{name}"] for name in ("gt_0_2px", "gt_2_4px", "gt_4_6px", "gt_over_6px")) == pytest.approx(1.0)
+
+    def truth(flow_model, images, scale):  # the flow the GT geometry induces: what a perfect model predicts
+        sample = next(dataset[i] for i in range(len(dataset)) if torch.equal(dataset[i]["images"], images[0]))
+        flows = torch.stack([flow_metrics.gt_flow(sample, sample["K_stages"][0], j, reader)[0] for j in range(1, images.shape[1])])
+        return flows.unsqueeze(0), -flows.unsqueeze(0)
+
+    monkeypatch.setattr(flow_metrics, "flows_for_views", truth)
+    perfect = flow_metrics.flow_epe(model, dataset, 0.25, reader, max_items=3)
+    assert perfect["epe_px"] < 1e-4 and perfect["zero_epe_px"] == pytest.approx(baseline["zero_epe_px"]) and perfect["ratio"] > 1e3

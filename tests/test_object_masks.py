@@ -152,3 +152,29 @@ def test_fuse_scene_names_a_missing_or_wrong_mask(two_view_scene):
     with pytest.raises(MissingFileError, match=r"masks/00000001.png: expected the object mask \(use_object_masks\) of view 1"):
         fuse_scene(layout.root, "s", predictions, config, write=False)
     assert fuse_scene(layout.root, "s", predictions, replace(config, use_object_masks=False), write=False)["num_points"] > 0
+
+
+def test_evaluation_scores_each_cloud_by_the_masks_of_the_layout_and_the_table_shows_it(two_view_scene, tmp_path):
+    """View 0's mask is its left half, view 1's the whole image: the right half's points
+    leave view 0's mask (hull consistency about a half, the 3 px dilation included),
+    and every mask pixel is hit at the depth maps' resolution (coverage 1)."""
+    from jobs.evaluate import _log_fused, fuse_scan
+    from jobs.pipeline import final_table
+    from umvs.config import to_dict
+    from umvs.eval.config import DTUMetricConfig
+    from umvs.train.tracking import NullTracker
+
+    layout, predictions = two_view_scene
+    fusion = to_dict(FusionConfig(min_consistent_views=1, confidence_threshold=0.0))
+    args = (str(layout.root), "s", str(predictions), fusion, None, to_dict(DTUMetricConfig()), str(tmp_path / "figures"))
+    real = fuse_scan(*args)["real"]
+    assert real["mask_coverage"] == pytest.approx(1.0) and real["hull_seen"] == 1.0
+    assert 16 / 32 < real["hull_consistency"] <= (16 + 3) / 32, real  # the left half's columns, and a few of the dilation
+    metrics = _log_fused(["s"], [fuse_scan(*args)], NullTracker())["metrics"]
+    assert metrics["cloud/mask_coverage"] == real["mask_coverage"] and metrics["cloud/hull_consistency"] == real["hull_consistency"]
+    table = final_table({"evaluation": {"pretrain": metrics}})
+    assert table.splitlines()[0].split() == ["model", "in", "hull", "mask", "cov.", "points"]  # no dashes of DTU's scores
+    assert table.splitlines()[1].split()[-3:] == [f"{real['hull_consistency']:.3g}", "1", "1536"]
+
+    layout.object_mask("s", 1).unlink()  # a view without its mask: no mask scores
+    assert fuse_scan(*args)["real"] == {}

@@ -59,6 +59,9 @@ def test_demo_micro_runs_the_whole_chain_on_two_nodes(chain, cluster, ray_sessio
     assert set(steps) == {"flow", "pretrain", "label", "posttrain", "supervised", "evaluate"}
     for name in ("flow", "pretrain", "posttrain", "supervised"):
         assert steps[name]["metrics"]["ddp/params_in_sync"] == 1.0, name
+    flow = steps["flow"]["metrics"]  # stage 0 scored against the GT flow of the synthetic scenes
+    assert flow["flow/zero_epe_px"] > 0 and flow["flow/epe_ratio"] == pytest.approx(flow["flow/zero_epe_px"] / flow["flow/epe_px"])
+    assert f"zero flow's {flow['flow/zero_epe_px']:.3g} px, ratio {flow['flow/epe_ratio']:.2f}" in chain["printed"]
 
     table = chain["table"].splitlines()
     assert table[0].split()[:3] == ["model", "depth", "MAE"]
@@ -106,3 +109,28 @@ def test_the_demo_on_a_users_images_keeps_their_size_in_every_split(tmp_path):
             assert getattr(config.data, split).max_size == demo.USER_DATA_MAX_SIZE, (stage, split)
     synthetic = demo.demo_pipeline(tmp_path, tmp_path / "data", "default", user_data=False)
     assert synthetic.stage_configs()["pretrain"].data.test.max_size != demo.USER_DATA_MAX_SIZE
+
+
+def test_the_demo_says_what_it_does_with_a_users_images(tmp_path):
+    import numpy as np
+
+    from umvs.io.cams import Camera, write_cam
+    from umvs.io.images import write_image
+    from umvs.io.layouts import TestLayout as Layout  # aliased: pytest would collect Test*
+    from umvs.io.masks import write_object_mask
+    from umvs.io.pairs import write_pairs
+
+    layout = Layout(tmp_path / "photos")
+    for scan, masked in (("scan37", True), ("temple", False)):
+        for view in range(3):
+            K = np.array([[1500.0, 0, 800], [0, 1500, 600], [0, 0, 1]])
+            write_cam(layout.cam(scan, view), Camera(np.eye(4), K, 425.0 + view, 2.5, 192))
+            write_image(layout.image(scan, view, ".png"), np.full((1200, 1600, 3), 0.5))
+            if masked:
+                write_object_mask(layout.object_mask(scan, view), np.ones((1200, 1600), bool))
+        write_pairs(layout.pair_file(scan), {v: [((v + 1) % 3, 1.0)] for v in range(3)})
+    pipeline = demo.demo_pipeline(tmp_path, layout.root, "default", user_data=True)
+    lines = demo.describe_data(pipeline).splitlines()
+    assert lines[0] == f"data: {layout.root} (2 scan(s))"
+    assert lines[1] == "  scan37: 3 views, 1600x1200 images read at 640x480, depth 425..904.5, object masks (scoring only)"
+    assert lines[2].endswith("no object masks") and lines[2].startswith("  temple: 3 views")
