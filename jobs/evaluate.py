@@ -1,6 +1,8 @@
 """Evaluate trained depth models on the test layout: depth error against GT, MC-Dropout
 uncertainty scored by AUSE, fusion into point clouds (PLY) and DTU's accuracy /
-completeness / overall — each model one MLflow run with its PLYs and plots.
+completeness / overall, and where a scan has object masks the scores that need no
+ground truth (visual-hull consistency, mask coverage) — each model one MLflow run with
+its PLYs and plots.
 
 Besides the predictions, each model's figures go to ``<out>/figures/<model>/``: the
 first scan's depth / uncertainty panel, the sparsification plot, a preview PNG of every
