@@ -17,7 +17,6 @@ from jobs.config import ALL_SCANS, PipelineConfig, load_pipeline_config, parse_s
 from umvs.config import replace, to_dict
 from umvs.errors import ConfigError, DatasetFormatError, MissingFileError, UMVSError
 from umvs.io import storage
-from umvs.io.flowcache import MANIFEST as FLOW_MANIFEST
 from umvs.io.layouts import DTU_STANDARD_LIGHT, DTUTrainLayout, detect_layout
 from umvs.train.config import TrainConfig, preset
 from umvs.train.tracking import local_tracking_uri
@@ -205,13 +204,15 @@ def flow_cache_changes(pipeline: PipelineConfig, stage: str) -> dict:
             (run the ``flow`` step first, or set ``lambda_fc: 0``).
     """
     from jobs.config import uses_flow_depth
+    from umvs.io.flowcache import FlowCache
 
     cache = out_paths(pipeline).flow_cache
-    if storage.is_file(storage.join(cache, FLOW_MANIFEST)):
+    manifest = FlowCache(cache).manifest_path
+    if storage.is_file(manifest):
         return {"data": {"flow_cache": str(cache)}}
     if uses_flow_depth(pipeline.stage_configs()[stage]):
         raise MissingFileError(
-            storage.join(cache, FLOW_MANIFEST),
+            manifest,
             f"the flow cache of the flow step for the L_fc of {stage} (or lambda_fc: 0 in the config to train without it)",
         )
     return {}

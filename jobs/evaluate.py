@@ -42,8 +42,7 @@ from umvs.eval.preview import hints_from_cameras, write_preview
 from umvs.eval.real_scores import read_scan_views, real_scores
 from umvs.eval.uncertainty import sparsification
 from umvs.io import storage
-from umvs.io.cams import read_cam
-from umvs.io.layouts import TestLayout, scan_number
+from umvs.io.layouts import scan_number
 from umvs.io.pfm import read_pfm
 from umvs.io.ply import read_ply
 from umvs.io.predictions import PredictionLayout, write_depth_predictions
@@ -316,7 +315,7 @@ def _log_fused(scans: list[str], fused: list[dict], tracker) -> dict:
         if result["unscored"]:
             log.warning("no DTU metrics for %s: %s", scan, result["unscored"])
             per_scan["unscored_scans"].append(scan)
-        for key, value in {**result["scores"], **result.get("real", {})}.items():
+        for key, value in {**result["scores"], **result["real"]}.items():
             per_scan[key].append(value)
     metrics = {"cloud/num_points": float(np.sum(per_scan["points"])), "cloud/unscored_scans": float(len(per_scan["unscored_scans"]))}
     for key in ("accuracy", "completeness", "overall", *REAL_SCORES):
@@ -373,24 +372,23 @@ def _fuse_and_score(
             result["error_clouds"] = [str(path) for path in error_cloud_paths(errors_dir, scan_number(scan))]
         except UMVSError as exc:  # e.g. a poor model's few points all outside the observed volume
             result["unscored"] = str(exc)
-    result["real"] = _real_scores(test_root, scan, maps, fused["points"])
+    views = read_scan_views(test_root, scan)  # cameras (and masks) of every view
+    result["real"] = _real_scores(views, scan, maps, fused["points"])
     shown = {f"{scan}: fused cloud, {fused['num_points']} points": (fused["points"], fused["colors"])}
     for caption, cloud in zip(ERROR_CLOUD_CAPTIONS, result["error_clouds"]):
         shown[caption.format(max_dist=dtu_config.max_dist)] = read_ply(cloud)
-    layout = TestLayout(test_root)
-    world_to_cams = [read_cam(layout.cam(scan, view)).world_to_cam for view in layout.views(scan)]
-    hints = hints_from_cameras(np.stack(world_to_cams), fused["points"]) if world_to_cams else {}
+    hints = hints_from_cameras(views["world_to_cam"], fused["points"])
     result["preview"] = str(write_preview(figures / "previews" / f"{scan}.png", shown, **hints))
     return result
 
 
-def _real_scores(test_root: str, scan: str, maps: Path, points: np.ndarray) -> dict:
+def _real_scores(views: dict, scan: str, maps: Path, points: np.ndarray) -> dict:
     """The scores of a cloud that need no ground truth, where the scan has an object
     mask for every view (:func:`umvs.eval.real_scores.real_scores`, masks used for
     scoring only): ``hull_consistency``, ``hull_seen`` and ``mask_coverage`` (at the
     depth maps' resolution: a cloud fused from small depth maps cannot hit every pixel
-    of a full-size mask); ``{}`` without masks."""
-    views = read_scan_views(test_root, scan)
+    of a full-size mask); ``{}`` without masks. ``views``: the scan's
+    :func:`umvs.eval.real_scores.read_scan_views`."""
     if views["masks"] is None:
         return {}
     layout = PredictionLayout(maps)

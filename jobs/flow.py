@@ -16,9 +16,9 @@ from jobs.stage import record, run_stage
 from umvs.config import from_dict, replace, to_dict
 from umvs.data.datasets import DatasetConfig, build_dataset
 from umvs.devices import worker_device
+from umvs.errors import MissingFileError
 from umvs.eval.flow_metrics import flow_epe, gt_depth_reader
-from umvs.io import storage
-from umvs.io.flowcache import MANIFEST, FlowCache
+from umvs.io.flowcache import FlowCache
 from umvs.models.outputs import flow_scale
 from umvs.train.checkpoint import checkpoint_hash
 from umvs.train.flows import build_flow_cache, write_flow_manifest
@@ -75,7 +75,11 @@ def ensure_flow_cache(pipeline: PipelineConfig, checkpoint: str, *, address: str
     root = out_paths(pipeline).flow_cache
     model_hash = checkpoint_hash(checkpoint)
     cache = FlowCache(root)
-    if storage.is_file(storage.join(root, MANIFEST)) and cache.manifest().get("model_hash") == model_hash:
+    try:  # one read of the manifest (a request, on an object store)
+        complete = cache.manifest().get("model_hash") == model_hash
+    except MissingFileError:
+        complete = False
+    if complete:
         return root, []
     config = stage_config(pipeline, "pretrain")
     train = replace(config.data.train, **fixed_light(data_paths(pipeline)), load_gt=False)

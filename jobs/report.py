@@ -166,7 +166,7 @@ def _model_section(name: str, label: str, metrics: Mapping, root: Path | str) ->
     panels = [str(p) for p in figures.get("panels") or []]
     if panels:
         parts.append(f'<p class="legend">{_text(PANEL_TILES)}</p>')
-        parts += [_image(panel, f"{name}: {_base_name(panel).rsplit('.', 1)[0]}", None, css_class="panel") for panel in panels]
+        parts += [_image(panel, f"{name}: {storage.name(panel).rsplit('.', 1)[0]}", None, css_class="panel") for panel in panels]
     else:
         parts.append("<p>No view with ground truth was scored.</p>")
     parts.append("<h3>Point clouds</h3>")
@@ -176,7 +176,7 @@ def _model_section(name: str, label: str, metrics: Mapping, root: Path | str) ->
     for scan, preview in previews.items():
         parts.append(f"<figure>{_image(preview, f'{name}: {scan}', None)}<figcaption>{_text(scan)}")
         for cloud in (figures.get("error_clouds") or {}).get(scan, []):
-            parts.append(f' · <a href="{_text(_relative(str(cloud), root))}">{_text(_base_name(cloud))}</a>')
+            parts.append(f' · <a href="{_text(_relative(str(cloud), root))}">{_text(storage.name(cloud))}</a>')
         parts.append("</figcaption></figure>")
     parts.append("<h3>Sparsification</h3>")
     if figures.get("sparsification"):
@@ -212,11 +212,6 @@ def _relative(path: str, root: Path | str) -> str:
         return os.path.relpath(path, root)
     except ValueError:  # another drive
         return Path(path).as_uri()
-
-
-def _base_name(path: Path | str) -> str:
-    """The file name of a path or a URI."""
-    return str(path).rstrip("/").replace(os.sep, "/").rsplit("/", 1)[-1]
 
 
 def _is_number(value) -> bool:

@@ -44,6 +44,10 @@ class FlowCache:
     def __init__(self, root: str | os.PathLike):
         self.root = storage.location(root)
 
+    @property
+    def manifest_path(self) -> Path | str:
+        return storage.join(self.root, MANIFEST)
+
     def path(self, scene: str, ref: int, src: int) -> Path | str:
         return storage.join(self.root, scene, f"{ref:08d}_{src:08d}.npz")
 
@@ -73,10 +77,10 @@ class FlowCache:
 
     def write_manifest(self, **fields) -> Path | str:
         content = {"version": FLOW_CACHE_VERSION, **fields}
-        return storage.write_bytes(storage.join(self.root, MANIFEST), json.dumps(content, indent=2, sort_keys=True).encode("utf-8"))
+        return storage.write_bytes(self.manifest_path, json.dumps(content, indent=2, sort_keys=True).encode("utf-8"))
 
     def manifest(self) -> dict:
-        path = storage.join(self.root, MANIFEST)
+        path = self.manifest_path
         try:
             raw = storage.read_bytes(path)
         except (FileNotFoundError, IsADirectoryError):

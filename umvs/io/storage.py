@@ -48,12 +48,14 @@ __all__ = [
     "local_file",
     "local_folder",
     "location",
+    "name",
     "read_bytes",
     "rebase",
     "remove",
     "sha256",
     "size",
     "staged",
+    "upload",
     "write_bytes",
 ]
 
@@ -231,8 +233,18 @@ def sha256(target: Target) -> str:
     return hashlib.sha256(read_bytes(target)).hexdigest()
 
 
-def _files_under(folder: Path) -> list[Path]:
-    return sorted(path for path in folder.rglob("*") if path.is_file())
+def name(target: Target) -> str:
+    """The file (or folder) name of a path or a URI."""
+    return str(target).rstrip("/").replace(os.sep, "/").rsplit("/", 1)[-1]
+
+
+def upload(folder: str | os.PathLike, target: Target, last: str | None = None) -> None:
+    """Write every file under the local ``folder`` to the same relative name under
+    ``target``, each whole (:func:`write_bytes`), in name order; files named ``last``
+    after all others (a reader that looks for it finds the rest already there)."""
+    files = sorted((path for path in Path(folder).rglob("*") if path.is_file()), key=lambda path: (path.name == last, str(path)))
+    for path in files:
+        write_bytes(join(target, *path.relative_to(folder).parts), path.read_bytes())
 
 
 @contextlib.contextmanager
@@ -253,8 +265,7 @@ def staged(target: Target) -> Iterator[Path]:
     folder = Path(tempfile.mkdtemp(prefix="umvs-staged-"))
     try:
         yield folder
-        for path in _files_under(folder):
-            write_bytes(join(target, *path.relative_to(folder).parts), path.read_bytes())
+        upload(folder, target)
     finally:
         shutil.rmtree(folder, ignore_errors=True)
 
@@ -305,7 +316,7 @@ def local_file(target: Target) -> Iterator[Path]:
         return
     folder = Path(tempfile.mkdtemp(prefix="umvs-fetched-"))
     try:
-        local = folder / str(target).rstrip("/").rsplit("/", 1)[-1]
+        local = folder / name(target)
         local.write_bytes(read_bytes(target))
         yield local
     finally:

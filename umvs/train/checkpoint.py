@@ -218,9 +218,7 @@ def commit_checkpoint(source: str | os.PathLike, target: str | os.PathLike) -> P
     whole, :data:`CHECKPOINT_FILE` last: a folder without it is no checkpoint, and one
     with it has its SHA-256 record beside it (:func:`newest_intact` skips any other)."""
     if storage.is_uri(target):
-        files = sorted((p for p in Path(source).rglob("*") if p.is_file()), key=lambda p: (p.name == CHECKPOINT_FILE, str(p)))
-        for path in files:
-            storage.write_bytes(storage.join(target, *path.relative_to(source).parts), path.read_bytes())
+        storage.upload(source, target, last=CHECKPOINT_FILE)
         return storage.location(target)
     with atomic_dir(target) as tmp:
         shutil.copytree(source, tmp, dirs_exist_ok=True)

@@ -198,7 +198,7 @@ def _intact_predecessor(checkpoint, problem: str) -> Path:
     """
     damaged = Path(checkpoint.path)
     local = getattr(checkpoint.filesystem, "type_name", None) == "local"
-    older = [Path(f) for f in checkpoint_folders(damaged.parent) if Path(f).name < damaged.name] if local else []
+    older = [folder for folder in map(Path, checkpoint_folders(damaged.parent)) if folder.name < damaged.name] if local else []
     found = newest_intact(older)
     if found is None:
         where = "" if local else f" (storage {checkpoint.filesystem.type_name}: older checkpoints are not searched)"
