@@ -171,6 +171,9 @@ def build_parser() -> argparse.ArgumentParser:
     fuse.add_argument("--ply", default=None, help="output PLY (default: in the predictions folder)")
     fuse.add_argument("--min-views", type=int, default=3, help="consistent views a pixel needs")
     fuse.add_argument("--confidence", type=float, default=0.8, help="photometric confidence threshold (0: off)")
+    fuse.add_argument(
+        "--max-drop", type=float, default=1.0, help="the confidence test drops at most this share of a view's pixels (1: no cap)"
+    )
     fuse.set_defaults(handler=_fuse)
 
     evaluator = commands.add_parser("eval", help="evaluate models (--model) or score one PLY against DTU files (--ply)")
@@ -346,7 +349,9 @@ def _fuse(args: argparse.Namespace) -> int:
     from umvs.eval.config import FusionConfig
     from umvs.eval.fusion import fuse_scene
 
-    config = FusionConfig(min_consistent_views=args.min_views, confidence_threshold=args.confidence, progress=True)
+    config = FusionConfig(
+        min_consistent_views=args.min_views, confidence_threshold=args.confidence, max_confidence_drop=args.max_drop, progress=True
+    )
     result = fuse_scene(args.data, args.scan, args.predictions, config, args.ply)
     print(f"{result['num_points']} points written to {result['ply_path']}")
     return 0

@@ -18,6 +18,7 @@ import open3d as o3d
 import pytest
 import torch
 
+from jobs.cli import main as cli_main
 from umvs.config import from_dict, to_dict
 from umvs.errors import ConfigError, DatasetFormatError, MissingFileError, UMVSError
 from umvs.eval.config import FusionConfig
@@ -379,6 +380,33 @@ def test_uncertainty_filter(scene, tmp_path):
     assert result["num_points"] > 0
     assert not (result["pixels"][:, 1] < HEIGHT // 4).any()
     assert read_depth_predictions(out, SCAN, [1], require_uncertainty=True)[1].uncertainty.max() == 5.0
+
+
+def test_max_confidence_drop_lowers_the_threshold_only_where_it_would_drop_more(scene, tmp_path):
+    """A model confident nowhere (every confidence under the threshold, as a
+    self-supervised model's on real photographs) keeps its most confident share; one
+    whose confidence clears the threshold is fused as without the cap."""
+    low, high = tmp_path / "low", tmp_path / "high"
+    for view, depth in enumerate(scene["depths"]):
+        small = depth[::2, ::2]
+        ramp = np.linspace(0.1, 0.2, small.shape[0], dtype=np.float32)[:, None] * np.ones_like(small)  # rows: less to more confident
+        write_depth_predictions(low, SCAN, view, small, ramp)
+        write_depth_predictions(high, SCAN, view, small, ramp + 0.7)
+    capped = FusionConfig(confidence_threshold=0.3, max_confidence_drop=0.6)
+    assert fuse_scene(scene["root"] / "test", SCAN, low, FusionConfig(confidence_threshold=0.3), write=False)["num_points"] == 0
+    result = fuse_scene(scene["root"] / "test", SCAN, low, capped, write=False)
+    for view, stats in result["stats_per_view"].items():
+        assert 0.3 * stats["valid"] <= stats["photometric"] <= 0.4 * stats["valid"], view  # at most 60 % dropped
+    rows = result["pixels"][:, 1]
+    assert rows.min() >= 0.55 * (HEIGHT // 2)  # the kept pixels are the most confident rows
+    plain = fuse_scene(scene["root"] / "test", SCAN, high, FusionConfig(confidence_threshold=0.3), write=False)
+    np.testing.assert_array_equal(fuse_scene(scene["root"] / "test", SCAN, high, capped, write=False)["points"], plain["points"])
+    with pytest.raises(ConfigError, match="max_confidence_drop"):
+        FusionConfig(max_confidence_drop=0.0)
+    ply = tmp_path / "cli.ply"
+    argv = ["fuse", "--data", str(scene["root"] / "test"), "--predictions", str(low), "--scan", SCAN, "--ply", str(ply)]
+    assert cli_main([*argv, "--confidence", "0.3", "--min-views", "3", "--max-drop", "0.6"]) == 0  # umvs fuse
+    assert len(read_ply(ply)[0]) == result["num_points"]
 
 
 # --------------------------------------------------------------------------- files and errors

@@ -27,4 +27,7 @@ label:
 evaluate:
   num_views: 3
   mc_samples: 20
-  fusion: {min_consistent_views: 2, confidence_threshold: 0.3}
+  # The threshold drops at most 60 % of a view's pixels: on real photographs this
+  # chain's confidence is low everywhere (median 0.16 on DTU), and 0.3 alone kept a
+  # tenth of them (bench/RESULTS.md, #14); on the synthetic scenes it drops less.
+  fusion: {min_consistent_views: 2, confidence_threshold: 0.3, max_confidence_drop: 0.6}

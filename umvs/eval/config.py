@@ -31,6 +31,13 @@ class FusionConfig:
             test (and no confidence maps are needed).
         min_certainty: keep pixels with ``exp(-U)`` above this; 0 disables (no
             uncertainty maps needed).
+        max_confidence_drop: the confidence test drops at most this share of a
+            reference view's pixels with depth: where ``confidence_threshold`` would
+            drop more, that view's threshold is lowered to this quantile of its
+            confidences. A model whose confidence is low everywhere (a self-supervised
+            one on real photographs: median 0.16) then still keeps its most confident
+            pixels, while one whose confidence clears the threshold is unaffected.
+            1 (the default): no cap.
         use_object_masks: drop reference depth pixels outside the view's object mask
             (test layout ``masks/``, then needed for every view). Off: masks are for
             scoring only.
@@ -42,6 +49,7 @@ class FusionConfig:
     max_rel_depth_diff: float = 0.01
     confidence_threshold: float = 0.8
     min_certainty: float = 0.0
+    max_confidence_drop: float = 1.0
     use_object_masks: bool = False
     progress: bool = False
 
@@ -58,6 +66,18 @@ class FusionConfig:
             raise ConfigError("confidence_threshold", "a number in [0, 1)", self.confidence_threshold)
         if not 0.0 <= self.min_certainty < 1.0:
             raise ConfigError("min_certainty", "a number in [0, 1)", self.min_certainty)
+        if not 0.0 < self.max_confidence_drop <= 1.0:
+            raise ConfigError("max_confidence_drop", "a number in (0, 1]", self.max_confidence_drop)
+
+    @property
+    def needs_confidence(self) -> bool:
+        """Whether fusion reads confidence maps."""
+        return self.confidence_threshold > 0
+
+    @property
+    def needs_uncertainty(self) -> bool:
+        """Whether fusion reads uncertainty maps."""
+        return self.min_certainty > 0
 
 
 #: DTU's thinning radius of the estimated cloud (mm).

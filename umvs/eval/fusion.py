@@ -14,9 +14,11 @@ reprojection, ref -> src -> ref:
 A pixel is kept when consistent with at least ``min_consistent_views`` sources, its
 confidence exceeds ``confidence_threshold`` and, optionally, its certainty ``exp(-U)``
 exceeds ``min_certainty`` (Eq. 12's filter; 0 turns a test off) and, with
-``use_object_masks``, it lies inside the view's object mask. Its depth is the mean
-of the reference and consistent ``d'``, coloured by the reference image; all views'
-points go to one binary PLY (``xyz float32, rgb uint8``, what DTU's evaluation reads).
+``use_object_masks``, it lies inside the view's object mask. ``max_confidence_drop``
+caps the confidence test per reference view: where the threshold would drop more than
+that share of the view's pixels with depth, the view's threshold is that quantile of
+its confidences instead. Its depth is the mean of the reference and consistent ``d'``,
+coloured by the reference image; all views' points go to one binary PLY (``xyz float32, rgb uint8``, what DTU's evaluation reads).
 
 Step 2 needs no matrix per pixel: with ``X`` the reference point in the reference
 camera, ``c`` the source camera's centre there and ``z_s`` the depth of ``X`` in the
@@ -409,7 +411,7 @@ def _filter_view(ref: FusionView | _StreamedView, sources: list, config: FusionC
         np.add(depth_sum, trip.depth_back, out=depth_sum, where=consistent)
         count += consistent
     valid = (ref.depth > 0) & _object_mask(ref, config)
-    photometric = valid & _photometric_mask(ref, config)
+    photometric = valid & _photometric_mask(ref, config, valid)
     geometric = valid & (count >= config.min_consistent_views)
     kept = photometric & geometric
     averaged = depth_sum / (count + 1).astype(np.float32)  # mean of the reference and consistent sources
@@ -417,17 +419,29 @@ def _filter_view(ref: FusionView | _StreamedView, sources: list, config: FusionC
     return kept, averaged, stats
 
 
-def _photometric_mask(view: FusionView | _StreamedView, config: FusionConfig) -> np.ndarray:
+def _photometric_mask(view: FusionView | _StreamedView, config: FusionConfig, valid: np.ndarray) -> np.ndarray:
+    """Pixels passing the confidence and certainty tests; ``max_confidence_drop``'s
+    quantile is taken over the view's ``valid`` pixels."""
     mask = np.ones(view.depth.shape, dtype=bool)
-    if config.confidence_threshold > 0:
+    if config.needs_confidence:
         if view.confidence is None:
             raise UMVSError("fusion: confidence_threshold > 0 needs confidence maps (set it to 0 to fuse without)")
-        mask &= np.nan_to_num(view.confidence, nan=0.0) > config.confidence_threshold
-    if config.min_certainty > 0:
+        confidence = np.nan_to_num(view.confidence, nan=0.0)
+        mask &= confidence > _confidence_threshold(confidence[valid], config)
+    if config.needs_uncertainty:
         if view.uncertainty is None:
             raise UMVSError("fusion: min_certainty > 0 needs uncertainty maps (set it to 0 to fuse without)")
         mask &= np.exp(-np.nan_to_num(view.uncertainty, nan=np.inf)) > config.min_certainty  # Eq. 12's exp(-U) > xi
     return mask
+
+
+def _confidence_threshold(confidences: np.ndarray, config: FusionConfig) -> float:
+    """A view's confidence threshold: ``confidence_threshold``, lowered to the
+    ``max_confidence_drop`` quantile of the view's ``confidences`` (1-D) where that is lower."""
+    if config.max_confidence_drop >= 1.0 or confidences.size == 0:
+        return config.confidence_threshold
+    # "lower" gives an existing confidence, so that ``>`` drops at most that share
+    return min(config.confidence_threshold, float(np.quantile(confidences, config.max_confidence_drop, method="lower")))
 
 
 def _object_mask(view: FusionView | _StreamedView, config: FusionConfig) -> np.ndarray:
@@ -462,8 +476,8 @@ class _SceneReader:
             self.predictions_root,
             self.scan,
             view,
-            require_confidence=self.config.confidence_threshold > 0,
-            require_uncertainty=self.config.min_certainty > 0,
+            require_confidence=self.config.needs_confidence,
+            require_uncertainty=self.config.needs_uncertainty,
             referenced_by=self.pair_path,
         )
         image = load_image(self.images[view], cv2.IMREAD_COLOR)
@@ -503,9 +517,9 @@ class _SceneReader:
     def _check_files(self, view: int) -> None:
         why = f" ({self.pair_path} lists view {view})"
         required = [(self.predictions.depth(self.scan, view), "the predicted depth map"), (self.images[view], "the image")]
-        if self.config.confidence_threshold > 0:
+        if self.config.needs_confidence:
             required.append((self.predictions.confidence(self.scan, view), "the confidence map"))
-        if self.config.min_certainty > 0:
+        if self.config.needs_uncertainty:
             required.append((self.predictions.uncertainty(self.scan, view), "the uncertainty map"))
         if self.config.use_object_masks:
             required.append((self.layout.object_mask(self.scan, view), "the object mask (use_object_masks)"))
