@@ -58,8 +58,8 @@ from benchcase import loadavg  # noqa: E402
 
 from jobs import pipeline as pipeline_job  # noqa: E402
 from jobs.common import out_paths  # noqa: E402
-from jobs.config import load_pipeline_config, parse_settings  # noqa: E402
-from jobs.demo import USER_DATA_MAX_SIZE  # noqa: E402
+from jobs.config import parse_settings  # noqa: E402
+from jobs.demo import DEMO_PRESETS, USER_DATA_MAX_SIZE, demo_pipeline  # noqa: E402
 from jobs.evaluate import REAL_SCORES  # noqa: E402
 from umvs.config import deep_merge, replace  # noqa: E402
 from umvs.eval.real_scores import real_scores  # noqa: E402
@@ -77,8 +77,9 @@ SETS = {
 }
 #: Middlebury's cameras are in metres; the project works in millimetres (the CLI's default).
 MIDDLEBURY_WORLD_SCALE = 1000.0
-#: The pipeline config the demo runs (``umvs demo``'s default preset).
-PIPELINE_CONFIG = "tiny_cpu"
+#: The demo preset run (``umvs demo``'s default) and its pipeline config.
+PIPELINE_PRESET = "default"
+PIPELINE_CONFIG = DEMO_PRESETS[PIPELINE_PRESET][1]
 #: Columns of the printed table: (score key, title, format).
 COLUMNS = (
     ("num_points", "points", "{:.0f}"),
@@ -107,7 +108,7 @@ def run_set(name: str, folder: Path, args) -> dict:
     started = time.perf_counter()
     data = folder / "data"
     imported = import_set(name, data, args.views, folder / "source")
-    pipeline = chain_config(data, folder / "pipeline", args, name)
+    pipeline = chain_config(data, folder, args, name)
     outcome = pipeline_job.run(pipeline)
     scene = imported["scene"]
     models = {}
@@ -142,8 +143,9 @@ def import_set(name: str, data: Path, num_views: int | None, staging: Path) -> d
     return {**summary, "box": read_middlebury_bbox(source / "README.txt") * MIDDLEBURY_WORLD_SCALE}
 
 
-def chain_config(data: Path, out: Path, args, name: str):
-    """``umvs demo --data``'s pipeline config with the bench's budget: images fit into
+def chain_config(data: Path, folder: Path, args, name: str):
+    """``umvs demo --data``'s pipeline config (:func:`jobs.demo.demo_pipeline`, its
+    outputs under ``folder/pipeline``) with the bench's budget: images fit into
     ``--size`` in every stage's training, validation and test data, ``--steps`` per
     epoch, ``--workers``, then ``--set``."""
     width, height = _size(args.size)
@@ -155,17 +157,9 @@ def chain_config(data: Path, out: Path, args, name: str):
             changes["schedule"] = {"max_steps_per_epoch": args.steps}
         return changes
 
-    changes: dict = {
-        "data": str(data.resolve()),
-        "out": str(out.resolve()),
-        "name": f"real-{name}",
-        "experiment": "umvs-bench-real",
-        "stages": {s: stage() for s in STAGES},
-    }
-    if args.workers is not None:
-        changes["workers"] = args.workers
-    changes = deep_merge(changes, parse_settings(args.set))
-    pipeline = replace(load_pipeline_config(PIPELINE_CONFIG), **changes)
+    pipeline = demo_pipeline(folder, data, PIPELINE_PRESET, user_data=True, workers=args.workers)
+    changes: dict = {"name": f"real-{name}", "experiment": "umvs-bench-real", "stages": {s: stage() for s in STAGES}}
+    pipeline = replace(pipeline, **deep_merge(changes, parse_settings(args.set)))
     pipeline.stage_configs()  # every override checked now, naming its key
     return pipeline
 

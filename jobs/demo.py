@@ -30,6 +30,10 @@ SUMMARY_FILE = "synthetic.json"
 
 #: Largest (width, height) of a user's images in ``umvs demo --data`` (DTU's training size).
 USER_DATA_MAX_SIZE = (640, 512)
+#: RGB2Flow's ``image_scale`` on a user's images: stage 0 and the flow cache at half
+#: their size take about a quarter of the time (a 640x480 step was 16 s here), which
+#: buys the flow stage more steps in the demo's budget.
+USER_DATA_FLOW_SCALE = 0.5
 
 #: Demo presets, the ``--preset`` of ``umvs demo``: each names a synthetic-data preset
 #: (:data:`umvs.data.synthetic.PRESETS`, the scenes generated) and a pipeline config in
@@ -72,19 +76,21 @@ def run(
 def demo_pipeline(
     out_dir: Path, data_dir: Path, preset: str = "default", *, user_data: bool, workers: int | None = None, settings: Sequence[str] = ()
 ) -> PipelineConfig:
-    """The pipeline config the demo runs: the preset's, ``settings`` applied, on
-    ``data_dir`` with its outputs under ``out_dir/pipeline``. A user's images
-    (``user_data``) keep their size up to :data:`USER_DATA_MAX_SIZE` in training,
-    validation and evaluation alike (the synthetic preset's 160x128 would squash a
-    4:3 photo into a few dozen depth pixels)."""
+    """The pipeline config the demo runs: the preset's on ``data_dir`` with its outputs
+    under ``out_dir/pipeline``, then ``settings``. A user's images (``user_data``) keep
+    their size up to :data:`USER_DATA_MAX_SIZE` in training, validation and evaluation
+    alike (the synthetic preset's 160x128 would squash a 4:3 photo into a few dozen
+    depth pixels), and RGB2Flow runs on them at :data:`USER_DATA_FLOW_SCALE`."""
     pipeline = load_pipeline_config(DEMO_PRESETS[preset][1])
-    if settings:
+    if user_data:
+        size = {"max_size": list(USER_DATA_MAX_SIZE)}
+        stages: dict = {stage: {"data": {split: dict(size) for split in ("train", "val", "test")}} for stage in STAGES}
+        stages["flow"]["model"] = {"flow": {"image_scale": USER_DATA_FLOW_SCALE}}
+        pipeline = replace(pipeline, stages=stages)
+    if settings:  # after the demo's own changes, so that a user's --set wins
         pipeline = replace(pipeline, **parse_settings(list(settings)))
         pipeline.stage_configs()  # every stage override checked now, naming its key
     changes: dict = {"data": str(data_dir.resolve()), "out": str((out_dir / "pipeline").resolve())}
-    if user_data:
-        size = {"max_size": list(USER_DATA_MAX_SIZE)}
-        changes["stages"] = {stage: {"data": {split: dict(size) for split in ("train", "val", "test")}} for stage in STAGES}
     if workers is not None:
         changes["workers"] = workers
     return replace(pipeline, **changes)

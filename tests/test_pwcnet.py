@@ -8,7 +8,17 @@ import torch.nn.functional as F
 
 from umvs.errors import ConfigError, ShapeError
 from umvs.losses.flow_unsup import FlowLossConfig, unsupervised_flow_loss
-from umvs.models.pwcnet import Correlation, PWCLite, PWCLiteConfig, estimate_flow, full_resolution, normalize_features, upsample_flow
+from umvs.models.pwcnet import (
+    Correlation,
+    PWCLite,
+    PWCLiteConfig,
+    estimate_flow,
+    full_resolution,
+    network_images,
+    network_size,
+    normalize_features,
+    upsample_flow,
+)
 
 pytestmark = pytest.mark.usefixtures("one_thread")  # tests/conftest.py
 
@@ -278,3 +288,33 @@ def test_the_flow_stage_predicts_full_resolution_flows_when_trained_on_decoded_l
     assert tuple(decoded.shape) == (1, 2, 16, 20) and tuple(flow.shape) == (1, 2, 64, 80)
     torch.testing.assert_close(flow, upsample_flow(decoded, 4, (64, 80)))
     assert full_resolution(flow, config.model.flow, (64, 80)) is flow
+
+
+def test_image_scale_runs_the_network_on_smaller_images_and_returns_flows_at_the_images_size():
+    import dataclasses
+
+    from umvs.train.config import preset
+    from umvs.train.stages import make_task
+
+    base = preset("tiny_cpu", "flow")
+    config = dataclasses.replace(base, model=dataclasses.replace(base.model, flow=dataclasses.replace(base.model.flow, image_scale=0.5)))
+    flow_config = config.model.flow
+    task = make_task(config)
+    torch.manual_seed(0)
+    model = task.build_model()
+    images = torch.rand(1, 3, 3, 64, 80)
+    assert network_size((64, 80), flow_config) == (32, 40)
+    with torch.no_grad():
+        flow = task.predict(model, {"images": images})["flow_fw"]
+        decoded = model(network_images(images[:, 0], flow_config), network_images(images[:, 1], flow_config), with_backward=False)
+    assert tuple(decoded["flow_fw"][0].shape) == (1, 2, 8, 10) and tuple(flow.shape) == (1, 2, 64, 80)
+    torch.testing.assert_close(flow, upsample_flow(upsample_flow(decoded["flow_fw"][0], 4, (32, 40)), 2, (64, 80)))
+    batched = estimate_flow(model, images[:, 0], images[:, 1])[0]  # batched with the backward pass: float noise
+    torch.testing.assert_close(batched, flow, atol=1e-4, rtol=1e-3)
+    # 1.5 px at the decoded 1/4 of the network's 32x40 is 6 px there, 12 px at the images' 64x80
+    constant = torch.full((1, 2, 8, 10), 1.5)
+    torch.testing.assert_close(full_resolution(constant, flow_config, (64, 80)), torch.full((1, 2, 64, 80), 12.0))
+    terms = task.step(model, {"images": images}, 0)  # the unsupervised loss on the half-size pair
+    assert torch.isfinite(terms["total"]) and terms["total"].requires_grad
+    with pytest.raises(ConfigError, match="image_scale"):
+        PWCLiteConfig(image_scale=0.0)

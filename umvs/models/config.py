@@ -145,6 +145,10 @@ class PWCLiteConfig:
             their joint mean and standard deviation before the cost volume (UFlow,
             Jonschkowski et al. 2020; no parameters): ARFlow's raw features drift in
             scale per level and during training (bench/RESULTS.md, "Flow training").
+        image_scale: the network runs on the images resized by this factor, in
+            training and inference alike (0.5: half the width and height, about a
+            quarter of the compute); its flows are brought back to the images' size, in
+            their pixels (:func:`umvs.models.pwcnet.full_resolution`). 1: as they are.
     """
 
     pyramid_channels: tuple[int, ...] = (16, 32, 64, 96, 128, 192)
@@ -153,8 +157,11 @@ class PWCLiteConfig:
     upsample: bool = True
     dropout: float | None = None
     normalize_features: bool = True
+    image_scale: float = 1.0
 
     def __post_init__(self):
+        if not 0.0 < self.image_scale <= 1.0:
+            raise ConfigError("image_scale", "a factor in (0, 1]", self.image_scale)
         if len(self.pyramid_channels) < 1 or any(c < 1 for c in self.pyramid_channels):
             raise ConfigError("pyramid_channels", "a non-empty list of positive channel counts", list(self.pyramid_channels))
         if self.search_range < 0:

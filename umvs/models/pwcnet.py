@@ -153,20 +153,40 @@ def estimate_flow(model: PWCLite, image1: torch.Tensor, image2: torch.Tensor) ->
     model.eval()
     try:
         with torch.no_grad():
-            output = model(image1, image2, with_backward=True)
+            output = model(network_images(image1, model.config), network_images(image2, model.config), with_backward=True)
     finally:
         model.train(was_training)
     size = tuple(image1.shape[-2:])
     return full_resolution(output["flow_fw"][0], model.config, size), full_resolution(output["flow_bw"][0], model.config, size)
 
 
+def network_size(size: tuple[int, ...], config: PWCLiteConfig) -> tuple[int, int]:
+    """The ``(H, W)`` a :class:`PWCLite` with ``config`` runs at for images of ``size``."""
+    height, width = size[-2:]
+    return max(1, round(height * config.image_scale)), max(1, round(width * config.image_scale))
+
+
+def network_images(images: torch.Tensor, config: PWCLiteConfig) -> torch.Tensor:
+    """``images (N, 3, H, W)`` at :func:`network_size`: resized by ``image_scale``
+    (antialiased bilinear), or as they are at 1."""
+    size = network_size(tuple(images.shape[-2:]), config)
+    if size == tuple(images.shape[-2:]):
+        return images
+    return F.interpolate(images, size=size, mode="bilinear", align_corners=False, antialias=True)
+
+
 def full_resolution(flow: torch.Tensor, config: PWCLiteConfig, size: tuple[int, ...]) -> torch.Tensor:
     """The finest output flow of a :class:`PWCLite` with ``config`` at the image
-    ``size``: as it is with ``upsample``, else the decoded 1/``output_stride`` flow
-    upsampled (:func:`upsample_flow`)."""
-    if tuple(flow.shape[-2:]) == tuple(size):
-        return flow
-    return upsample_flow(flow, config.output_stride, size)
+    ``size``, in its pixels: the decoded 1/``output_stride`` flow upsampled to the
+    network's input (:func:`network_size`; as it is with ``upsample``), then by
+    ``1 / image_scale`` to ``size`` (:func:`upsample_flow`)."""
+    size = tuple(size[-2:])
+    net = network_size(size, config)
+    if tuple(flow.shape[-2:]) != net:
+        flow = upsample_flow(flow, config.output_stride, net)
+    if net != size:
+        flow = upsample_flow(flow, 1.0 / config.image_scale, size)
+    return flow
 
 
 def normalize_features(feature1: torch.Tensor, feature2: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -188,7 +208,7 @@ def normalize_features(feature1: torch.Tensor, feature2: torch.Tensor) -> tuple[
     return (feature1 - mean) / std, (feature2 - mean) / std
 
 
-def upsample_flow(flow: torch.Tensor, factor: int, size: tuple[int, ...]) -> torch.Tensor:
+def upsample_flow(flow: torch.Tensor, factor: float, size: tuple[int, ...]) -> torch.Tensor:
     """Upsample ``flow (B, 2, h, w)`` by ``factor`` to ``size = (H, W)``: the output at
     fine pixel ``x`` is ``factor ×`` the coarse flow bilinearly read at ``x / factor``
     (coarse pixel ``i`` sits on fine pixel ``factor · i``; clamped at the border).

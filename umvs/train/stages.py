@@ -37,7 +37,7 @@ from umvs.losses.self_training import uncertainty_loss, with_stage1
 from umvs.losses.supervised import select_labeled_scenes, semi_supervised_loss, supervised_loss
 from umvs.models import build_model
 from umvs.models.outputs import at_scale, stage_outputs, stage_scales
-from umvs.models.pwcnet import PWCLite, full_resolution
+from umvs.models.pwcnet import PWCLite, full_resolution, network_images
 from umvs.train.checkpoint import unwrap
 from umvs.train.config import TrainConfig
 from umvs.train.flows import flows_for_views
@@ -133,7 +133,8 @@ class FlowTask(Task):
         return network_spec(FLOW_NETWORK, unwrap(model).config)
 
     def step(self, model, batch, global_step):
-        image1, image2 = reference_source_pairs(batch["images"])
+        config = unwrap(model).config
+        image1, image2 = (network_images(images, config) for images in reference_source_pairs(batch["images"]))
         flow_loss = self.config.loss.flow
         # The occlusion test needs the backward flow even when only the forward is scored.
         output = model(image1, image2, with_backward=flow_loss.with_backward or flow_loss.occlusion)
@@ -141,9 +142,10 @@ class FlowTask(Task):
 
     def predict(self, model, batch):
         """The full-resolution flow from each reference to its first source view."""
+        config = unwrap(model).config
         image1, image2 = reference_source_pairs(batch["images"][:, :2])
-        flow = model(image1, image2, with_backward=False)["flow_fw"][0]
-        return {"flow_fw": full_resolution(flow, unwrap(model).config, tuple(image1.shape[-2:]))}
+        flow = model(network_images(image1, config), network_images(image2, config), with_backward=False)["flow_fw"][0]
+        return {"flow_fw": full_resolution(flow, config, tuple(image1.shape[-2:]))}
 
 
 class PretrainTask(Task):
