@@ -30,6 +30,13 @@ class TestUncertaintyMask:
         U = torch.tensor([math.nan, math.inf, -math.inf, 0.5])
         assert uncertainty_mask(U, XI).tolist() == [False, False, False, True]
 
+    def test_in_interval_units_each_sample_is_measured_in_its_own_plane_spacing(self):
+        # sample 0: planes 2 apart, U = 4 is one squared interval; sample 1: 10 apart
+        U = torch.tensor([[[4.0, 4.0 * (U_LIMIT + 0.01)]], [[100.0 * (U_LIMIT - 0.01), 200.0]]], dtype=torch.float64)
+        interval = torch.tensor([2.0, 10.0])
+        assert uncertainty_mask(U, XI, interval).tolist() == [[[True, False]], [[True, False]]]
+        assert not uncertainty_mask(U, XI).any()  # in squared depth units every pixel is uncertain
+
 
 class TestUncertaintyLoss:
     def test_value_is_masked_smooth_l1_normalised_by_the_mask(self):
@@ -61,6 +68,16 @@ class TestUncertaintyLoss:
         assert out["stage1"] == 2.5 and not out["stage1"].requires_grad
         out["total"].backward()
         assert stage1.grad == pytest.approx(0.1)
+
+    def test_interval_units_supervise_what_the_planes_resolve(self):
+        pred, pseudo, U = _data()
+        interval = torch.tensor([3.0, 0.5])
+        out = uncertainty_loss(pred, pseudo, U, SelfTrainingConfig(uncertainty_unit="interval"), depth_interval=interval)
+        expected = (U / interval.double().reshape(2, 1, 1) ** 2 < U_LIMIT).double().mean()
+        assert torch.allclose(out["mask_ratio"], expected)
+        assert out["mask_ratio"] > uncertainty_loss(pred, pseudo, U)["mask_ratio"]  # sample 0's 3-unit planes admit more
+        with pytest.raises(ValueError, match="depth_interval"):
+            uncertainty_loss(pred, pseudo, U, SelfTrainingConfig(uncertainty_unit="interval"))
 
     def test_pseudo_label_gets_no_gradient(self):
         pred, pseudo, U = _data()
@@ -131,3 +148,5 @@ def test_config_defaults_and_validation():
         SelfTrainingConfig(xi=1.5)
     with pytest.raises(ConfigError, match="smooth_l1_beta"):
         SelfTrainingConfig(smooth_l1_beta=0.0)
+    with pytest.raises(ConfigError, match="uncertainty_unit"):
+        SelfTrainingConfig(uncertainty_unit="mm")

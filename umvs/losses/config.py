@@ -109,17 +109,36 @@ class FlowDepthConfig:
                 raise ConfigError(name, "a number >= 0", getattr(self, name))
 
 
+#: Units of ``U`` in the certainty test ``exp(-U) > ξ`` (Eq. 11), the
+#: ``uncertainty_unit`` of :class:`SelfTrainingConfig`.
+UNCERTAINTY_UNITS = ("depth", "interval")
+
+
 @dataclass(frozen=True)
 class SelfTrainingConfig:
-    """Threshold and weights of L_uc."""
+    """Threshold and weights of L_uc.
 
-    xi: float = 0.3  # ξ of Eq. 11
-    stage1_weight: float = 0.1  # weight of the stage-1 loss added to L_uc (authors' code)
-    smooth_l1_beta: float = 1.0  # in depth units; F.smooth_l1_loss's default
+    Attributes:
+        xi: ``ξ`` of Eq. 11: a pixel is certain where ``exp(-U) > ξ``.
+        uncertainty_unit: what ``U`` is measured in there. ``"depth"``: squared depth
+            units, as Eq. 10 gives it (the paper's; at DTU's 2.65 mm planes ξ = 0.3
+            keeps σ < 1.1 mm, under half a plane). ``"interval"``: squared depth-plane
+            intervals of the sample (``U / depth_interval²``), so that ξ = 0.3 keeps
+            σ < 1.1 planes whatever the depth units and the number of planes.
+        stage1_weight: weight of the stage-1 loss added to L_uc (the authors' code).
+        smooth_l1_beta: in depth units; ``F.smooth_l1_loss``'s default.
+    """
+
+    xi: float = 0.3
+    uncertainty_unit: str = "depth"
+    stage1_weight: float = 0.1
+    smooth_l1_beta: float = 1.0
 
     def __post_init__(self):
         if not 0 <= self.xi < 1:
             raise ConfigError("xi", "a number in [0, 1)", self.xi)
+        if self.uncertainty_unit not in UNCERTAINTY_UNITS:
+            raise ConfigError("uncertainty_unit", " or ".join(repr(u) for u in UNCERTAINTY_UNITS), repr(self.uncertainty_unit))
         if not self.stage1_weight >= 0:
             raise ConfigError("stage1_weight", "a number >= 0", self.stage1_weight)
         if not self.smooth_l1_beta > 0:

@@ -15,13 +15,19 @@ from umvs.errors import ShapeError
 from umvs.losses.config import SelfTrainingConfig
 
 
-def uncertainty_mask(U: torch.Tensor, xi: float = 0.3) -> torch.Tensor:
+def uncertainty_mask(U: torch.Tensor, xi: float = 0.3, interval: torch.Tensor | None = None) -> torch.Tensor:
     """Eq. 11: the certain pixels, ``exp(−U) > ξ``; non-finite ``U`` is uncertain.
+    With ``interval`` (``(B,)`` depth-plane spacings of ``(B, h, w)`` maps), ``U`` is
+    measured in squared intervals: ``exp(−U / interval²) > ξ``.
 
     Example:
         >>> uncertainty_mask(torch.tensor([0.0, 1.0, 2.0, float("nan")]), 0.3).tolist()
         [True, True, False, False]
+        >>> uncertainty_mask(torch.tensor([[[4.0, 8.0]]]), 0.3, interval=torch.tensor([2.0])).tolist()
+        [[[True, False]]]
     """
+    if interval is not None:
+        U = U / interval.to(U.dtype).reshape(-1, *([1] * (U.dim() - 1))) ** 2
     return torch.isfinite(U) & (torch.exp(-torch.nan_to_num(U, nan=0.0)) > xi)
 
 
@@ -31,6 +37,7 @@ def uncertainty_loss(
     U: torch.Tensor,
     config: SelfTrainingConfig = SelfTrainingConfig(),
     stage1_loss: torch.Tensor | None = None,
+    depth_interval: torch.Tensor | None = None,
 ) -> dict[str, torch.Tensor]:
     """Eq. 12 plus ``stage1_weight · stage1_loss``.
 
@@ -42,6 +49,8 @@ def uncertainty_loss(
         stage1_loss: scalar stage-1 loss (e.g. ``self_supervised_loss(...)["total"]``)
             or None. A non-finite value is replaced by 0 in ``"total"`` and shows in
             ``"stage1"``.
+        depth_interval: ``(B,)`` depth-plane spacing of each sample; needed when
+            ``config.uncertainty_unit`` is ``"interval"``.
 
     Returns:
         ``"total"``, ``"uc"`` (differentiable), ``"stage1"`` (detached; 0 when not
@@ -55,7 +64,12 @@ def uncertainty_loss(
         (0.5, 0.5)
     """
     _check_same_shape(depth_pred, pseudo_depth, U)
-    mask = uncertainty_mask(U, config.xi) & torch.isfinite(pseudo_depth) & (pseudo_depth > 0) & torch.isfinite(depth_pred)
+    interval = None
+    if config.uncertainty_unit == "interval":
+        if depth_interval is None:
+            raise ValueError("uncertainty_loss: uncertainty_unit 'interval' needs depth_interval, the (B,) plane spacings")
+        interval = depth_interval
+    mask = uncertainty_mask(U, config.xi, interval) & torch.isfinite(pseudo_depth) & (pseudo_depth > 0) & torch.isfinite(depth_pred)
     pred = torch.nan_to_num(depth_pred, nan=0.0, posinf=0.0, neginf=0.0)
     label = torch.nan_to_num(pseudo_depth, nan=0.0, posinf=0.0, neginf=0.0)
     error = F.smooth_l1_loss(pred, label.detach(), reduction="none", beta=config.smooth_l1_beta)

@@ -235,7 +235,9 @@ class PosttrainTask(PretrainTask):
         terms = []
         for scale, stage in zip(scales, stage_outputs(outputs, scales)):
             label = at_scale(labels, self.depth_scale, scale)
-            terms.append(uncertainty_loss(stage["depth"], label["depth"], label["uncertainty"], config))
+            terms.append(
+                uncertainty_loss(stage["depth"], label["depth"], label["uncertainty"], config, depth_interval=batch["depth_interval"])
+            )
         return with_stage1(cascade_loss(terms, self.config.loss.stage_weights), stage1_total, config)
 
 
