@@ -291,13 +291,11 @@ def test_the_flow_stage_predicts_full_resolution_flows_when_trained_on_decoded_l
 
 
 def test_image_scale_runs_the_network_on_smaller_images_and_returns_flows_at_the_images_size():
-    import dataclasses
-
+    from umvs.config import replace
     from umvs.train.config import preset
     from umvs.train.stages import make_task
 
-    base = preset("tiny_cpu", "flow")
-    config = dataclasses.replace(base, model=dataclasses.replace(base.model, flow=dataclasses.replace(base.model.flow, image_scale=0.5)))
+    config = replace(preset("tiny_cpu", "flow"), model={"flow": {"image_scale": 0.5}})
     flow_config = config.model.flow
     task = make_task(config)
     torch.manual_seed(0)

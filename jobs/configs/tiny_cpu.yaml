@@ -19,7 +19,7 @@ stages:
     # No augmentation at this budget (36 steps): with the paper's, post-training left
     # depth, accuracy and completeness worse than pre-training (bench/RESULTS.md, #14).
     # ξ in squared depth-plane intervals: in squared millimetres (the paper's, for its
-    # 2.65 mm planes) it kept σ < 1.1 mm of these 32 planes' ~19 mm on the real DTU
+    # 2.65 mm planes) it kept σ < 1.1 mm of these 32 planes' ~17 mm on the real DTU
     # scan, which only the flat background met (2 % of the object's pixels, 20 % of the
     # rest), and post-training learnt the background (bench/RESULTS.md, #14).
     loss:

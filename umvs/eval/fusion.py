@@ -14,11 +14,12 @@ reprojection, ref -> src -> ref:
 A pixel is kept when consistent with at least ``min_consistent_views`` sources, its
 confidence exceeds ``confidence_threshold`` and, optionally, its certainty ``exp(-U)``
 exceeds ``min_certainty`` (Eq. 12's filter; 0 turns a test off) and, with
-``use_object_masks``, it lies inside the view's object mask. ``max_confidence_drop``
-caps the confidence test per reference view: where the threshold would drop more than
-that share of the view's pixels with depth, the view's threshold is that quantile of
-its confidences instead. Its depth is the mean of the reference and consistent ``d'``,
-coloured by the reference image; all views' points go to one binary PLY (``xyz float32, rgb uint8``, what DTU's evaluation reads).
+``use_object_masks``, it lies inside the view's object mask. Its depth is the mean
+of the reference and consistent ``d'``, coloured by the reference image; all views'
+points go to one binary PLY (``xyz float32, rgb uint8``, what DTU's evaluation reads).
+``max_confidence_drop`` caps the confidence test per reference view: where the
+threshold would drop more than that share of the view's pixels with depth, the view's
+threshold is that quantile of its confidences instead.
 
 Step 2 needs no matrix per pixel: with ``X`` the reference point in the reference
 camera, ``c`` the source camera's centre there and ``z_s`` the depth of ``X`` in the
@@ -427,7 +428,7 @@ def _photometric_mask(view: FusionView | _StreamedView, config: FusionConfig, va
         if view.confidence is None:
             raise UMVSError("fusion: confidence_threshold > 0 needs confidence maps (set it to 0 to fuse without)")
         confidence = np.nan_to_num(view.confidence, nan=0.0)
-        mask &= confidence > _confidence_threshold(confidence[valid], config)
+        mask &= confidence > _confidence_threshold(confidence, valid, config)
     if config.needs_uncertainty:
         if view.uncertainty is None:
             raise UMVSError("fusion: min_certainty > 0 needs uncertainty maps (set it to 0 to fuse without)")
@@ -435,10 +436,14 @@ def _photometric_mask(view: FusionView | _StreamedView, config: FusionConfig, va
     return mask
 
 
-def _confidence_threshold(confidences: np.ndarray, config: FusionConfig) -> float:
+def _confidence_threshold(confidence: np.ndarray, valid: np.ndarray, config: FusionConfig) -> float:
     """A view's confidence threshold: ``confidence_threshold``, lowered to the
-    ``max_confidence_drop`` quantile of the view's ``confidences`` (1-D) where that is lower."""
-    if config.max_confidence_drop >= 1.0 or confidences.size == 0:
+    ``max_confidence_drop`` quantile of the view's ``confidence`` on its ``valid``
+    pixels where that is lower (the pixels are gathered only when there is a cap)."""
+    if config.max_confidence_drop >= 1.0:
+        return config.confidence_threshold
+    confidences = confidence[valid]
+    if confidences.size == 0:
         return config.confidence_threshold
     # "lower" gives an existing confidence, so that ``>`` drops at most that share
     return min(config.confidence_threshold, float(np.quantile(confidences, config.max_confidence_drop, method="lower")))
