@@ -174,6 +174,9 @@ def build_parser() -> argparse.ArgumentParser:
     fuse.add_argument(
         "--max-drop", type=float, default=1.0, help="the confidence test drops at most this share of a view's pixels (1: no cap)"
     )
+    fuse.add_argument(
+        "--min-texture", type=float, default=0.0, help="keep pixels whose image contrast (luminance std, 0-1) exceeds this (0: off)"
+    )
     fuse.set_defaults(handler=_fuse)
 
     evaluator = commands.add_parser("eval", help="evaluate models (--model) or score one PLY against DTU files (--ply)")
@@ -350,7 +353,11 @@ def _fuse(args: argparse.Namespace) -> int:
     from umvs.eval.fusion import fuse_scene
 
     config = FusionConfig(
-        min_consistent_views=args.min_views, confidence_threshold=args.confidence, max_confidence_drop=args.max_drop, progress=True
+        min_consistent_views=args.min_views,
+        confidence_threshold=args.confidence,
+        max_confidence_drop=args.max_drop,
+        min_texture=args.min_texture,
+        progress=True,
     )
     result = fuse_scene(args.data, args.scan, args.predictions, config, args.ply)
     print(f"{result['num_points']} points written to {result['ply_path']}")

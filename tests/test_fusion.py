@@ -49,6 +49,7 @@ from umvs.io.pairs import write_pairs
 from umvs.io.pfm import read_pfm, write_pfm
 from umvs.io.ply import read_ply, write_ply
 from umvs.io.predictions import DepthPrediction, PredictionLayout, read_depth_predictions, write_depth_predictions
+from umvs.texture import CONTRAST_WINDOW
 
 WIDTH, HEIGHT = 128, 96
 NUM_VIEWS = 5
@@ -407,6 +408,47 @@ def test_max_confidence_drop_lowers_the_threshold_only_where_it_would_drop_more(
     argv = ["fuse", "--data", str(scene["root"] / "test"), "--predictions", str(low), "--scan", SCAN, "--ply", str(ply)]
     assert cli_main([*argv, "--confidence", "0.3", "--min-views", "3", "--max-drop", "0.6"]) == 0  # umvs fuse
     assert len(read_ply(ply)[0]) == result["num_points"]
+
+
+def test_min_texture_drops_what_a_flat_image_cannot_measure(scene, tmp_path):
+    """Exact depth on every pixel, but the top third of every image painted one grey:
+    with ``min_texture`` nothing is fused there beyond the window's reach of the
+    texture, on disk and in memory, and the textured pixels are fused as without it."""
+    flat_rows = HEIGHT // 3
+    layout = TestLayout(tmp_path / "test")
+    images = []
+    for view, camera in enumerate(scene["cams"]):
+        image = scene["images"][view].copy()
+        image[:flat_rows] = 0.1
+        write_image(layout.image(SCAN, view, ".png"), image)
+        write_cam(layout.cam(SCAN, view), camera)
+        images.append(read_image(layout.image(SCAN, view)))
+    write_pairs(layout.pair_file(SCAN), scene["pairs"])
+    out = _write_gt_predictions(tmp_path / "pred", scene)
+    gate = FusionConfig(min_texture=0.01)
+    plain = fuse_scene(layout.root, SCAN, out, write=False)
+    gated = fuse_scene(layout.root, SCAN, out, gate, write=False)
+    reach = CONTRAST_WINDOW // 2
+    assert (plain["pixels"][:, 1] < flat_rows - reach).sum() > 100  # without the test the flat rows are fused
+    assert gated["pixels"][:, 1].min() >= flat_rows - reach
+    below = {(v, u, r) for v, (u, r) in zip(plain["views"], plain["pixels"]) if r >= flat_rows + reach}
+    kept = {(v, u, r) for v, (u, r) in zip(gated["views"], gated["pixels"])}
+    assert len(below & kept) >= 0.95 * len(below) and kept <= {(v, u, r) for v, (u, r) in zip(plain["views"], plain["pixels"])}
+    views = {
+        v: FusionView.from_image(c, images[v], DepthPrediction(d, np.ones_like(d)))
+        for v, (c, d) in enumerate(zip(scene["cams"], scene["depths"]))
+    }
+    assert fuse_views(views, scene["pairs"], gate)["kept_per_view"] == gated["kept_per_view"]
+    with pytest.raises(ConfigError, match="min_texture"):
+        FusionConfig(min_texture=1.0)
+    ply = tmp_path / "cli.ply"
+    assert (
+        cli_main(
+            ["fuse", "--data", str(layout.root), "--predictions", str(out), "--scan", SCAN, "--ply", str(ply), "--min-texture", "0.01"]
+        )
+        == 0
+    )
+    assert len(read_ply(ply)[0]) < plain["num_points"]
 
 
 # --------------------------------------------------------------------------- files and errors

@@ -60,14 +60,21 @@ def micro_recipe(path: Path, backbone: str, data: Path, out: Path) -> dict:
         test_list=str(out / "test.txt"),
         stages=stages,
         label={**(recipe.get("label") or {}), "T": 2},
-        # MC-Dropout's U for AUSE once per backbone (the session chain has it too)
+        # MC-Dropout's U for AUSE once per backbone (the session chain has it too);
+        # fusion's tests that a one-step model cannot pass off, its texture test kept
         evaluate={
             "num_views": 3,
             "mc_samples": 2 if path.stem == "casmvsnet_dtu" else 0,
-            "fusion": {"min_consistent_views": 1, "confidence_threshold": 0.0},
+            "fusion": {**_texture_test(recipe), "min_consistent_views": 1, "confidence_threshold": 0.0},
         },
     )
     return recipe
+
+
+def _texture_test(recipe: dict) -> dict:
+    """The recipe's ``evaluate.fusion.min_texture``, where it sets one."""
+    fusion = (recipe.get("evaluate") or {}).get("fusion") or {}
+    return {"min_texture": fusion["min_texture"]} if "min_texture" in fusion else {}
 
 
 #: The shrunk recipes this session has run and passed, by :func:`recipe_run`.

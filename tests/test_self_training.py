@@ -79,6 +79,15 @@ class TestUncertaintyLoss:
         with pytest.raises(ValueError, match="depth_interval"):
             uncertainty_loss(pred, pseudo, U, SelfTrainingConfig(uncertainty_unit="interval"))
 
+    def test_supervised_mask_narrows_eq11s(self):
+        pred, pseudo, U = _data()
+        supervised = torch.zeros(pred.shape, dtype=torch.bool)
+        supervised[:, :6] = True  # the top half of every map
+        out = uncertainty_loss(pred, pseudo, U, supervised=supervised)
+        assert torch.allclose(out["mask_ratio"], ((U < U_LIMIT) & supervised).double().mean())
+        with pytest.raises(ShapeError, match="supervised"):
+            uncertainty_loss(pred, pseudo, U, supervised=supervised[:, :-1])
+
     def test_pseudo_label_gets_no_gradient(self):
         pred, pseudo, U = _data()
         pseudo.requires_grad_(True)
@@ -150,3 +159,5 @@ def test_config_defaults_and_validation():
         SelfTrainingConfig(smooth_l1_beta=0.0)
     with pytest.raises(ConfigError, match="uncertainty_unit"):
         SelfTrainingConfig(uncertainty_unit="mm")
+    with pytest.raises(ConfigError, match="min_texture"):
+        SelfTrainingConfig(min_texture=-0.1)

@@ -38,6 +38,12 @@ class FusionConfig:
             one on real photographs: median 0.16) then still keeps its most confident
             pixels, while one whose confidence clears the threshold is unaffected.
             1 (the default): no cap.
+        min_texture: keep only pixels whose reference image has a local contrast
+            (:func:`umvs.texture.local_contrast` at the depth map's resolution,
+            luminance std in [0, 1] units) above this: on a flat patch a photometric
+            depth is an extrapolation, not a measurement. Applied after the
+            confidence test, so that ``max_confidence_drop``'s share is of every pixel
+            with depth. 0 (the default): no test.
         use_object_masks: drop reference depth pixels outside the view's object mask
             (test layout ``masks/``, then needed for every view). Off: masks are for
             scoring only.
@@ -50,6 +56,7 @@ class FusionConfig:
     confidence_threshold: float = 0.8
     min_certainty: float = 0.0
     max_confidence_drop: float = 1.0
+    min_texture: float = 0.0
     use_object_masks: bool = False
     progress: bool = False
 
@@ -68,6 +75,8 @@ class FusionConfig:
             raise ConfigError("min_certainty", "a number in [0, 1)", self.min_certainty)
         if not 0.0 < self.max_confidence_drop <= 1.0:
             raise ConfigError("max_confidence_drop", "a number in (0, 1]", self.max_confidence_drop)
+        if not 0.0 <= self.min_texture < 1.0:
+            raise ConfigError("min_texture", "a number in [0, 1)", self.min_texture)
 
     @property
     def needs_confidence(self) -> bool:

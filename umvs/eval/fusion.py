@@ -19,7 +19,8 @@ of the reference and consistent ``d'``, coloured by the reference image; all vie
 points go to one binary PLY (``xyz float32, rgb uint8``, what DTU's evaluation reads).
 ``max_confidence_drop`` caps the confidence test per reference view: where the
 threshold would drop more than that share of the view's pixels with depth, the view's
-threshold is that quantile of its confidences instead.
+threshold is that quantile of its confidences instead. ``min_texture`` then drops the
+pixels whose reference image is flat around them (:mod:`umvs.texture`).
 
 Step 2 needs no matrix per pixel: with ``X`` the reference point in the reference
 camera, ``c`` the source camera's centre there and ``z_s`` the depth of ``X`` in the
@@ -60,6 +61,7 @@ from umvs.io.pfm import read_pfm
 from umvs.io.ply import write_ply
 from umvs.io.predictions import DepthPrediction, PredictionLayout, as_map, read_depth_prediction
 from umvs.progress import track
+from umvs.texture import local_contrast
 
 __all__ = [
     "FusionView",
@@ -147,6 +149,10 @@ class FusionView:
         """The PLY's uint8 colours ``(N, 3)`` of depth pixels ``(u, v)``."""
         return _to_uint8(self.colors[v, u])
 
+    def contrast(self) -> np.ndarray:
+        """``(h, w)`` local contrast of ``colors`` (:func:`umvs.texture.local_contrast`)."""
+        return _contrast(self.colors, self.depth.shape)
+
 
 @dataclasses.dataclass
 class _StreamedView:
@@ -166,6 +172,10 @@ class _StreamedView:
         """Bilinear at image position ``(u / s_x, v / s_y)``, as uint8 RGB ``(N, 3)``."""
         scale_x, scale_y = _depth_scale(self.depth.shape, self.image.shape[:2], warn=False)
         return _bilinear_uint8(self.image, u / scale_x, v / scale_y)[:, ::-1]
+
+    def contrast(self) -> np.ndarray:
+        """``(h, w)`` local contrast of the image area-resized to the depth map's pixels."""
+        return _contrast(self.image[..., ::-1].astype(np.float32) / 255.0, self.depth.shape)
 
 
 @dataclasses.dataclass
@@ -413,6 +423,8 @@ def _filter_view(ref: FusionView | _StreamedView, sources: list, config: FusionC
         count += consistent
     valid = (ref.depth > 0) & _object_mask(ref, config)
     photometric = valid & _photometric_mask(ref, config, valid)
+    if config.min_texture > 0:  # after the confidence cap, whose share is of every valid pixel
+        photometric &= ref.contrast() > config.min_texture
     geometric = valid & (count >= config.min_consistent_views)
     kept = photometric & geometric
     averaged = depth_sum / (count + 1).astype(np.float32)  # mean of the reference and consistent sources
@@ -578,6 +590,12 @@ def _bilinear_uint8(image: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarr
     top = image[y0, x0] * (1.0 - wx) + image[y0, x1] * wx
     bottom = image[y1, x0] * (1.0 - wx) + image[y1, x1] * wx
     return np.clip(top * (1.0 - wy) + bottom * wy + 0.5, 0, 255).astype(np.uint8)
+
+
+def _contrast(rgb: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
+    """:func:`umvs.texture.local_contrast` of one ``(H, W, 3)`` RGB image in [0, 1] at ``shape``."""
+    images = torch.from_numpy(np.ascontiguousarray(rgb, dtype=np.float32)).permute(2, 0, 1)[None]
+    return local_contrast(images, (int(shape[0]), int(shape[1])))[0].numpy()
 
 
 def _to_uint8(colors: np.ndarray) -> np.ndarray:

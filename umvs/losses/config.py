@@ -125,12 +125,18 @@ class SelfTrainingConfig:
             keeps σ < 1.1 mm, under half a plane). ``"interval"``: squared depth-plane
             intervals of the sample (``U / depth_interval²``), so that ξ = 0.3 keeps
             σ < 1.1 planes whatever the depth units and the number of planes.
+        min_texture: pseudo labels supervise only pixels where the clean reference
+            image's local contrast (:func:`umvs.texture.local_contrast` at the label's
+            resolution: luminance std in [0, 1] units) exceeds this. On a flat patch the
+            label is the pre-trained network's extrapolation, which MC-Dropout passes
+            share, so ``U`` does not flag it. 0 (the paper's): every certain pixel.
         stage1_weight: weight of the stage-1 loss added to L_uc (the authors' code).
         smooth_l1_beta: in depth units; ``F.smooth_l1_loss``'s default.
     """
 
     xi: float = 0.3
     uncertainty_unit: str = "depth"
+    min_texture: float = 0.0
     stage1_weight: float = 0.1
     smooth_l1_beta: float = 1.0
 
@@ -139,6 +145,8 @@ class SelfTrainingConfig:
             raise ConfigError("xi", "a number in [0, 1)", self.xi)
         if self.uncertainty_unit not in UNCERTAINTY_UNITS:
             raise ConfigError("uncertainty_unit", " or ".join(repr(u) for u in UNCERTAINTY_UNITS), repr(self.uncertainty_unit))
+        if not 0 <= self.min_texture < 1:
+            raise ConfigError("min_texture", "a number in [0, 1)", self.min_texture)
         if not self.stage1_weight >= 0:
             raise ConfigError("stage1_weight", "a number >= 0", self.stage1_weight)
         if not self.smooth_l1_beta > 0:

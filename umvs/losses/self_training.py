@@ -38,6 +38,7 @@ def uncertainty_loss(
     config: SelfTrainingConfig = SelfTrainingConfig(),
     stage1_loss: torch.Tensor | None = None,
     depth_interval: torch.Tensor | None = None,
+    supervised: torch.Tensor | None = None,
 ) -> dict[str, torch.Tensor]:
     """Eq. 12 plus ``stage1_weight · stage1_loss``.
 
@@ -51,6 +52,8 @@ def uncertainty_loss(
             ``"stage1"``.
         depth_interval: ``(B,)`` depth-plane spacing of each sample; needed when
             ``config.uncertainty_unit`` is ``"interval"``.
+        supervised: optional ``(B, h, w)`` bool, the pixels a label may supervise
+            besides Eq. 11's test (``config.min_texture``'s textured pixels).
 
     Returns:
         ``"total"``, ``"uc"`` (differentiable), ``"stage1"`` (detached; 0 when not
@@ -70,6 +73,10 @@ def uncertainty_loss(
             raise ValueError("uncertainty_loss: uncertainty_unit 'interval' needs depth_interval, the (B,) plane spacings")
         interval = depth_interval
     mask = uncertainty_mask(U, config.xi, interval) & torch.isfinite(pseudo_depth) & (pseudo_depth > 0) & torch.isfinite(depth_pred)
+    if supervised is not None:
+        if supervised.shape != depth_pred.shape:
+            raise ShapeError("supervised", f"the shape of depth_pred {tuple(depth_pred.shape)}", tuple(supervised.shape))
+        mask = mask & supervised.to(torch.bool)
     pred = torch.nan_to_num(depth_pred, nan=0.0, posinf=0.0, neginf=0.0)
     label = torch.nan_to_num(pseudo_depth, nan=0.0, posinf=0.0, neginf=0.0)
     error = F.smooth_l1_loss(pred, label.detach(), reduction="none", beta=config.smooth_l1_beta)

@@ -38,6 +38,7 @@ from umvs.losses.supervised import select_labeled_scenes, semi_supervised_loss, 
 from umvs.models import build_model
 from umvs.models.outputs import at_scale, stage_outputs, stage_scales
 from umvs.models.pwcnet import PWCLite, full_resolution, network_images
+from umvs.texture import textured
 from umvs.train.checkpoint import unwrap
 from umvs.train.config import TrainConfig
 from umvs.train.flows import flows_for_views
@@ -228,15 +229,20 @@ class PosttrainTask(PretrainTask):
 
     def label_loss(self, outputs: dict, batch: dict, stage1_total: torch.Tensor) -> dict[str, torch.Tensor]:
         """L_uc (Eq. 12) against the pseudo labels (at the final depth's resolution,
-        subsampled for a cascade's coarser stages) + ``stage1_weight`` × L'_ssp."""
+        subsampled for a cascade's coarser stages), where the clean reference image is
+        textured (``min_texture``), + ``stage1_weight`` × L'_ssp."""
         config = self.config.loss.self_training
         scales = self.stage_scales
         labels = {"depth": batch["pseudo_depth"], "uncertainty": batch["uncertainty"]}
         terms = []
         for scale, stage in zip(scales, stage_outputs(outputs, scales)):
             label = at_scale(labels, self.depth_scale, scale)
+            supervised = textured(batch["images"][:, 0], tuple(label["depth"].shape[-2:]), config.min_texture)
+            interval = batch["depth_interval"]
             terms.append(
-                uncertainty_loss(stage["depth"], label["depth"], label["uncertainty"], config, depth_interval=batch["depth_interval"])
+                uncertainty_loss(
+                    stage["depth"], label["depth"], label["uncertainty"], config, depth_interval=interval, supervised=supervised
+                )
             )
         return with_stage1(cascade_loss(terms, self.config.loss.stage_weights), stage1_total, config)
 
