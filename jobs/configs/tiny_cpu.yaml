@@ -22,12 +22,9 @@ stages:
     # 2.65 mm planes) it kept σ < 1.1 mm of these 32 planes' ~17 mm on the real DTU
     # scan, which only the flat background met (2 % of the object's pixels, 20 % of the
     # rest), and post-training learnt the background (bench/RESULTS.md, #14).
-    # Labels only where the image has texture (luminance std over 5x5 label pixels
-    # above 0.01, ~2.5 grey levels): on the Middlebury rings' black backdrop every
-    # label was certain and post-training learnt the pre-trained extrapolation there.
     loss:
       augment: {brightness: 0.0, contrast: 0.0, saturation: 0.0, gamma_range: [1.0, 1.0], noise_std: 0.0, mask_probability: 0.0}
-      self_training: {uncertainty_unit: interval, min_texture: 0.01}
+      self_training: {uncertainty_unit: interval}
   supervised:
     schedule: {epochs: 3}
 label:
@@ -38,6 +35,7 @@ evaluate:
   # The threshold drops at most 60 % of a view's pixels: on real photographs this
   # chain's confidence is low everywhere (median 0.16 on DTU), and 0.3 alone kept a
   # tenth of them (bench/RESULTS.md, #14); on the synthetic scenes it drops less.
-  # Then no point where the image is flat (the same contrast test as post-training's
-  # labels): a depth on a black backdrop is an extrapolation, a floater in the cloud.
+  # Then no point where the image is flat (luminance std over 5x5 depth pixels under
+  # 0.01, ~2.5 grey levels): a depth on the Middlebury rings' black backdrop is the
+  # network's extrapolation, a floater in the cloud (bench/RESULTS.md, #14).
   fusion: {min_consistent_views: 2, confidence_threshold: 0.3, max_confidence_drop: 0.6, min_texture: 0.01}
