@@ -237,7 +237,8 @@ class PosttrainTask(PretrainTask):
         terms = []
         for scale, stage in zip(scales, stage_outputs(outputs, scales)):
             label = at_scale(labels, self.depth_scale, scale)
-            supervised = textured(batch["images"][:, 0], tuple(label["depth"].shape[-2:]), config.min_texture)
+            size = tuple(label["depth"].shape[-2:])
+            supervised = textured(batch["images"][:, 0], size, config.min_texture) if config.min_texture > 0 else None
             interval = batch["depth_interval"]
             terms.append(
                 uncertainty_loss(
