@@ -5,8 +5,9 @@ import pytest
 import torch
 
 from umvs.config import replace
+from umvs.data.augment import LUMA_WEIGHTS
 from umvs.errors import ShapeError
-from umvs.texture import LUMA_RGB, local_contrast, textured
+from umvs.texture import local_contrast, textured
 from umvs.train.config import preset
 from umvs.train.stages import PosttrainTask
 
@@ -22,13 +23,13 @@ def test_local_contrast_is_the_windowed_luminance_std():
     images = torch.rand(2, 3, 12, 20, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
     got = local_contrast(images, (12, 20), window=5)
     for b in range(2):
-        luma = np.tensordot(np.array(LUMA_RGB), images[b].numpy(), axes=1)
+        luma = np.tensordot(np.array(LUMA_WEIGHTS), images[b].numpy(), axes=1)
         np.testing.assert_allclose(got[b].numpy(), _windows_std(luma, 5), atol=1e-7)
 
 
 def test_local_contrast_area_resizes_first():
     images = torch.rand(1, 3, 16, 24, generator=torch.Generator().manual_seed(1))
-    luma = (images * torch.tensor(LUMA_RGB).view(1, 3, 1, 1)).sum(1)
+    luma = (images * torch.tensor(LUMA_WEIGHTS).view(1, 3, 1, 1)).sum(1)
     small = luma.reshape(1, 4, 4, 6, 4).mean((2, 4))[0].numpy()  # 4x4 blocks averaged
     np.testing.assert_allclose(local_contrast(images, (4, 6), window=3)[0].numpy(), _windows_std(small, 3), atol=1e-5)
 

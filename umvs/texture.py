@@ -16,10 +16,8 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
+from umvs.data.augment import LUMA_WEIGHTS
 from umvs.errors import ShapeError
-
-#: ITU-R BT.601 luma weights of R, G, B.
-LUMA_RGB = (0.299, 0.587, 0.114)
 
 #: Side (pixels of the output resolution) of the square window the contrast is taken
 #: over: 5 pixels of a 1/4-resolution depth map span 20 image pixels.
@@ -50,7 +48,7 @@ def local_contrast(images: torch.Tensor, size: tuple[int, int], window: int = CO
         raise ShapeError("images", "(B, 3, H, W)", tuple(images.shape))
     if window < 1 or window % 2 == 0:
         raise ValueError(f"local_contrast: window must be an odd number >= 1, got {window}")
-    luma = (images * images.new_tensor(LUMA_RGB).view(1, 3, 1, 1)).sum(1, keepdim=True)
+    luma = (images * images.new_tensor(LUMA_WEIGHTS).view(1, 3, 1, 1)).sum(1, keepdim=True)
     luma = F.interpolate(luma, size=tuple(size), mode="area")
     mean = F.avg_pool2d(luma, window, stride=1, padding=window // 2, count_include_pad=False)
     mean_square = F.avg_pool2d(luma * luma, window, stride=1, padding=window // 2, count_include_pad=False)
