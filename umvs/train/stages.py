@@ -234,12 +234,12 @@ class PosttrainTask(PretrainTask):
         config = self.config.loss.self_training
         scales = self.stage_scales
         labels = {"depth": batch["pseudo_depth"], "uncertainty": batch["uncertainty"]}
+        reference, interval = batch["images"][:, 0], batch["depth_interval"]  # the clean reference image
         terms = []
         for scale, stage in zip(scales, stage_outputs(outputs, scales)):
             label = at_scale(labels, self.depth_scale, scale)
             size = tuple(label["depth"].shape[-2:])
-            supervised = textured(batch["images"][:, 0], size, config.min_texture) if config.min_texture > 0 else None
-            interval = batch["depth_interval"]
+            supervised = textured(reference, size, config.min_texture) if config.min_texture > 0 else None
             terms.append(
                 uncertainty_loss(
                     stage["depth"], label["depth"], label["uncertainty"], config, depth_interval=interval, supervised=supervised
