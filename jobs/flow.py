@@ -26,7 +26,7 @@ from umvs.train.loading import load_model
 from umvs.train.ray_instance import placement
 from umvs.train.tracking import TAG_FLOW_CACHE, TAG_FLOW_CACHE_MODEL_HASH, MLflowTracker
 
-#: Training items whose flows the EPE after stage 0 is measured on (the first ones).
+#: Stage-1 training items whose flows the EPE after stage 0 is measured on (the first ones).
 EPE_ITEMS = 32
 
 
@@ -47,10 +47,12 @@ def run(pipeline: PipelineConfig, *, parent_run_id: str | None = None, address: 
 
 def measure_flow(pipeline: PipelineConfig, checkpoint: str, run_id: str | None) -> dict:
     """RGB2Flow's EPE against the GT flow and zero flow's on the first
-    :data:`EPE_ITEMS` training items (:func:`umvs.eval.flow_metrics.flow_epe`),
-    printed and logged to the flow run as ``flow/epe_px``, ``flow/zero_epe_px`` and
+    :data:`EPE_ITEMS` items of stage 1's training data: the (reference, source) pairs
+    the flow cache holds and L_fc reads, which may be more or farther apart than the
+    pairs stage 0 trains on (:func:`umvs.eval.flow_metrics.flow_epe`). Printed and
+    logged to the flow run as ``flow/epe_px``, ``flow/zero_epe_px`` and
     ``flow/epe_ratio``; returns those metrics."""
-    config = stage_config(pipeline, "flow")
+    config = stage_config(pipeline, "pretrain")
     data = replace(config.data.train, **fixed_light(data_paths(pipeline)), load_gt=True)
     model = load_model(checkpoint, kind="flow", tracking_uri=tracking_uri(pipeline)).model
     dataset = build_dataset(data)
@@ -59,7 +61,7 @@ def measure_flow(pipeline: PipelineConfig, checkpoint: str, run_id: str | None) 
     print(
         f"[flow] RGB2Flow's end-point error against the GT flow: {found['epe_px']:.3g} px against zero flow's"
         f" {found['zero_epe_px']:.3g} px, ratio {found['ratio']:.2f} (1: no better than zero flow;"
-        f" {found['pixels']} visible pixels, {min(EPE_ITEMS, len(dataset))} training views)",
+        f" {found['pixels']} visible pixels, {min(EPE_ITEMS, len(dataset))} stage-1 training views)",
         flush=True,
     )
     if run_id:

@@ -20,6 +20,7 @@ import pytest
 from mlflow.tracking import MlflowClient
 
 from jobs import demo
+from jobs import flow as flow_job
 from umvs.io.ply import read_ply
 
 REPO = Path(__file__).resolve().parents[1]
@@ -97,6 +98,20 @@ def test_demo_micro_runs_the_whole_chain_on_two_nodes(chain, cluster, ray_sessio
     capsys.readouterr()
     assert all(again["steps"][name]["skipped"] for name in ("flow", "pretrain", "posttrain", "supervised"))
     assert json.loads((pipeline_out / "pipeline.json").read_text())["steps"]["flow"]["skipped"] is True
+
+
+def test_the_flow_epe_is_measured_on_the_pairs_stage_1_reads(chain, capsys):
+    """Stage 0 trained on fewer pairs (each reference with its nearest source only)
+    is still scored on the (reference, source) pairs of stage 1's data, the flows the
+    cache holds and L_fc reads: the chain's own figures, from the same checkpoint."""
+    pipeline = demo.demo_pipeline(
+        chain["root"], chain["root"] / "data", "micro", user_data=False, settings=["stages.flow.data.train.num_views=2"]
+    )
+    again = flow_job.measure_flow(pipeline, chain["steps"]["flow"]["checkpoint"], None)
+    assert "stage-1 training views" in capsys.readouterr().out
+    recorded = chain["steps"]["flow"]["metrics"]
+    for name in ("flow/epe_px", "flow/zero_epe_px", "flow/epe_ratio"):
+        assert again[name] == pytest.approx(recorded[name], rel=1e-4), name
 
 
 def test_the_demo_on_a_users_images_keeps_their_size_in_every_split(tmp_path):
