@@ -21,11 +21,11 @@ The budget, stated: the demo's (``jobs/configs/tiny_cpu.yaml`` as ``umvs demo --
 runs it): RGB2Flow 2 epochs at half the images' size, pre-training 3, post-training 2,
 an epoch every reference view once (batch 1 per worker, 3 views, 32 depth planes),
 labels and evaluation with T=20, 2 Ray Train workers; images fit into 640x512.
-``--steps`` caps the steps per
-epoch of every stage, ``--size`` the images, ``--views`` the views imported,
-``--workers 0`` runs without Ray, ``--set KEY=VALUE`` changes the pipeline config as
-``umvs demo --set`` does (e.g. ``--set label.T=4``). The full budget takes about 40
-minutes for the three sets on a 2-core machine (bench/RESULTS.md).
+``--steps`` caps the steps per epoch of every stage, ``--size`` the images,
+``--views`` the views imported, ``--workers 0`` runs without Ray, ``--set KEY=VALUE``
+changes the pipeline config as ``umvs demo --set`` does (e.g. ``--set label.T=4``).
+The full budget takes about 40 minutes for the three sets on a 2-core machine
+(bench/RESULTS.md).
 
 Printed: a table per set and model, then one JSON line.
 

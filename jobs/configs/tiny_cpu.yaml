@@ -11,12 +11,7 @@ workers: 2
 cpus_per_worker: 1.0
 stages:
   flow:
-    # Twice the steps of scoring both directions, in the same time: a step scores the
-    # forward flow only (the occlusion test, which needs the backward one, is off in
-    # tiny_cpu). On the synthetic scenes RGB2Flow's EPE ratio rose from 1.17 to 1.23
-    # at equal wall time (bench/RESULTS.md, #14).
-    schedule: {epochs: 4}
-    loss: {flow: {with_backward: false}}
+    schedule: {epochs: 2}
   pretrain:
     schedule: {epochs: 3}
   posttrain:
