@@ -28,7 +28,6 @@ import time
 from pathlib import Path
 
 import numpy as np
-import torch
 
 from jobs import evaluate
 from jobs.common import out_paths, tracking_uri
@@ -39,7 +38,6 @@ from jobs.stage import run_stage
 from umvs.config import replace
 from umvs.data import synthetic
 from umvs.io.labelset import LabelSet
-from umvs.losses.self_training import uncertainty_mask
 from umvs.train.config import DEPTH_STAGES
 
 #: CasMVSNet's hypotheses span the range of this many planes (DTU's 192); its stages
@@ -107,7 +105,7 @@ def main() -> None:
             ),
             trained["b_pc_fc"],
         )
-        label_figures = compare_label_sets(labels["label_set"], approximate["label_set"], pipeline.label.xi)
+        label_figures = compare_label_sets(labels["label_set"], approximate["label_set"])
         label_figures.update(exact_s=labels["seconds"], stage1_s=approximate["seconds"])
         trained["c_umvs_stage1"] = post_train("c1", approximate["label_set"])
     trained["d_supervised"] = stage(pipeline, "supervised", "d", schedule)
@@ -141,9 +139,10 @@ def backbone_overrides(backbone: str) -> dict:
     return {name: {"model": {"name": backbone}, "data": hypotheses} for name in DEPTH_STAGES}
 
 
-def compare_label_sets(exact_root: str, approximate_root: str, xi: float) -> dict:
+def compare_label_sets(exact_root: str, approximate_root: str) -> dict:
     """How far the ``stage1`` sampler's labels are from the exact ones: mean |Δ label|
-    in depth intervals (range / 192) and the IoU of the certainty masks exp(-U) > ξ."""
+    in depth intervals (range / 192) and the IoU of their certain masks (Eq. 11, as
+    each set's label config has it)."""
     exact, approximate = LabelSet(exact_root), LabelSet(approximate_root)
     deltas, intersection, union = [], 0, 0
     for scene in exact.scenes:
@@ -152,8 +151,7 @@ def compare_label_sets(exact_root: str, approximate_root: str, xi: float) -> dic
             interval = (float(a["depth_max"]) - float(a["depth_min"])) / CASCADE_RANGE_PLANES
             valid = (a["depth"] > 0) & (b["depth"] > 0)
             deltas.append(abs(a["depth"] - b["depth"])[valid] / interval)
-            mask_a = uncertainty_mask(torch.from_numpy(a["uncertainty"]), xi).numpy()
-            mask_b = uncertainty_mask(torch.from_numpy(b["uncertainty"]), xi).numpy()
+            mask_a, mask_b = a["certain_mask"].astype(bool), b["certain_mask"].astype(bool)
             intersection += int((mask_a & mask_b).sum())
             union += int((mask_a | mask_b).sum())
     delta = np.concatenate(deltas)

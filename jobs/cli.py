@@ -133,6 +133,7 @@ def build_parser() -> argparse.ArgumentParser:
     trainer.set_defaults(handler=_train)
 
     from labeling.config import CASCADE_MODES, LabelJobConfig
+    from umvs.losses.config import UNCERTAINTY_UNITS
 
     labeler = commands.add_parser("label", help="MC-Dropout pseudo-labels on Ray Data into a Parquet label set")
     labeler.add_argument("--checkpoint", required=True, help="stage-1 checkpoint: a path, runs:/RUN_ID, a run id or models:/NAME/VERSION")
@@ -153,6 +154,16 @@ def build_parser() -> argparse.ArgumentParser:
         choices=CASCADE_MODES,
         default=LabelJobConfig.cascade,
         help="CasMVSNet: exact sampling of every stage (full) or stage-1 samples refined once (stage1, approximate, faster)",
+    )
+    labeler.add_argument(
+        "--xi", type=float, default=LabelJobConfig.xi, help="ξ of the certain mask exp(-U) > ξ (Eq. 11; default: %(default)s)"
+    )
+    labeler.add_argument(
+        "--uncertainty-unit",
+        choices=UNCERTAINTY_UNITS,
+        default=LabelJobConfig.uncertainty_unit,
+        help="U in the certain mask in squared depth units (the paper's) or squared depth-plane intervals; as the post-training"
+        " that reads the set has it (stages.posttrain.loss.self_training.uncertainty_unit; default: %(default)s)",
     )
     labeler.add_argument(
         "--mlflow-uri",
@@ -340,7 +351,15 @@ def _label(args: argparse.Namespace) -> int:
     from labeling.config import LabelJobConfig, LabelTracking
     from labeling.job import run_label_job
 
-    config = LabelJobConfig(T=args.T, seed=args.seed, cascade=args.cascade, workers=args.workers, gpus_per_worker=args.gpus_per_worker)
+    config = LabelJobConfig(
+        T=args.T,
+        seed=args.seed,
+        xi=args.xi,
+        uncertainty_unit=args.uncertainty_unit,
+        cascade=args.cascade,
+        workers=args.workers,
+        gpus_per_worker=args.gpus_per_worker,
+    )
     uri = None if args.no_tracking else label_tracking_uri(args.out, args.mlflow_uri)
     result = run_label_job(args.checkpoint, args.data, args.out, config, tracking=LabelTracking(uri=uri), address=args.address)
     tag_label_run(uri, result)

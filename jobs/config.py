@@ -102,6 +102,9 @@ class ResourcesSection:
 RESOURCE_FIELDS = {"workers": "workers", "gpus_per_worker": "gpus", "cpus_per_worker": "cpus"}
 
 
+#: The fields of ``label:`` that a pipeline takes from ``stages.posttrain.loss.self_training``.
+CERTAINTY_FIELDS = ("xi", "uncertainty_unit")
+
 #: ``train_list: all``: every scan on disk, whatever the preset's list.
 ALL_SCANS = "all"
 
@@ -199,18 +202,36 @@ class PipelineConfig:
         )
 
     def label_job_config(self) -> LabelJobConfig:
-        """The ``label:`` section with the label step's resources."""
+        """The ``label:`` section with the label step's resources, and post-training's
+        certainty test (``stages.posttrain.loss.self_training``: ξ and the unit of U),
+        so that the label set's certain mask marks the pixels post-training trains on."""
         resources = self.resources_for("label")
-        return dataclass_replace(self.label, workers=resources.workers, gpus_per_worker=resources.gpus, cpus_per_worker=resources.cpus)
+        certainty = preset(self.preset, "posttrain", **self.stage_overrides("posttrain")).loss.self_training
+        return dataclass_replace(
+            self.label,
+            workers=resources.workers,
+            gpus_per_worker=resources.gpus,
+            cpus_per_worker=resources.cpus,
+            xi=certainty.xi,
+            uncertainty_unit=certainty.uncertainty_unit,
+        )
 
     def _check_one_home(self) -> None:
-        """Resources live under ``resources:`` only: the same setting under ``label:``
-        or ``stages.<stage>.runtime`` is refused, naming where it goes."""
+        """Resources live under ``resources:`` only, and the certainty test of the
+        labels under ``stages.posttrain.loss.self_training``: the same setting under
+        ``label:`` or ``stages.<stage>.runtime`` is refused, naming where it goes."""
         defaults = LabelJobConfig()
         for name, target in RESOURCE_FIELDS.items():
             if getattr(self.label, name) != getattr(defaults, name):
                 raise ConfigError(
                     f"label.{name}", f"resources.label.{target} (every step's resources are under resources:)", getattr(self.label, name)
+                )
+        for name in CERTAINTY_FIELDS:
+            if getattr(self.label, name) != getattr(defaults, name):
+                raise ConfigError(
+                    f"label.{name}",
+                    f"stages.posttrain.loss.self_training.{name} (the labels' certain mask is post-training's)",
+                    getattr(self.label, name),
                 )
         for stage in STAGES:
             runtime = getattr(self.stages, stage).get("runtime") or {}

@@ -30,6 +30,7 @@ from umvs.data.datasets import DatasetConfig, MVSDataset
 from umvs.devices import worker_device
 from umvs.errors import ConfigError, DatasetFormatError
 from umvs.io.labelset import TENSOR_COLUMNS
+from umvs.losses.config import UNCERTAINTY_UNITS
 from umvs.losses.self_training import SelfTrainingConfig, uncertainty_mask
 from umvs.models import build_model, mc_sample
 from umvs.models.mc_dropout import CASCADE_MODES, DEFAULT_MEMORY_BUDGET, DEFAULT_SAMPLES
@@ -50,6 +51,9 @@ class LabelConfig:
         T: MC-Dropout samples per view (the paper's 20).
         seed: the label set's seed; view seeds derive from it (:func:`view_seed`).
         xi: ``ξ`` of the certain mask ``exp(-U) > ξ`` (Eq. 11).
+        uncertainty_unit: what ``U`` is measured in there, as post-training's
+            :class:`~umvs.losses.config.SelfTrainingConfig` has it: ``"depth"`` (squared
+            depth units) or ``"interval"`` (squared depth-plane intervals of the view).
         memory_budget_bytes: one chunk of stacked MC samples (does not change results).
         cascade: CasMVSNet's sampling, ``"full"`` (exact, every stage per sample) or
             ``"stage1"`` (approximate and several times cheaper: stage-1 samples,
@@ -59,6 +63,7 @@ class LabelConfig:
     T: int = DEFAULT_SAMPLES
     seed: int = 0
     xi: float = SelfTrainingConfig.xi
+    uncertainty_unit: str = SelfTrainingConfig.uncertainty_unit
     memory_budget_bytes: int = DEFAULT_MEMORY_BUDGET
     cascade: str = "full"
 
@@ -69,6 +74,8 @@ class LabelConfig:
             raise ConfigError("seed", "a non-negative integer", self.seed)
         if not 0 <= self.xi < 1:
             raise ConfigError("xi", "a number in [0, 1)", self.xi)
+        if self.uncertainty_unit not in UNCERTAINTY_UNITS:
+            raise ConfigError("uncertainty_unit", " or ".join(repr(u) for u in UNCERTAINTY_UNITS), repr(self.uncertainty_unit))
         if self.memory_budget_bytes < 1:
             raise ConfigError("memory_budget_bytes", "a positive integer", self.memory_budget_bytes)
         if self.cascade not in CASCADE_MODES:
@@ -107,7 +114,8 @@ def label_sample(
         memory_budget_bytes=config.memory_budget_bytes,
         cascade=config.cascade,
     )
-    mask = uncertainty_mask(result.uncertainty, config.xi)  # Eq. 11, as post-training applies it
+    interval = sample["depth_interval"].reshape(1).to(device) if config.uncertainty_unit == "interval" else None
+    mask = uncertainty_mask(result.uncertainty, config.xi, interval)  # Eq. 11, as post-training applies it
     return {
         "depth": result.mean[0].float().cpu().numpy(),
         "uncertainty": result.uncertainty[0].float().cpu().numpy(),

@@ -2,8 +2,8 @@
 ``label:`` section of a pipeline config is a :class:`LabelJobConfig`, checked when
 the file is read, before any worker starts.
 
-:class:`LabelJobConfig` holds what the labels are (T, seed, ξ, cascade) and how the
-job runs them; :class:`LabelTracking` the job's MLflow run.
+:class:`LabelJobConfig` holds what the labels are (T, seed, ξ and its unit, cascade) and
+how the job runs them; :class:`LabelTracking` the job's MLflow run.
 
 Example:
     >>> config = LabelJobConfig(T=8, workers=2)
@@ -21,6 +21,7 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 from umvs.errors import ConfigError
+from umvs.losses.config import UNCERTAINTY_UNITS
 
 if TYPE_CHECKING:
     from labeling.compute import LabelConfig
@@ -42,6 +43,10 @@ class LabelJobConfig:
         seed: the label set's seed; view seeds derive from it
             (:func:`labeling.compute.view_seed`).
         xi: ``ξ`` of the certain mask ``exp(-U) > ξ`` (Eq. 11).
+        uncertainty_unit: what ``U`` is measured in there: ``"depth"`` (squared depth
+            units, the paper's) or ``"interval"`` (squared depth-plane intervals), as
+            :class:`umvs.losses.config.SelfTrainingConfig` has it. A pipeline takes
+            both from its post-training stage (``stages.posttrain.loss.self_training``).
         cascade: a cascade's sampler: ``"full"`` (exact, every stage per sample) or
             ``"stage1"`` (stage 1 sampled, stages 2-3 once around the mean;
             approximate, several times cheaper). Only CasMVSNet has later stages.
@@ -57,13 +62,14 @@ class LabelJobConfig:
             still sampled on its own, B = 1, so labels do not depend on it).
         sample_images: scenes (of one run) whose first view is logged as PNGs.
 
-    T, seed, xi and cascade make the labels (:meth:`label_config`); the others only
+    T, seed, xi, uncertainty_unit and cascade make the labels (:meth:`label_config`); the others only
     change how they are computed.
     """
 
     T: int = 20
     seed: int = 0
     xi: float = 0.3
+    uncertainty_unit: str = "depth"
     cascade: str = "full"
     workers: int = 1
     gpus_per_worker: float = 0.0
@@ -76,6 +82,12 @@ class LabelJobConfig:
         _need(_is_int(self.T) and self.T >= 1, "T", "an integer >= 1 (MC-Dropout samples)", self.T)
         _need(_is_int(self.seed) and self.seed >= 0, "seed", "a non-negative integer", self.seed)
         _need(_is_number(self.xi) and 0 <= self.xi < 1, "xi", "a number in [0, 1)", self.xi)
+        _need(
+            self.uncertainty_unit in UNCERTAINTY_UNITS,
+            "uncertainty_unit",
+            " or ".join(repr(u) for u in UNCERTAINTY_UNITS),
+            repr(self.uncertainty_unit),
+        )
         _need(self.cascade in CASCADE_MODES, "cascade", " or ".join(repr(m) for m in CASCADE_MODES), repr(self.cascade))
         _need(_is_int(self.workers) and self.workers >= 0, "workers", "an integer >= 0 (0: in this process, no Ray)", self.workers)
         _need(_is_number(self.gpus_per_worker) and self.gpus_per_worker >= 0, "gpus_per_worker", "a number >= 0", self.gpus_per_worker)
@@ -101,7 +113,7 @@ class LabelJobConfig:
         """
         from labeling.compute import LabelConfig
 
-        return LabelConfig(T=self.T, seed=self.seed, xi=float(self.xi), cascade=self.cascade)
+        return LabelConfig(T=self.T, seed=self.seed, xi=float(self.xi), uncertainty_unit=self.uncertainty_unit, cascade=self.cascade)
 
     def execution(self) -> dict[str, Any]:
         """How the job runs (the ``execution`` params of its MLflow run)."""

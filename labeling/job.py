@@ -318,10 +318,14 @@ def label_identity(
     label_model: LabelModel, dataset_config: DatasetConfig, label_config: LabelConfig, device: str = "cpu"
 ) -> dict[str, Any]:
     """What makes two label sets the same: schema, checkpoint weights, model config,
-    T / seed / ξ, the device type (CUDA draws other dropout masks than the CPU from the
-    same seeds), and the data settings that change labels (not the folder)."""
+    T / seed / ξ (and its unit where it is not the paper's squared depth units, so that
+    a set labelled before the unit existed keeps its identity), the device type (CUDA
+    draws other dropout masks than the CPU from the same seeds), and the data settings
+    that change labels (not the folder)."""
     dataset = {key: value for key, value in to_dict(dataset_config).items() if key not in NON_CONTENT_DATA_FIELDS}
     label = {key: value for key, value in to_dict(label_config).items() if key != "memory_budget_bytes"}
+    if label["uncertainty_unit"] == "depth":
+        del label["uncertainty_unit"]
     label["device"] = device
     return {
         "schema_version": labelset.SCHEMA_VERSION,

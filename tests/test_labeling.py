@@ -166,6 +166,30 @@ def test_workers_0_labels_in_this_process_the_same_bytes_as_the_pool(uninterrupt
     assert not (result.root / STAGING_DIR).exists()
 
 
+def test_the_certain_mask_measures_u_in_the_unit_post_training_does(uninterrupted, data, checkpoint, tmp_path):
+    """With U in squared depth-plane intervals (the demo's post-training), the set's
+    certain mask is ``exp(-U / interval²) > ξ`` of each view's planes: the pixels that
+    post-training trains on. The labels are the same; the identity says the unit (a
+    set in the paper's depth units keeps the identity it had before the unit existed)."""
+    xi = 0.99
+    config = LabelJobConfig(T=T, workers=0, xi=xi, uncertainty_unit="interval")
+    result = run_label_job(checkpoint, data, tmp_path / "interval", config, dataset_overrides=OVERRIDES, progress=False)
+    assert "uncertainty_unit" not in uninterrupted.manifest["identity"]["label"]
+    assert result.manifest["identity"]["label"]["uncertainty_unit"] == "interval"
+    assert result.label_set_id != uninterrupted.label_set_id
+    mine, paper = labelset.LabelSet(result.root), labelset.LabelSet(uninterrupted.root)
+    planes = dataset(data)
+    kept = {"interval": 0, "depth": 0}
+    for index, item in enumerate(planes.items):
+        label, reference = mine.get(item.scene, item.ref_view), paper.get(item.scene, item.ref_view)
+        np.testing.assert_array_equal(label["uncertainty"], reference["uncertainty"])
+        U, interval = torch.from_numpy(label["uncertainty"])[None], planes[index]["depth_interval"].reshape(1)
+        np.testing.assert_array_equal(label["certain_mask"], uncertainty_mask(U, xi, interval)[0].numpy())
+        kept["interval"] += int(label["certain_mask"].sum())
+        kept["depth"] += int(uncertainty_mask(U, xi)[0].sum())
+    assert kept["interval"] > kept["depth"]  # planes wider than one depth unit: fewer pixels uncertain
+
+
 def test_a_label_set_on_an_s3_server_is_written_by_the_actors_resumes_and_reads_there(s3, uninterrupted, data, checkpoint):
     """``out`` an ``s3://`` URI (a real S3 server on loopback): the actors stage and write
     there, the driver commits the manifest there, and the files are the bytes the same

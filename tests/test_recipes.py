@@ -152,6 +152,12 @@ def test_a_scan_list_naming_a_missing_scan_names_the_list(micro_data, tmp_path):
         ({"label": {"cascade": "stage2"}}, "label.cascade"),
         ({"label": {"cascade": "stage1"}}, "label.cascade"),  # MVSNet has no later stages
         ({"label": {"workers": 4}}, "label.workers"),  # resources live under resources:
+        ({"label": {"xi": 0.5}}, "label.xi"),  # the labels' certainty test is post-training's
+        ({"label": {"uncertainty_unit": "interval"}}, "label.uncertainty_unit"),
+        (
+            {"stages": {"posttrain": {"loss": {"self_training": {"uncertainty_unit": "plane"}}}}},
+            "stages.posttrain.loss.self_training.uncertainty_unit",
+        ),
         ({"stages": {"pretrain": {"runtime": {"gpus_per_worker": 1.0}}}}, "stages.pretrain.runtime.gpus_per_worker"),
         ({"resources": {"label": {"gpus": -1}}}, "resources.label.gpus"),
         ({"resources": {"evaluat": {"gpus": 1}}}, "resources.evaluat"),
@@ -191,6 +197,22 @@ def test_one_place_sets_every_steps_resources_with_per_step_overrides(micro_data
     assert (label.workers, label.gpus_per_worker, label.cpus_per_worker) == (8, 1.0, 4.0)
     assert pipeline.resources_for("evaluate") == Resources(workers=4, gpus=0.0, cpus=2.0)
     assert pipeline.resources_for("flow_cache") == Resources(workers=4, gpus=1.0, cpus=4.0)
+
+
+@pytest.mark.parametrize("path", CONFIGS, ids=[p.stem for p in CONFIGS])
+def test_the_label_step_marks_certain_what_post_training_trains_on(path):
+    """The label set's certain mask is post-training's test (Eq. 11): ξ and the unit of
+    U of ``stages.posttrain.loss.self_training``, in every recipe and where a user
+    changes them."""
+    pipeline = load_pipeline_config(path)
+    certainty = pipeline.stage_configs()["posttrain"].loss.self_training
+    label = pipeline.label_job_config()
+    assert (label.xi, label.uncertainty_unit) == (certainty.xi, certainty.uncertainty_unit)
+    changed = from_dict(
+        PipelineConfig,
+        {**to_dict(pipeline), "stages": {"posttrain": {"loss": {"self_training": {"xi": 0.5, "uncertainty_unit": "interval"}}}}},
+    )
+    assert (changed.label_job_config().xi, changed.label_job_config().label_config().uncertainty_unit) == (0.5, "interval")
 
 
 def test_lambda_fc_zero_trains_without_the_flow_step():

@@ -41,7 +41,8 @@ class WithPseudoLabels(Dataset):
 
     * ``"pseudo_depth"`` ``(h, w)`` float32 -- the mean of the MC-Dropout samples;
     * ``"uncertainty"`` ``(h, w)`` float32 -- ``U`` of Eq. 10;
-    * ``"certain_mask"`` ``(h, w)`` bool -- ``exp(-U) > ξ`` (Eq. 11) at the label set's ξ;
+    * ``"certain_mask"`` ``(h, w)`` bool -- ``exp(-U) > ξ`` (Eq. 11) at the label set's ξ
+      and unit of U;
     * ``"index"`` int64 scalar tensor -- the sample's index in the dataset.
 
     ``(h, w)`` is the sample's depth resolution (image size times the finest stage

@@ -26,8 +26,10 @@ height, width       int32                       ``(h, w)`` of the maps
 depth               tensor<float32, (h, w)>     the pseudo label: mean of T MC samples
 uncertainty         tensor<float32, (h, w)>     ``U`` of Eq. 10 (epistemic + aleatoric)
 aleatoric_var       tensor<float32, (h, w)>     the mean aleatoric ``σ²`` over the samples
-certain_mask        tensor<uint8, (h, w)>       1 where ``exp(-U) > ξ`` (Eq. 11); uint8
-                                                because Arrow bit-packs bools
+certain_mask        tensor<uint8, (h, w)>       1 where ``exp(-U) > ξ`` (Eq. 11), U in the
+                                                manifest's ``config.label.uncertainty_unit``
+                                                (squared depth units where it is absent);
+                                                uint8 because Arrow bit-packs bools
 xi                  float32                     the ``ξ`` of ``certain_mask``
 mean_aleatoric_var  float32                     mean of ``aleatoric_var`` over the map
 mean_uncertainty    float32                     mean of finite ``U`` over the map
