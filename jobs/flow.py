@@ -6,6 +6,7 @@ ray job submit --working-dir . -- python -m jobs.flow --config mvsnet_dtu
 
 from __future__ import annotations
 
+import math
 import sys
 from pathlib import Path
 
@@ -17,7 +18,7 @@ from umvs.config import from_dict, replace, to_dict
 from umvs.data.datasets import DatasetConfig, build_dataset
 from umvs.devices import worker_device
 from umvs.errors import MissingFileError
-from umvs.eval.flow_metrics import flow_epe, gt_depth_reader
+from umvs.eval.flow_metrics import flow_epe, gt_depth_reader, length_bins
 from umvs.io.flowcache import FlowCache
 from umvs.models.outputs import flow_scale
 from umvs.train.checkpoint import checkpoint_hash
@@ -51,19 +52,27 @@ def measure_flow(pipeline: PipelineConfig, checkpoint: str, run_id: str | None) 
     the flow cache holds and L_fc reads, which may be more or farther apart than the
     pairs stage 0 trains on (:func:`umvs.eval.flow_metrics.flow_epe`). Printed and
     logged to the flow run as ``flow/epe_px``, ``flow/zero_epe_px`` and
-    ``flow/epe_ratio``; returns those metrics."""
+    ``flow/epe_ratio``, and by the GT flow's length (``flow/epe_gt_0_2px``,
+    ``flow/share_gt_0_2px``, ...: long flows are learnt last); returns those metrics."""
     config = stage_config(pipeline, "pretrain")
     data = replace(config.data.train, **fixed_light(data_paths(pipeline)), load_gt=True)
     model = load_model(checkpoint, kind="flow", tracking_uri=tracking_uri(pipeline)).model
     dataset = build_dataset(data)
     found = flow_epe(model, dataset, flow_scale(config.model.name), gt_depth_reader(data), max_items=EPE_ITEMS)
     metrics = {"flow/epe_px": found["epe_px"], "flow/zero_epe_px": found["zero_epe_px"], "flow/epe_ratio": found["ratio"]}
+    by_length = []  # of each length bin some visible pixel fell in
+    for name, caption in length_bins():
+        epe, share = found[f"epe_{name}"], found[f"share_{name}"]
+        if math.isfinite(epe):
+            metrics.update({f"flow/epe_{name}": epe, f"flow/share_{name}": share})
+            by_length.append(f"{caption} {epe:.3g} px ({share:.0%} of them)")
     print(
         f"[flow] RGB2Flow's end-point error against the GT flow: {found['epe_px']:.3g} px against zero flow's"
         f" {found['zero_epe_px']:.3g} px, ratio {found['ratio']:.2f} (1: no better than zero flow;"
         f" {found['pixels']} visible pixels, {min(EPE_ITEMS, len(dataset))} stage-1 training views)",
         flush=True,
     )
+    print(f"[flow] its EPE by the GT flow's length (pixels of the flows' resolution): {', '.join(by_length)}", flush=True)
     if run_id:
         MLflowTracker(tracking_uri(pipeline), run_id).log_metrics(metrics, step=0)
     return metrics

@@ -108,10 +108,15 @@ def test_the_flow_epe_is_measured_on_the_pairs_stage_1_reads(chain, capsys):
         chain["root"], chain["root"] / "data", "micro", user_data=False, settings=["stages.flow.data.train.num_views=2"]
     )
     again = flow_job.measure_flow(pipeline, chain["steps"]["flow"]["checkpoint"], None)
-    assert "stage-1 training views" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert "stage-1 training views" in printed and "[flow] its EPE by the GT flow's length" in printed
     recorded = chain["steps"]["flow"]["metrics"]
     for name in ("flow/epe_px", "flow/zero_epe_px", "flow/epe_ratio"):
         assert again[name] == pytest.approx(recorded[name], rel=1e-4), name
+    # the EPE by the GT flow's length: the bins' shares weigh their EPEs into the whole
+    shares = {name[len("flow/share_") :]: value for name, value in again.items() if name.startswith("flow/share_")}
+    assert shares and sum(shares.values()) == pytest.approx(1.0)
+    assert sum(share * again[f"flow/epe_{name}"] for name, share in shares.items()) == pytest.approx(again["flow/epe_px"], rel=1e-4)
 
 
 def test_the_demo_on_a_users_images_keeps_their_size_in_every_split(tmp_path):

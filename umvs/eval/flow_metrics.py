@@ -34,6 +34,20 @@ FLOW_BINS_PX = ((0.0, 2.0), (2.0, 4.0), (4.0, 6.0), (6.0, math.inf))
 DepthReader = Callable[[str, int], np.ndarray]
 
 
+def length_bins() -> list[tuple[str, str]]:
+    """``(name, caption)`` of each bin of :data:`FLOW_BINS_PX`: the suffix of
+    :func:`flow_epe`'s ``epe_<name>`` / ``share_<name>`` and how to print it.
+
+    Example:
+        >>> length_bins()[0], length_bins()[-1]
+        (('gt_0_2px', '0-2 px'), ('gt_over_6px', 'over 6 px'))
+    """
+    return [
+        (f"gt_{low:g}_{high:g}px", f"{low:g}-{high:g} px") if math.isfinite(high) else (f"gt_over_{low:g}px", f"over {low:g} px")
+        for low, high in FLOW_BINS_PX
+    ]
+
+
 def gt_depth_reader(config: DatasetConfig) -> DepthReader:
     """The reader of a dataset's GT depth maps (DTU's training layout or the test
     layout, as :func:`umvs.data.datasets.build_dataset` reads them)."""
@@ -75,9 +89,8 @@ def flow_epe(flow_model: PWCLite, dataset, scale: float, gt_depth: DepthReader, 
     epe = float(error.mean()) if error.size else float("nan")
     zero_epe = float(baseline.mean()) if baseline.size else float("nan")
     figures = {"epe_px": epe, "zero_epe_px": zero_epe, "ratio": zero_epe / max(epe, 1e-9), "pixels": int(error.size)}
-    for low, high in FLOW_BINS_PX:
+    for (low, high), (name, _) in zip(FLOW_BINS_PX, length_bins()):
         selected = (baseline >= low) & (baseline < high)
-        name = f"gt_{low:g}_{high:g}px" if math.isfinite(high) else f"gt_over_{low:g}px"
         figures[f"epe_{name}"] = float(error[selected].mean()) if selected.any() else float("nan")
         figures[f"share_{name}"] = float(selected.mean()) if baseline.size else float("nan")
     return figures
