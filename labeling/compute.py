@@ -30,8 +30,8 @@ from umvs.data.datasets import DatasetConfig, MVSDataset
 from umvs.devices import worker_device
 from umvs.errors import ConfigError, DatasetFormatError
 from umvs.io.labelset import TENSOR_COLUMNS
-from umvs.losses.config import UNCERTAINTY_UNITS
-from umvs.losses.self_training import SelfTrainingConfig, uncertainty_mask
+from umvs.losses.config import check_uncertainty_unit
+from umvs.losses.self_training import SelfTrainingConfig, certain_pixels
 from umvs.models import build_model, mc_sample
 from umvs.models.mc_dropout import CASCADE_MODES, DEFAULT_MEMORY_BUDGET, DEFAULT_SAMPLES
 from umvs.train.ray_instance import placement
@@ -74,8 +74,7 @@ class LabelConfig:
             raise ConfigError("seed", "a non-negative integer", self.seed)
         if not 0 <= self.xi < 1:
             raise ConfigError("xi", "a number in [0, 1)", self.xi)
-        if self.uncertainty_unit not in UNCERTAINTY_UNITS:
-            raise ConfigError("uncertainty_unit", " or ".join(repr(u) for u in UNCERTAINTY_UNITS), repr(self.uncertainty_unit))
+        check_uncertainty_unit(self.uncertainty_unit)
         if self.memory_budget_bytes < 1:
             raise ConfigError("memory_budget_bytes", "a positive integer", self.memory_budget_bytes)
         if self.cascade not in CASCADE_MODES:
@@ -114,8 +113,8 @@ def label_sample(
         memory_budget_bytes=config.memory_budget_bytes,
         cascade=config.cascade,
     )
-    interval = sample["depth_interval"].reshape(1).to(device) if config.uncertainty_unit == "interval" else None
-    mask = uncertainty_mask(result.uncertainty, config.xi, interval)  # Eq. 11, as post-training applies it
+    certainty = SelfTrainingConfig(xi=config.xi, uncertainty_unit=config.uncertainty_unit)  # Eq. 11 as post-training applies it
+    mask = certain_pixels(result.uncertainty, certainty, sample["depth_interval"].reshape(1).to(device))
     return {
         "depth": result.mean[0].float().cpu().numpy(),
         "uncertainty": result.uncertainty[0].float().cpu().numpy(),

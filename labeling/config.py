@@ -21,7 +21,7 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 from umvs.errors import ConfigError
-from umvs.losses.config import UNCERTAINTY_UNITS
+from umvs.losses.config import check_uncertainty_unit
 
 if TYPE_CHECKING:
     from labeling.compute import LabelConfig
@@ -82,12 +82,7 @@ class LabelJobConfig:
         _need(_is_int(self.T) and self.T >= 1, "T", "an integer >= 1 (MC-Dropout samples)", self.T)
         _need(_is_int(self.seed) and self.seed >= 0, "seed", "a non-negative integer", self.seed)
         _need(_is_number(self.xi) and 0 <= self.xi < 1, "xi", "a number in [0, 1)", self.xi)
-        _need(
-            self.uncertainty_unit in UNCERTAINTY_UNITS,
-            "uncertainty_unit",
-            " or ".join(repr(u) for u in UNCERTAINTY_UNITS),
-            repr(self.uncertainty_unit),
-        )
+        check_uncertainty_unit(self.uncertainty_unit)
         _need(self.cascade in CASCADE_MODES, "cascade", " or ".join(repr(m) for m in CASCADE_MODES), repr(self.cascade))
         _need(_is_int(self.workers) and self.workers >= 0, "workers", "an integer >= 0 (0: in this process, no Ray)", self.workers)
         _need(_is_number(self.gpus_per_worker) and self.gpus_per_worker >= 0, "gpus_per_worker", "a number >= 0", self.gpus_per_worker)

@@ -114,6 +114,13 @@ class FlowDepthConfig:
 UNCERTAINTY_UNITS = ("depth", "interval")
 
 
+def check_uncertainty_unit(unit: object) -> None:
+    """Raise the ``uncertainty_unit`` :class:`~umvs.errors.ConfigError` unless ``unit``
+    is one of :data:`UNCERTAINTY_UNITS` (post-training's and the label configs' field)."""
+    if unit not in UNCERTAINTY_UNITS:
+        raise ConfigError("uncertainty_unit", " or ".join(repr(u) for u in UNCERTAINTY_UNITS), repr(unit))
+
+
 @dataclass(frozen=True)
 class SelfTrainingConfig:
     """Threshold and weights of L_uc.
@@ -143,8 +150,7 @@ class SelfTrainingConfig:
     def __post_init__(self):
         if not 0 <= self.xi < 1:
             raise ConfigError("xi", "a number in [0, 1)", self.xi)
-        if self.uncertainty_unit not in UNCERTAINTY_UNITS:
-            raise ConfigError("uncertainty_unit", " or ".join(repr(u) for u in UNCERTAINTY_UNITS), repr(self.uncertainty_unit))
+        check_uncertainty_unit(self.uncertainty_unit)
         if not 0 <= self.min_texture < 1:
             raise ConfigError("min_texture", "a number in [0, 1)", self.min_texture)
         if not self.stage1_weight >= 0:

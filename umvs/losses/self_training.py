@@ -31,6 +31,18 @@ def uncertainty_mask(U: torch.Tensor, xi: float = 0.3, interval: torch.Tensor | 
     return torch.isfinite(U) & (torch.exp(-torch.nan_to_num(U, nan=0.0)) > xi)
 
 
+def certain_pixels(U: torch.Tensor, config: SelfTrainingConfig, depth_interval: torch.Tensor | None = None) -> torch.Tensor:
+    """Eq. 11 as ``config`` has it: :func:`uncertainty_mask` at ``config.xi``, with ``U``
+    in squared depth-plane intervals (``depth_interval``, the ``(B,)`` plane spacings;
+    needed then) where ``config.uncertainty_unit`` is ``"interval"``. Post-training's
+    L_uc and the label set's certain mask both take their pixels from here."""
+    if config.uncertainty_unit != "interval":
+        return uncertainty_mask(U, config.xi)
+    if depth_interval is None:
+        raise ValueError("uncertainty_unit 'interval' needs depth_interval, the (B,) plane spacings")
+    return uncertainty_mask(U, config.xi, depth_interval)
+
+
 def uncertainty_loss(
     depth_pred: torch.Tensor,
     pseudo_depth: torch.Tensor,
@@ -67,12 +79,7 @@ def uncertainty_loss(
         (0.5, 0.5)
     """
     _check_same_shape(depth_pred, pseudo_depth, U)
-    interval = None
-    if config.uncertainty_unit == "interval":
-        if depth_interval is None:
-            raise ValueError("uncertainty_loss: uncertainty_unit 'interval' needs depth_interval, the (B,) plane spacings")
-        interval = depth_interval
-    mask = uncertainty_mask(U, config.xi, interval) & torch.isfinite(pseudo_depth) & (pseudo_depth > 0) & torch.isfinite(depth_pred)
+    mask = certain_pixels(U, config, depth_interval) & torch.isfinite(pseudo_depth) & (pseudo_depth > 0) & torch.isfinite(depth_pred)
     if supervised is not None:
         if supervised.shape != depth_pred.shape:
             raise ShapeError("supervised", f"the shape of depth_pred {tuple(depth_pred.shape)}", tuple(supervised.shape))
