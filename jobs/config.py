@@ -29,7 +29,7 @@ from umvs.config import deep_merge, from_dict, load_yaml
 from umvs.errors import ConfigError
 from umvs.eval.config import DTUMetricConfig, FusionConfig
 from umvs.models.config import stage_scales
-from umvs.train.config import FLOW_DEPTH_STAGES, STAGES, preset
+from umvs.train.config import FLOW_DEPTH_STAGES, STAGES, TrainConfig, preset
 
 #: The steps of the whole chain, in order.
 STEPS = ("flow", "pretrain", "label", "posttrain", "supervised", "evaluate")
@@ -206,7 +206,7 @@ class PipelineConfig:
         certainty test (``stages.posttrain.loss.self_training``: ξ and the unit of U),
         so that the label set's certain mask marks the pixels post-training trains on."""
         resources = self.resources_for("label")
-        certainty = preset(self.preset, "posttrain", **self.stage_overrides("posttrain")).loss.self_training
+        certainty = self.stage_preset("posttrain").loss.self_training
         return dataclass_replace(
             self.label,
             workers=resources.workers,
@@ -246,15 +246,17 @@ class PipelineConfig:
     def stage_configs(self) -> dict:
         """The preset's TrainConfig of every stage with this file's overrides: checked
         here, when the file is read, so that a bad key fails before any worker starts."""
-        configs = {}
-        for stage in STAGES:
-            try:
-                configs[stage] = preset(self.preset, stage, **self.stage_overrides(stage))
-            except ConfigError as exc:
-                if exc.field == "preset":
-                    raise
-                raise ConfigError(f"stages.{stage}.{exc.field}", exc.expected_text, exc.got) from None
-        return configs
+        return {stage: self.stage_preset(stage) for stage in STAGES}
+
+    def stage_preset(self, stage: str) -> TrainConfig:
+        """The preset's TrainConfig of ``stage`` with this file's overrides; a bad key's
+        error names it under ``stages.<stage>``."""
+        try:
+            return preset(self.preset, stage, **self.stage_overrides(stage))
+        except ConfigError as exc:
+            if exc.field == "preset":
+                raise
+            raise ConfigError(f"stages.{stage}.{exc.field}", exc.expected_text, exc.got) from None
 
     def stage_overrides(self, stage: str) -> dict:
         """This file's changes to the preset's TrainConfig of ``stage`` (``lambda_fc`` included)."""
