@@ -217,7 +217,8 @@ class TrainConfig:
     Attributes:
         stage: ``flow`` (stage 0, RGB2Flow), ``pretrain`` (stage 1, L'_ssp),
             ``posttrain`` (stage 3, L_uc), ``supervised`` or ``semisupervised``.
-        init_checkpoint: weights to start from (stage 3 starts from stage 1's model).
+        init_checkpoint: weights to start from (stage 3 starts from stage 1's model; the
+            demo's stage 0 from shipped:rgb2flow_synthetic), any spec of load_model.
         flow_checkpoint: the RGB2Flow model for on-the-fly flows in stage 1.
     """
 

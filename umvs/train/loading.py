@@ -10,7 +10,8 @@ Specs: a ``checkpoint.pt`` file, a folder holding one (either also as a URI such
 path>]``, a bare MLflow run id, or a registered model's version
 ``models:/<name>/<version>`` (also ``models:/<name>@<alias>`` and
 ``models:/<name>/latest``): the checkpoint file the MLflow model carries
-(:func:`umvs.train.tracking.register_model`).
+(:func:`umvs.train.tracking.register_model`), or ``shipped:<name>``: weights that ship
+with umvs in ``umvs/weights/<name>.pt`` (:func:`shipped_weights`).
 
 Example:
     >>> parse_run_spec("runs:/0123456789abcdef0123456789abcdef")
@@ -50,9 +51,11 @@ __all__ = [
     "network_spec",
     "checkpoint_lineage",
     "is_mlflow_spec",
+    "is_shipped_spec",
     "parse_model_spec",
     "parse_run_spec",
     "resolve_checkpoint",
+    "shipped_weights",
 ]
 
 log = logging.getLogger(__name__)
@@ -63,6 +66,10 @@ CHECKPOINT_ARTIFACT = f"checkpoint/{CHECKPOINT_FILE}"
 FLOW_NETWORK = "pwclite"
 #: The prefix of a registered model's version (MLflow's model URI scheme).
 MODELS_PREFIX = "models:/"
+#: The prefix of the weights that ship with umvs, and their folder: ``shipped:<name>``
+#: is ``SHIPPED_WEIGHTS / "<name>.pt"`` (``bench/flow_prior.py`` writes RGB2Flow's).
+SHIPPED_PREFIX = "shipped:"
+SHIPPED_WEIGHTS = Path(__file__).resolve().parent.parent / "weights"
 #: An MLflow run id: 32 lowercase hex digits.
 _RUN_ID = re.compile(r"^[0-9a-f]{32}$")
 #: Key prefixes of the two parts of an UncertaintyMVS state_dict, and DDP's.
@@ -180,6 +187,16 @@ def is_mlflow_spec(spec: str) -> bool:
     return spec.startswith(MODELS_PREFIX) or parse_run_spec(spec) is not None
 
 
+def is_shipped_spec(spec: str) -> bool:
+    """Whether ``spec`` names weights that ship with umvs (``shipped:<name>``)."""
+    return spec.startswith(SHIPPED_PREFIX)
+
+
+def shipped_weights() -> list[str]:
+    """The specs of the weights that ship with umvs, e.g. ``["shipped:rgb2flow_synthetic"]``."""
+    return sorted(SHIPPED_PREFIX + path.stem for path in SHIPPED_WEIGHTS.glob("*.pt"))
+
+
 def parse_model_spec(spec: str) -> tuple[str, str] | None:
     """``(name, version)`` for ``models:/<name>/<version>`` (``version``: digits or
     ``latest``) or ``models:/<name>@<alias>`` (``version``: ``@<alias>``), else ``None``."""
@@ -204,6 +221,12 @@ def resolve_checkpoint(spec: str, tracking_uri: str | None = None) -> ResolvedCh
     spec = str(spec)
     if spec.startswith(MODELS_PREFIX):
         return _resolve_model_version(spec, tracking_uri)
+    if is_shipped_spec(spec):
+        name = spec[len(SHIPPED_PREFIX) :]
+        path = SHIPPED_WEIGHTS / f"{name}.pt"
+        if not name.isidentifier() or not path.is_file():
+            raise MissingFileError(path, f"weights that ship with umvs: {', '.join(shipped_weights()) or 'none in this install'}")
+        return ResolvedCheckpoint(path, spec)
     if storage.is_uri(spec):  # a checkpoint on an object store (Ray Train storage given as a URI)
         return ResolvedCheckpoint(fetch(spec) / CHECKPOINT_FILE, spec, temporary=True)
     run = parse_run_spec(spec)

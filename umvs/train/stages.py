@@ -125,10 +125,29 @@ class Task:
 class FlowTask(Task):
     """Stage 0: RGB2Flow (PWC-Lite) trained without labels on (ref, src) pairs."""
 
+    #: PWC-Lite's fields that an initial checkpoint fixes: its weights' shapes and what
+    #: its features were trained on (the others, e.g. ``image_scale``, are the stage's).
+    FIXED_BY_WEIGHTS = ("pyramid_channels", "search_range", "output_level", "normalize_features")
+
     def build_model(self) -> torch.nn.Module:
+        """A new PWC-Lite from ``model.flow``, with the weights of ``init_checkpoint``
+        where one is given (fine-tuning, e.g. the demo from ``shipped:rgb2flow_synthetic``).
+
+        Raises:
+            ConfigError: ``model.flow`` differs from the checkpoint's network in a field
+                of :data:`FIXED_BY_WEIGHTS`.
+        """
+        network = PWCLite(self.config.model.flow)
         if self.config.init_checkpoint:
-            return load_model(self.config.init_checkpoint, kind="flow", tracking_uri=self.config.runtime.mlflow_uri).model.train()
-        return PWCLite(self.config.model.flow)
+            loaded = load_model(self.config.init_checkpoint, kind="flow", tracking_uri=self.config.runtime.mlflow_uri)
+            for field in self.FIXED_BY_WEIGHTS:
+                ours, theirs = getattr(network.config, field), getattr(loaded.config, field)
+                if ours != theirs:
+                    found = list(ours) if isinstance(ours, tuple) else ours
+                    wanted = list(theirs) if isinstance(theirs, tuple) else theirs
+                    raise ConfigError(f"model.flow.{field}", f"{wanted}, as in init_checkpoint {self.config.init_checkpoint}", found)
+            network.load_state_dict(loaded.model.state_dict())
+        return network.train()
 
     def network_spec(self, model):
         return network_spec(FLOW_NETWORK, unwrap(model).config)

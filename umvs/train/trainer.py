@@ -21,7 +21,7 @@ from umvs.errors import MissingFileError, UMVSError
 from umvs.io import storage
 from umvs.train import ray_instance
 from umvs.train.config import TrainConfig
-from umvs.train.loading import checkpoint_lineage, is_mlflow_spec
+from umvs.train.loading import checkpoint_lineage, is_mlflow_spec, is_shipped_spec, resolve_checkpoint
 from umvs.train.loop import run_training
 from umvs.train.runtime import LocalRuntime
 from umvs.train.tracking import (
@@ -115,7 +115,7 @@ def absolute_paths(config: TrainConfig) -> TrainConfig:
     """Ray workers ``chdir`` into a session folder: make every path absolute."""
 
     def absolute(path: str | None) -> str | None:
-        if not path or "://" in path or is_mlflow_spec(path):
+        if not path or "://" in path or is_mlflow_spec(path) or is_shipped_spec(path):
             return path
         return str(Path(path).expanduser().resolve())
 
@@ -160,6 +160,9 @@ def check_inputs(config: TrainConfig) -> None:
             required.append((field, value))
     for field, path in required:
         if is_mlflow_spec(path):
+            continue
+        if is_shipped_spec(path):
+            resolve_checkpoint(path)  # names the shipped weights where there is none of that name
             continue
         if not (storage.exists(path) if storage.is_uri(path) else os.path.exists(path)):
             raise MissingFileError(path, f"the path given as {field}")
