@@ -328,21 +328,22 @@ def test_readme_build_commands_make_the_scheme_s_tags():
 
 
 def _ignored(path: str, patterns: list[str]) -> bool:
-    """Would ``.dockerignore``'s ``patterns`` (no ``!`` exceptions) leave ``path`` out?"""
+    """Would ``.dockerignore``'s ``patterns`` leave ``path`` out? As Docker reads them,
+    the last pattern that matches decides, and a ``!`` one takes the path back in."""
     parts = path.split("/")
     prefixes = ["/".join(parts[: index + 1]) for index in range(len(parts))]
+    ignored = False
     for pattern in patterns:
+        body = pattern.removeprefix("!")
         for prefix in prefixes:
-            if fnmatch.fnmatchcase(prefix, pattern) or (
-                pattern.startswith("**/") and fnmatch.fnmatchcase(prefix.split("/")[-1], pattern[3:])
-            ):
-                return True
-    return False
+            if fnmatch.fnmatchcase(prefix, body) or (body.startswith("**/") and fnmatch.fnmatchcase(prefix.split("/")[-1], body[3:])):
+                ignored = not pattern.startswith("!")
+                break
+    return ignored
 
 
 def test_dockerignore_leaves_out_the_machine_s_state_and_keeps_what_the_build_reads():
     patterns = [line.strip() for line in DOCKERIGNORE.read_text().splitlines() if line.strip() and not line.startswith("#")]
-    assert not any(p.startswith("!") for p in patterns), "exceptions are not modelled by this test"
     for path in (
         ".git",
         ".venv",
@@ -355,6 +356,7 @@ def test_dockerignore_leaves_out_the_machine_s_state_and_keeps_what_the_build_re
         "umvs.egg-info",
         ".pytest_cache",
         "model.ckpt",
+        "model.pt",
     ):
         assert _ignored(path, patterns), f"{path} would be sent to the build"
     for path in (
@@ -368,8 +370,27 @@ def test_dockerignore_leaves_out_the_machine_s_state_and_keeps_what_the_build_re
         ".rayignore",
         "tests/conftest.py",
         "data/real",
+        "umvs/weights/rgb2flow_synthetic.pt",
     ):
         assert (REPO / path).exists(), path
         assert not _ignored(path, patterns), f"{path} is left out of the build"
     ray_ignored = (REPO / ".rayignore").read_text().split()
     assert ".venv/" in ray_ignored, "a RayJob submitter would upload the image's .venv"
+
+
+def test_a_submitted_working_folder_carries_the_shipped_weights_and_no_checkpoints():
+    """``.rayignore`` read by Ray's own matcher (the one ``ray job submit
+    --working-dir`` applies): the demo's RGB2Flow prior goes with the code, a run's
+    checkpoints do not."""
+    from ray._private.runtime_env.packaging import _get_ignore_file
+
+    from umvs.train.loading import SHIPPED_WEIGHTS
+
+    excluded = _get_ignore_file(REPO, ".rayignore")
+    assert excluded is not None
+    shipped = sorted(SHIPPED_WEIGHTS.glob("*.pt"))
+    assert shipped and SHIPPED_WEIGHTS.parent.parent == REPO
+    for path in shipped:
+        assert not excluded(path), path
+    for path in ("outputs/demo/pipeline/runs/flow/checkpoint_000001/checkpoint.pt", "model.pt", "umvs/models/model.pt", "mlflow.db"):
+        assert excluded(REPO / path), path

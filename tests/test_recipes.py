@@ -47,6 +47,9 @@ def micro_recipe(path: Path, backbone: str, data: Path, out: Path) -> dict:
         override = stages.setdefault(stage, {})
         override["schedule"] = {**override.get("schedule", {}), **ONE_STEP}
         override["model"] = {**copy.deepcopy(SMALL_MODEL), "name": backbone}
+        # the shrink's RGB2Flow is smaller than a shipped prior the flow stage would
+        # fine-tune (tiny_cpu's: tests/test_shipped_weights.py runs that path)
+        override.pop("init_checkpoint", None)
         override["data"] = {split: dict(SMALL_DATA) for split in ("train", "val", "test")}
     recipe.update(
         data=str(data),

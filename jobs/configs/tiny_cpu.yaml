@@ -11,6 +11,10 @@ workers: 2
 cpus_per_worker: 1.0
 stages:
   flow:
+    # Fine-tuned from the RGB2Flow that bench/flow_prior.py trained on other synthetic
+    # scenes (864 steps): from scratch, the demo's 36 steps left it about as good as zero
+    # flow (EPE ratio 1.13), and L_fc then reads noise (bench/RESULTS.md, #14).
+    init_checkpoint: shipped:rgb2flow_synthetic
     schedule: {epochs: 2}
   pretrain:
     schedule: {epochs: 3}
