@@ -34,6 +34,11 @@ USER_DATA_MAX_SIZE = (640, 512)
 #: their size take about a quarter of the time (a 640x480 step was 16 s here), which
 #: buys the flow stage more steps in the demo's budget.
 USER_DATA_FLOW_SCALE = 0.5
+#: RGB2Flow's start on a user's images: from scratch, not the synthetic prior the
+#: preset's flow stage fine-tunes (``shipped:rgb2flow_synthetic``): with it the chain's
+#: clouds of the real sets were worse after post-training, on DTU in visual-hull
+#: consistency, on the rings in points and share in their box (bench/RESULTS.md, #14).
+USER_DATA_FLOW_INIT = None
 
 #: Demo presets, the ``--preset`` of ``umvs demo``: each names a synthetic-data preset
 #: (:data:`umvs.data.synthetic.PRESETS`, the scenes generated) and a pipeline config in
@@ -80,12 +85,13 @@ def demo_pipeline(
     under ``out_dir/pipeline``, then ``settings``. A user's images (``user_data``) keep
     their size up to :data:`USER_DATA_MAX_SIZE` in training, validation and evaluation
     alike (the synthetic preset's 160x128 would squash a 4:3 photo into a few dozen
-    depth pixels), and RGB2Flow runs on them at :data:`USER_DATA_FLOW_SCALE`."""
+    depth pixels), and RGB2Flow runs on them at :data:`USER_DATA_FLOW_SCALE`, from
+    :data:`USER_DATA_FLOW_INIT`."""
     pipeline = load_pipeline_config(DEMO_PRESETS[preset][1])
     if user_data:
         size = {"max_size": list(USER_DATA_MAX_SIZE)}
         stages: dict = {stage: {"data": {split: dict(size) for split in ("train", "val", "test")}} for stage in STAGES}
-        stages["flow"]["model"] = {"flow": {"image_scale": USER_DATA_FLOW_SCALE}}
+        stages["flow"].update(model={"flow": {"image_scale": USER_DATA_FLOW_SCALE}}, init_checkpoint=USER_DATA_FLOW_INIT)
         pipeline = replace(pipeline, stages=stages)
     if settings:  # after the demo's own changes, so that a user's --set wins
         pipeline = replace(pipeline, **parse_settings(list(settings)))

@@ -128,12 +128,16 @@ def test_the_demo_on_a_users_images_keeps_their_size_in_every_split(tmp_path):
         for split in ("train", "val", "test"):
             assert getattr(config.data, split).max_size == demo.USER_DATA_MAX_SIZE, (stage, split)
     assert pipeline.stage_configs()["flow"].model.flow.image_scale == demo.USER_DATA_FLOW_SCALE  # RGB2Flow at half size
+    assert pipeline.stage_configs()["flow"].init_checkpoint is None  # from scratch, not the synthetic prior
     synthetic = demo.demo_pipeline(tmp_path, tmp_path / "data", "default", user_data=False)
     assert synthetic.stage_configs()["pretrain"].data.test.max_size != demo.USER_DATA_MAX_SIZE
     assert synthetic.stage_configs()["flow"].model.flow.image_scale == 1.0
+    assert synthetic.stage_configs()["flow"].init_checkpoint == "shipped:rgb2flow_synthetic"
     # a user's --set wins over the demo's own changes
-    mine = demo.demo_pipeline(tmp_path, tmp_path / "photos", user_data=True, settings=["stages.flow.model.flow.image_scale=1.0"])
+    settings = ["stages.flow.model.flow.image_scale=1.0", "stages.flow.init_checkpoint=shipped:rgb2flow_synthetic"]
+    mine = demo.demo_pipeline(tmp_path, tmp_path / "photos", user_data=True, settings=settings)
     assert mine.stage_configs()["flow"].model.flow.image_scale == 1.0
+    assert mine.stage_configs()["flow"].init_checkpoint == "shipped:rgb2flow_synthetic"
 
 
 def test_the_demo_says_what_it_does_with_a_users_images(tmp_path):

@@ -13,7 +13,8 @@ stages:
   flow:
     # Fine-tuned from the RGB2Flow that bench/flow_prior.py trained on other synthetic
     # scenes (864 steps): from scratch, the demo's 36 steps left it about as good as zero
-    # flow (EPE ratio 1.13), and L_fc then reads noise (bench/RESULTS.md, #14).
+    # flow (EPE ratio 1.13), and L_fc then reads noise (bench/RESULTS.md, #14). On a
+    # user's photographs `umvs demo --data` trains it from scratch (jobs/demo.py).
     init_checkpoint: shipped:rgb2flow_synthetic
     schedule: {epochs: 2}
   pretrain:
