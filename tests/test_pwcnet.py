@@ -250,16 +250,18 @@ def test_upsample_flow_scales_a_constant_flow():
 
 @pytest.mark.slow
 def test_recovers_a_known_global_translation_after_a_short_fit():
-    """A smooth texture and its copy shifted by (u, v) = (3, -2) px; a few dozen Adam
-    steps of the unsupervised loss (L1 + SSIM, smoothness, forward direction) bring the
-    mean interior flow within 0.5 px of the shift (seeds 0-5 measured: 0.02-0.16 px)."""
+    """A smooth texture and its copy shifted by (u, v) = (3, -2) px; 90 Adam steps of
+    the unsupervised loss (L1 + SSIM, smoothness, forward direction) bring the mean
+    interior flow within 0.5 px of the shift (seeds 0-5 on an AMD EPYC: 0.02-0.17 px).
+    After 60 steps seed 0 was 0.94 px off there and 0.02-0.16 on a Xeon: where the
+    short fit lands depends on the CPU's kernels."""
     torch.manual_seed(0)
     shift = torch.tensor([3.0, -2.0])
     image1, image2 = _shifted_pair(48, 64, 3, -2)
     model = PWCLite(PWCLiteConfig())
     config = FlowLossConfig(census_from_step=None, occlusion=False, with_backward=False)
     optimizer = torch.optim.Adam(model.parameters(), lr=1e-3)
-    for step in range(60):
+    for step in range(90):
         terms = unsupervised_flow_loss(model(image1, image2, with_backward=False), image1, image2, config, step)
         optimizer.zero_grad()
         terms["total"].backward()
