@@ -35,9 +35,8 @@ USER_DATA_MAX_SIZE = (640, 512)
 #: buys the flow stage more steps in the demo's budget.
 USER_DATA_FLOW_SCALE = 0.5
 #: RGB2Flow's start on a user's images: from scratch, not the synthetic prior the
-#: preset's flow stage fine-tunes (``shipped:rgb2flow_synthetic``): with it the chain's
-#: clouds of the real sets were worse after post-training, on DTU in visual-hull
-#: consistency, on the rings in points and share in their box (bench/RESULTS.md, #14).
+#: preset's flow stage fine-tunes (``shipped:rgb2flow_synthetic``): with it the dino's
+#: cloud lost most of its points, while DTU's gained coverage (bench/RESULTS.md, #14).
 USER_DATA_FLOW_INIT = None
 
 #: Demo presets, the ``--preset`` of ``umvs demo``: each names a synthetic-data preset
