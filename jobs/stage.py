@@ -33,9 +33,9 @@ def run_stage(pipeline: PipelineConfig, stage: str, *, parent_run_id: str | None
         # the loop's fallback where Ray Train's own list of the run's checkpoints is lost
         config = replace(config, runtime={"resume_from": str(found[0])})
     started = time.perf_counter()
-    start = f" from {config.init_checkpoint}" if config.init_checkpoint else ""
+    origin = f" from {config.init_checkpoint}" if config.init_checkpoint else ""
     print(
-        f"[{stage}] training {config.model.name if stage != 'flow' else 'PWC-Lite'}{start} on {config.data.train.root} "
+        f"[{stage}] training {config.model.name if stage != 'flow' else 'PWC-Lite'}{origin} on {config.data.train.root} "
         f"with {config.runtime.workers} worker(s)",
         flush=True,
     )
