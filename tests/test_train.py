@@ -58,6 +58,11 @@ def test_flow_and_supervised_stages_on_two_workers(chain):
         state = load_checkpoint(Path(step["checkpoint"]).parent)
         assert state["config"]["stage"] == name and state["epoch"] == 0
         assert any(k.startswith(weights) for k in state["model"]), (name, sorted(state["model"])[:3])
+    # the depth stages end by recomputing BatchNorm's statistics (micro.yaml: 2 batches per worker)
+    state = load_checkpoint(Path(chain["steps"]["supervised"]["checkpoint"]).parent)
+    assert state["extra"]["metrics"]["bn/recalibration_batches"] == 2.0
+    tracked = {k: int(v) for k, v in state["model"].items() if k.endswith("num_batches_tracked")}
+    assert tracked and set(tracked.values()) == {2}, tracked
 
 
 def test_pretrain_with_on_the_fly_flows_and_mlflow(pretrained):

@@ -13,15 +13,15 @@ stages:
     schedule: {epochs: 1, max_steps_per_epoch: 2}
     model: {flow: {pyramid_channels: [8, 8, 16, 16, 24, 24]}}
   pretrain:
-    schedule: {epochs: 1, max_steps_per_epoch: 2, val_max_batches: 1}
+    schedule: {epochs: 1, max_steps_per_epoch: 2, val_max_batches: 1, bn_recalibration_batches: 2}
     data: {train: {num_depths: 16}, val: {num_depths: 16}}
     model: {mvsnet: {num_depths: 16}}
   posttrain:
-    schedule: {epochs: 1, max_steps_per_epoch: 2, val_max_batches: 1}
+    schedule: {epochs: 1, max_steps_per_epoch: 2, val_max_batches: 1, bn_recalibration_batches: 2}
     data: {train: {num_depths: 16}, val: {num_depths: 16}}
     model: {mvsnet: {num_depths: 16}}
   supervised:
-    schedule: {epochs: 1, max_steps_per_epoch: 2, val_max_batches: 1}
+    schedule: {epochs: 1, max_steps_per_epoch: 2, val_max_batches: 1, bn_recalibration_batches: 2}
     data: {train: {num_depths: 16}, val: {num_depths: 16}}
     model: {mvsnet: {num_depths: 16}}
   semisupervised:

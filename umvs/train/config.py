@@ -142,6 +142,10 @@ class ScheduleSection:
         log_every: steps between metric logs.
         val_max_batches: validation batches per epoch; ``None``: all.
         image_every: epochs between depth/uncertainty/error PNGs.
+        bn_recalibration_batches: after the last epoch's steps, BatchNorm's running
+            statistics are recomputed for the final weights over this many training
+            batches per worker (:mod:`umvs.train.batchnorm`), before validation and
+            the checkpoint; 0 (the paper's): the training's running average is kept.
     """
 
     epochs: int = 10
@@ -150,11 +154,14 @@ class ScheduleSection:
     log_every: int = 10
     val_max_batches: int | None = None
     image_every: int = 1
+    bn_recalibration_batches: int = 0
 
     def __post_init__(self):
         for name in ("epochs", "batch_size", "log_every", "image_every"):
             if getattr(self, name) < 1:
                 raise ConfigError(name, "a positive integer", getattr(self, name))
+        if self.bn_recalibration_batches < 0:
+            raise ConfigError("bn_recalibration_batches", "an integer >= 0", self.bn_recalibration_batches)
 
 
 @dataclass(frozen=True)

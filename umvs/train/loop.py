@@ -8,6 +8,7 @@ scheduler, epoch, step and config.
 
 from __future__ import annotations
 
+import itertools
 import json
 import logging
 import os
@@ -23,7 +24,8 @@ import torch
 from umvs.config import to_dict
 from umvs.io import storage
 from umvs.models.outputs import subsample_step
-from umvs.progress import Progress, configure_worker
+from umvs.progress import Progress, configure_worker, track
+from umvs.train.batchnorm import average_across_processes, recalibrate_batchnorm
 from umvs.train.checkpoint import CHECKPOINT_FILE, load_resumable, save_checkpoint, unwrap
 from umvs.train.config import TrainConfig
 from umvs.train.runtime import LocalRuntime, hash_seed
@@ -89,6 +91,8 @@ def run_training(config: TrainConfig, runtime: LocalRuntime, tracker: NullTracke
         )
         scheduler.step()
         metrics = {f"train/{k}": v for k, v in runtime.all_reduce_mean(train_metrics).items()}
+        if epoch == config.schedule.epochs - 1 and config.schedule.bn_recalibration_batches:
+            metrics["bn/recalibration_batches"] = recalibrate(task, model, loader, config, runtime, global_step, use_amp)
         if val_set is not None:
             metrics.update(validate(task, unwrap(model), val_set, config, device, tracker, epoch))
         metrics.update(epoch=epoch, step=global_step, lr=optimizer.param_groups[0]["lr"])
@@ -140,6 +144,25 @@ def train_epoch(
     means["samples_per_s"] = count * config.schedule.batch_size * runtime.world_size / max(seconds, 1e-9)
     means["steps"] = float(count)
     return means, global_step
+
+
+def recalibrate(task: Task, model, loader, config: TrainConfig, runtime, global_step: int, use_amp: bool) -> float:
+    """The final weights' BatchNorm statistics (:func:`recalibrate_batchnorm`) over
+    ``schedule.bn_recalibration_batches`` of each worker's training batches, averaged
+    over the workers; returns the batches used per worker (their mean). Rank 0 shows
+    its progress."""
+    module = unwrap(model)  # not through DDP, which would broadcast rank 0's statistics at each forward
+    count = min(len(loader), config.schedule.bn_recalibration_batches)
+
+    def forward(network, batch):
+        with torch.autocast(runtime.device.type, enabled=use_amp):
+            task.step(network, to_device(batch, runtime.device), global_step)
+
+    desc = f"{config.stage} BatchNorm statistics"
+    batches = track(itertools.islice(loader, count), desc, "batch", total=count, enabled=runtime.rank == 0)
+    used = recalibrate_batchnorm(module, batches, forward, count)
+    average_across_processes(module)
+    return runtime.all_reduce_mean({"used": float(used)})["used"]
 
 
 def train_step(
