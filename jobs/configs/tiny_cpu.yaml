@@ -17,10 +17,14 @@ stages:
     # user's photographs `umvs demo --data` trains it from scratch (jobs/demo.py).
     init_checkpoint: shipped:rgb2flow_synthetic
     schedule: {epochs: 2}
+  # Every depth stage ends by recomputing BatchNorm's running statistics for its final
+  # weights over 16 training batches per worker: after a few dozen steps the running
+  # average still lags the weights, and the evaluated (and pseudo-labelling) model is
+  # not the trained one (bench/RESULTS.md, #14).
   pretrain:
-    schedule: {epochs: 3}
+    schedule: {epochs: 3, bn_recalibration_batches: 16}
   posttrain:
-    schedule: {epochs: 2}
+    schedule: {epochs: 2, bn_recalibration_batches: 16}
     # No augmentation at this budget (36 steps): with the paper's, post-training left
     # depth, accuracy and completeness worse than pre-training (bench/RESULTS.md, #14).
     # ξ in squared depth-plane intervals: in squared millimetres (the paper's, for its
@@ -31,7 +35,7 @@ stages:
       augment: {brightness: 0.0, contrast: 0.0, saturation: 0.0, gamma_range: [1.0, 1.0], noise_std: 0.0, mask_probability: 0.0}
       self_training: {uncertainty_unit: interval}
   supervised:
-    schedule: {epochs: 3}
+    schedule: {epochs: 3, bn_recalibration_batches: 16}
 label:
   T: 20
 evaluate:
