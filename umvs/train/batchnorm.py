@@ -18,6 +18,8 @@ from typing import Any
 import torch
 from torch import nn
 
+from umvs.train.runtime import collective_device
+
 __all__ = ["average_across_processes", "batchnorm_layers", "recalibrate_batchnorm"]
 
 
@@ -70,10 +72,9 @@ def average_across_processes(model: nn.Module) -> None:
     if not (torch.distributed.is_available() and torch.distributed.is_initialized()) or torch.distributed.get_world_size() == 1:
         return
     world = torch.distributed.get_world_size()
-    device = torch.device("cuda", torch.cuda.current_device()) if torch.distributed.get_backend() == "nccl" else torch.device("cpu")
     for layer in batchnorm_layers(model):
         for buffer in _statistics(layer)[:2]:  # the mean and variance; the batch count is each worker's
-            total = buffer.to(device, torch.float64)
+            total = buffer.to(collective_device(buffer.device), torch.float64)
             torch.distributed.all_reduce(total)
             buffer.copy_((total / world).to(buffer.device, buffer.dtype))
 

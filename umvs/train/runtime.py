@@ -158,7 +158,7 @@ class RayRuntime(LocalRuntime):
         return len(set(digests)) == 1
 
     def _collective_device(self) -> torch.device:
-        return self.device if torch.distributed.get_backend() == "nccl" else torch.device("cpu")
+        return collective_device(self.device)
 
 
 class EpochRandomSampler(RandomSampler):
@@ -207,6 +207,12 @@ def _intact_predecessor(checkpoint, problem: str) -> Path:
         )
     log.warning("Ray Train's latest checkpoint %s is damaged (%s): resuming from %s", damaged / CHECKPOINT_FILE, problem, found[0])
     return Path(found[0])
+
+
+def collective_device(device: torch.device) -> torch.device:
+    """Where the tensors of a ``torch.distributed`` collective live: ``device`` (a GPU)
+    under NCCL, the CPU under gloo."""
+    return device if torch.distributed.get_backend() == "nccl" else torch.device("cpu")
 
 
 def parameter_digest(model: torch.nn.Module) -> str:
