@@ -4,6 +4,7 @@ and at the end of a stage's last epoch."""
 from __future__ import annotations
 
 import socket
+import types
 
 import torch
 import torch.distributed as dist
@@ -88,6 +89,36 @@ def test_workers_end_with_the_mean_of_their_statistics():
     before = alone[1].running_var.clone()
     average_across_processes(alone)  # no process group: nothing to average
     assert torch.equal(alone[1].running_var, before)
+
+
+class _AugmentingTask:
+    """A task's two forwards: the training step's on augmented images (scaled and
+    shifted here), ``predict``'s on the images as they are."""
+
+    def step(self, model, batch, global_step):
+        return {"total": model(batch["images"] * 3.0 + 1.0).sum()}
+
+    def predict(self, model, batch):
+        return {"out": model(batch["images"])}
+
+
+def test_the_stage_pass_forwards_the_batches_un_augmented(tmp_path):
+    """The loop's pass gives the statistics of the batches as ``predict`` sees them,
+    not those of the step's augmented inputs."""
+    from umvs.train.config import ScheduleSection
+    from umvs.train.loop import recalibrate
+    from umvs.train.runtime import LocalRuntime
+
+    batches = _batches(3)
+    network, reference = _network(), _network()
+    config = types.SimpleNamespace(stage="posttrain", schedule=ScheduleSection(bn_recalibration_batches=2))
+    runtime = LocalRuntime(str(tmp_path), "bn", device="cpu")
+    used = recalibrate(_AugmentingTask(), network, [{"images": b} for b in batches], config, runtime, False)
+    assert used == 2.0
+    recalibrate_batchnorm(reference, batches[:2], lambda model, batch: model(batch), max_batches=2)
+    for mine, expected in zip(batchnorm_layers(network), batchnorm_layers(reference), strict=True):
+        torch.testing.assert_close(mine.running_mean, expected.running_mean)
+        torch.testing.assert_close(mine.running_var, expected.running_var)
 
 
 def test_a_stage_recomputes_the_statistics_after_its_last_epoch(micro_data, tmp_path):

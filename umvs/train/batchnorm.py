@@ -7,7 +7,9 @@ initial ``(0, 1)`` and mixes statistics of weights the optimizer has since left.
 evaluated model then differs from the trained one. :func:`recalibrate_batchnorm`
 resets the running statistics and replaces them by the plain mean over training
 batches, forwarded with the final weights and no gradient, in training mode (dropout
-on, as in the steps whose activations BatchNorm normalised).
+on, as in the steps whose activations BatchNorm normalised). The training loop
+forwards them un-augmented, as the model will see images once trained
+(:func:`umvs.train.loop.recalibrate`).
 """
 
 from __future__ import annotations

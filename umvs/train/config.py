@@ -144,8 +144,9 @@ class ScheduleSection:
         image_every: epochs between depth/uncertainty/error PNGs.
         bn_recalibration_batches: after the last epoch's steps, BatchNorm's running
             statistics are recomputed for the final weights over this many training
-            batches per worker (:mod:`umvs.train.batchnorm`), before validation and
-            the checkpoint; 0 (the paper's): the training's running average is kept.
+            batches per worker, un-augmented (:mod:`umvs.train.batchnorm`), before
+            validation and the checkpoint; 0 (the paper's): the training's running
+            average is kept.
     """
 
     epochs: int = 10

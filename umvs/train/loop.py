@@ -92,7 +92,7 @@ def run_training(config: TrainConfig, runtime: LocalRuntime, tracker: NullTracke
         scheduler.step()
         metrics = {f"train/{k}": v for k, v in runtime.all_reduce_mean(train_metrics).items()}
         if epoch == config.schedule.epochs - 1 and config.schedule.bn_recalibration_batches:
-            metrics["bn/recalibration_batches"] = recalibrate(task, model, loader, config, runtime, global_step, use_amp)
+            metrics["bn/recalibration_batches"] = recalibrate(task, model, loader, config, runtime, use_amp)
         if val_set is not None:
             metrics.update(validate(task, unwrap(model), val_set, config, device, tracker, epoch))
         metrics.update(epoch=epoch, step=global_step, lr=optimizer.param_groups[0]["lr"])
@@ -146,16 +146,22 @@ def train_epoch(
     return means, global_step
 
 
-def recalibrate(task: Task, model, loader, config: TrainConfig, runtime, global_step: int, use_amp: bool) -> float:
+def recalibrate(task: Task, model, loader, config: TrainConfig, runtime, use_amp: bool) -> float:
     """The final weights' BatchNorm statistics (:func:`recalibrate_batchnorm`) over
     ``schedule.bn_recalibration_batches`` of each worker's training batches, averaged
     over the workers; returns the batches used per worker (their mean). Rank 0 shows
-    its progress."""
+    its progress.
+
+    The batches go through ``task.predict``, the forward that labelling and evaluation
+    run, not through ``task.step``: a step may augment its inputs (post-training's
+    colour jitter and masked rectangles), and statistics of augmented images would
+    not be those of the images the model is used on."""
     module = unwrap(model)  # not through DDP, which would broadcast rank 0's statistics at each forward
     count = min(len(loader), config.schedule.bn_recalibration_batches)
 
     def forward(network, batch):
-        step_terms(task, network, batch, runtime, global_step, use_amp)
+        with torch.autocast(runtime.device.type, enabled=use_amp):
+            task.predict(network, to_device(batch, runtime.device))
 
     desc = f"{config.stage} BatchNorm statistics"
     batches = track(itertools.islice(loader, count), desc, "batch", total=count, enabled=runtime.rank == 0)
