@@ -22,6 +22,7 @@ from jobs import pipeline as pipeline_job
 from jobs.config import PipelineConfig, load_pipeline_config, parse_settings
 from umvs.config import replace, to_dict
 from umvs.data import synthetic
+from umvs.data.config import AugmentConfig
 from umvs.train.config import STAGES
 from umvs.train.tracking import viewing_hint
 
@@ -38,6 +39,12 @@ USER_DATA_FLOW_SCALE = 0.5
 #: preset's flow stage fine-tunes (``shipped:rgb2flow_synthetic``): with it the dino's
 #: cloud lost most of its points, while DTU's gained coverage (bench/RESULTS.md, #14).
 USER_DATA_FLOW_INIT = None
+#: Post-training's input augmentation on a user's images: the paper's (colour, gamma,
+#: noise and masked rectangles, :class:`umvs.data.config.AugmentConfig`'s defaults),
+#: where the synthetic preset has none. On the three real sets it made the post-trained
+#: cloud more accurate and DTU's more complete too; on the synthetic scenes it cost
+#: completeness (bench/RESULTS.md, #14).
+USER_DATA_POSTTRAIN_AUGMENT = to_dict(AugmentConfig())
 
 #: Demo presets, the ``--preset`` of ``umvs demo``: each names a synthetic-data preset
 #: (:data:`umvs.data.synthetic.PRESETS`, the scenes generated) and a pipeline config in
@@ -84,13 +91,15 @@ def demo_pipeline(
     under ``out_dir/pipeline``, then ``settings``. A user's images (``user_data``) keep
     their size up to :data:`USER_DATA_MAX_SIZE` in training, validation and evaluation
     alike (the synthetic preset's 160x128 would squash a 4:3 photo into a few dozen
-    depth pixels), and RGB2Flow runs on them at :data:`USER_DATA_FLOW_SCALE`, from
-    :data:`USER_DATA_FLOW_INIT`."""
+    depth pixels), RGB2Flow runs on them at :data:`USER_DATA_FLOW_SCALE`, from
+    :data:`USER_DATA_FLOW_INIT`, and post-training augments them
+    (:data:`USER_DATA_POSTTRAIN_AUGMENT`)."""
     pipeline = load_pipeline_config(DEMO_PRESETS[preset][1])
     if user_data:
         size = {"max_size": list(USER_DATA_MAX_SIZE)}
         stages: dict = {stage: {"data": {split: dict(size) for split in ("train", "val", "test")}} for stage in STAGES}
         stages["flow"].update(model={"flow": {"image_scale": USER_DATA_FLOW_SCALE}}, init_checkpoint=USER_DATA_FLOW_INIT)
+        stages["posttrain"]["loss"] = {"augment": dict(USER_DATA_POSTTRAIN_AUGMENT)}
         pipeline = replace(pipeline, stages=stages)
     if settings:  # after the demo's own changes, so that a user's --set wins
         pipeline = replace(pipeline, **parse_settings(list(settings)))

@@ -21,6 +21,7 @@ from mlflow.tracking import MlflowClient
 
 from jobs import demo
 from jobs import flow as flow_job
+from umvs.data.config import AugmentConfig
 from umvs.io.ply import read_ply
 
 REPO = Path(__file__).resolve().parents[1]
@@ -129,15 +130,24 @@ def test_the_demo_on_a_users_images_keeps_their_size_in_every_split(tmp_path):
             assert getattr(config.data, split).max_size == demo.USER_DATA_MAX_SIZE, (stage, split)
     assert pipeline.stage_configs()["flow"].model.flow.image_scale == demo.USER_DATA_FLOW_SCALE  # RGB2Flow at half size
     assert pipeline.stage_configs()["flow"].init_checkpoint is None  # from scratch, not the synthetic prior
+    assert pipeline.stage_configs()["posttrain"].loss.augment == AugmentConfig()  # the paper's augmentation
+    assert pipeline.stage_configs()["posttrain"].loss.self_training.uncertainty_unit == "interval"  # the preset's, kept
     synthetic = demo.demo_pipeline(tmp_path, tmp_path / "data", "default", user_data=False)
+    augment = synthetic.stage_configs()["posttrain"].loss.augment
+    assert augment.brightness == augment.noise_std == augment.mask_probability == 0.0 and augment.gamma_range == (1.0, 1.0)
     assert synthetic.stage_configs()["pretrain"].data.test.max_size != demo.USER_DATA_MAX_SIZE
     assert synthetic.stage_configs()["flow"].model.flow.image_scale == 1.0
     assert synthetic.stage_configs()["flow"].init_checkpoint == "shipped:rgb2flow_synthetic"
     # a user's --set wins over the demo's own changes
-    settings = ["stages.flow.model.flow.image_scale=1.0", "stages.flow.init_checkpoint=shipped:rgb2flow_synthetic"]
+    settings = [
+        "stages.flow.model.flow.image_scale=1.0",
+        "stages.flow.init_checkpoint=shipped:rgb2flow_synthetic",
+        "stages.posttrain.loss.augment.mask_probability=0.0",
+    ]
     mine = demo.demo_pipeline(tmp_path, tmp_path / "photos", user_data=True, settings=settings)
     assert mine.stage_configs()["flow"].model.flow.image_scale == 1.0
     assert mine.stage_configs()["flow"].init_checkpoint == "shipped:rgb2flow_synthetic"
+    assert mine.stage_configs()["posttrain"].loss.augment == AugmentConfig(mask_probability=0.0)
 
 
 def test_the_demo_says_what_it_does_with_a_users_images(tmp_path):

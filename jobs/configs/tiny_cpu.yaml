@@ -25,8 +25,9 @@ stages:
     schedule: {epochs: 3, bn_recalibration_batches: 16}
   posttrain:
     schedule: {epochs: 2, bn_recalibration_batches: 16}
-    # No augmentation at this budget (36 steps): with the paper's, post-training left
-    # depth, accuracy and completeness worse than pre-training (bench/RESULTS.md, #14).
+    # No augmentation on the synthetic scenes at this budget (36 steps): with the paper's,
+    # post-training's cloud was less complete than pre-training's (bench/RESULTS.md, #14).
+    # On a user's photographs `umvs demo --data` puts the paper's back (jobs/demo.py).
     # ξ in squared depth-plane intervals: in squared millimetres (the paper's, for its
     # 2.65 mm planes) it kept σ < 1.1 mm of these 32 planes' ~17 mm on the real DTU
     # scan, which only the flat background met (2 % of the object's pixels, 20 % of the
