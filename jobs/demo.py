@@ -136,7 +136,24 @@ def describe_data(pipeline: PipelineConfig) -> str:
             f"  {scan}: {len(views)} views, {native[1]}x{native[0]} images read at {used[1]}x{used[0]},"
             f" depth {near:.4g}..{far:.4g}, {'object masks (scoring only)' if masks else 'no object masks'}"
         )
-    return "\n".join([f"data: {layout.root} ({len(lines)} scan(s))", *lines])
+    augment = stage_config(pipeline, "posttrain").loss.augment
+    return "\n".join([f"data: {layout.root} ({len(lines)} scan(s))", *lines, f"post-training {describe_augment(augment)}"])
+
+
+def describe_augment(augment: AugmentConfig) -> str:
+    """What post-training does to its input images, in words."""
+    ops = [
+        f"{name} x{1 - value:g}..{1 + value:g}"
+        for name in ("brightness", "contrast", "saturation")
+        if (value := getattr(augment, name)) > 0
+    ]
+    if augment.gamma_range != (1.0, 1.0):
+        ops.append(f"gamma {augment.gamma_range[0]:g}..{augment.gamma_range[1]:g}")
+    if augment.noise_std > 0:
+        ops.append(f"noise std {augment.noise_std:g}")
+    if augment.mask_probability > 0:
+        ops.append(f"a masked rectangle in {augment.mask_probability:.0%} of the views")
+    return "augments the images: " + ", ".join(ops) if ops else "reads the images as they are (no augmentation)"
 
 
 def ensure_synthetic(config, data_dir: Path) -> dict:

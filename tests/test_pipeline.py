@@ -173,3 +173,9 @@ def test_the_demo_says_what_it_does_with_a_users_images(tmp_path):
     assert lines[0] == f"data: {layout.root} (2 scan(s))"
     assert lines[1] == "  scan37: 3 views, 1600x1200 images read at 640x480, depth 425..904.5, object masks (scoring only)"
     assert lines[2].endswith("no object masks") and lines[2].startswith("  temple: 3 views")
+    assert lines[3] == (
+        "post-training augments the images: brightness x0.6..1.4, contrast x0.6..1.4, saturation x0.6..1.4,"
+        " gamma 0.8..1.25, noise std 0.02, a masked rectangle in 50% of the views"
+    )
+    synthetic = demo.demo_pipeline(tmp_path, layout.root, "default", user_data=False)
+    assert demo.describe_data(synthetic).splitlines()[-1] == "post-training reads the images as they are (no augmentation)"
