@@ -170,19 +170,14 @@ def recalibrate(task: Task, model, loader, config: TrainConfig, runtime, use_amp
     return runtime.all_reduce_mean({"used": float(used)})["used"]
 
 
-def step_terms(task: Task, model, batch, runtime, global_step: int, use_amp: bool) -> dict[str, torch.Tensor]:
-    """The task's forward and loss terms on ``batch``, moved to the worker's device,
-    under autocast where AMP is on: what a training step computes before its backward."""
-    with torch.autocast(runtime.device.type, enabled=use_amp):
-        return task.step(model, to_device(batch, runtime.device), global_step)
-
-
 def train_step(
     task: Task, model, batch, optimizer, scaler, config: TrainConfig, runtime, global_step: int, use_amp: bool
 ) -> dict[str, float]:
     """One optimizer step on ``batch``; returns its scalar loss terms (``total`` among them)."""
     maybe_crash(config, runtime, global_step)
-    terms = step_terms(task, model, batch, runtime, global_step, use_amp)
+    batch = to_device(batch, runtime.device)
+    with torch.autocast(runtime.device.type, enabled=use_amp):
+        terms = task.step(model, batch, global_step)
     loss = terms["total"]
     optimizer.zero_grad(set_to_none=True)
     scaler.scale(loss).backward()
