@@ -7,6 +7,8 @@ S3-compatible server on loopback (``s3``); and one torch thread for the model te
 from __future__ import annotations
 
 import os
+import sys
+import threading
 import time
 from pathlib import Path
 
@@ -70,6 +72,88 @@ def pytest_collection_modifyitems(config, items):
         if group(item) < len(GROUPS):
             item.add_marker(pytest.mark.xdist_group(GROUPS[group(item)]))
     items.sort(key=lambda item: (group(item), item.get_closest_marker("beside_chain") is None))  # stable otherwise
+
+
+#: Seconds before pytest-timeout's limit at which a test still running writes its
+#: diagnosis (:data:`DIAGNOSIS_FILE`).
+DIAGNOSE_BEFORE_TIMEOUT_S = 30
+#: The diagnosis of a test about to time out, in its pytest process's basetemp: the Ray
+#: Train controllers' last log lines (:func:`controller_log_tails`) and every thread's stack.
+DIAGNOSIS_FILE = "timeout-diagnosis.txt"
+_diagnosis_timers: dict[str, threading.Timer] = {}
+
+
+def pytest_timeout_set_timer(item, settings):
+    """Beside pytest-timeout's own timer (``timeout`` in pyproject.toml; its ``thread``
+    method ends the process, since a SIGALRM does not interrupt a ``ray.get``): shortly
+    before it fires, the test's diagnosis goes to :data:`DIAGNOSIS_FILE` and to stderr,
+    so that a hung stage shows whether it was training, restarting or waiting for
+    workers. Under pytest-xdist a worker's stderr is lost: :func:`pytest_handlecrashitem`
+    adds the file to the crashed test's report. Returns ``None``: the plugin sets its
+    timer too."""
+    if not settings.timeout or settings.timeout <= DIAGNOSE_BEFORE_TIMEOUT_S:
+        return None
+    started = time.time()
+
+    def diagnose():
+        import faulthandler
+
+        path = item.config._tmp_path_factory.getbasetemp() / DIAGNOSIS_FILE
+        with open(path, "w") as out:
+            out.write(f"{item.nodeid} still runs after {time.time() - started:.0f} s; its process ends at {settings.timeout:g} s\n")
+            out.write("the stacks of its process:\n")
+            out.flush()
+            faulthandler.dump_traceback(out, all_threads=True)
+            out.write(f"the Ray Train controllers on this machine:\n{controller_log_tails(since=started)}\n")
+        sys.__stderr__.write(path.read_text())
+        sys.__stderr__.flush()
+
+    timer = threading.Timer(settings.timeout - DIAGNOSE_BEFORE_TIMEOUT_S, diagnose)
+    timer.daemon = True
+    timer.start()
+    _diagnosis_timers[item.nodeid] = timer
+    return None
+
+
+def pytest_timeout_cancel_timer(item):
+    timer = _diagnosis_timers.pop(item.nodeid, None)
+    if timer is not None:
+        timer.cancel()
+    return None
+
+
+@pytest.hookimpl(optionalhook=True)
+def pytest_handlecrashitem(crashitem, report, sched):
+    """pytest-xdist's report of a worker that died running ``crashitem``: with the
+    worker's diagnosis where pytest-timeout ended it."""
+    worker = report.node.gateway.id
+    path = sched.config._tmp_path_factory.getbasetemp() / f"popen-{worker}" / DIAGNOSIS_FILE
+    if path.exists():
+        report.sections.append((f"{worker}'s diagnosis before its timeout", path.read_text()))
+
+
+def controller_log_tails(since: float, lines: int = 12) -> str:
+    """The last ``lines`` records (time and first line of each message) of every Ray
+    Train controller log under the project's Ray temp folders written to after ``since``
+    (epoch seconds)."""
+    import glob
+    import json
+    import tempfile
+
+    from umvs.train.ray_instance import TEMP_PREFIX
+
+    pattern = os.path.join(tempfile.gettempdir(), f"{TEMP_PREFIX}*", "**", "ray-train-app-controller-*.log")
+    parts = []
+    for path in sorted(p for p in glob.glob(pattern, recursive=True) if os.path.getmtime(p) >= since):
+        records = []
+        for line in Path(path).read_text(errors="replace").splitlines():
+            try:
+                record = json.loads(line)
+            except ValueError:
+                continue
+            records.append(f"  {record.get('asctime', '?')} {(str(record.get('message', '')).splitlines() or [''])[0][:200]}")
+        parts.append("\n".join([path, *records[-lines:]]))
+    return "\n".join(parts) or f"no controller log under {pattern} written to since the test started"
 
 
 @pytest.fixture(scope="session")
