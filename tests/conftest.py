@@ -122,14 +122,47 @@ def pytest_timeout_cancel_timer(item):
     return None
 
 
+#: A pytest-xdist worker's process id, in its basetemp: its crash report looks for the
+#: log of the Ray driver it was (:func:`ray_driver_fatal_lines`).
+WORKER_PID_FILE = "worker.pid"
+
+
+@pytest.hookimpl(trylast=True)  # after the tmpdir plugin made the basetemp factory
+def pytest_configure(config):
+    if hasattr(config, "workerinput"):
+        (config._tmp_path_factory.getbasetemp() / WORKER_PID_FILE).write_text(str(os.getpid()))
+
+
 @pytest.hookimpl(optionalhook=True)
 def pytest_handlecrashitem(crashitem, report, sched):
     """pytest-xdist's report of a worker that died running ``crashitem``: with the
-    worker's diagnosis where pytest-timeout ended it."""
+    worker's diagnosis where pytest-timeout ended it, and the fatal lines of the Ray
+    driver it was, where Ray's core worker ended it (a failed check exits the process)."""
     worker = report.node.gateway.id
-    path = sched.config._tmp_path_factory.getbasetemp() / f"popen-{worker}" / DIAGNOSIS_FILE
-    if path.exists():
-        report.sections.append((f"{worker}'s diagnosis before its timeout", path.read_text()))
+    folder = sched.config._tmp_path_factory.getbasetemp() / f"popen-{worker}"
+    if (folder / DIAGNOSIS_FILE).exists():
+        report.sections.append((f"{worker}'s diagnosis before its timeout", (folder / DIAGNOSIS_FILE).read_text()))
+    if (folder / WORKER_PID_FILE).exists():
+        fatal = ray_driver_fatal_lines(int((folder / WORKER_PID_FILE).read_text()))
+        if fatal:
+            report.sections.append((f"{worker}'s Ray driver log, fatal lines", fatal))
+
+
+def ray_driver_fatal_lines(pid: int) -> str:
+    """The fatal (``C``/``F``) lines of the Ray driver logs of process ``pid`` under the
+    project's Ray temp folders, each with its log's name."""
+    import glob
+    import re
+    import tempfile
+
+    from umvs.train.ray_instance import TEMP_PREFIX
+
+    pattern = os.path.join(tempfile.gettempdir(), f"{TEMP_PREFIX}*", "**", f"python-core-driver-*_{pid}.log")
+    fatal = re.compile(r"^\[[^\]]* [CF] \d+ \d+\]")
+    lines = []
+    for path in sorted({os.path.realpath(p) for p in glob.glob(pattern, recursive=True)}):  # session_latest links one
+        lines += [f"{path}: {line[:400]}" for line in Path(path).read_text(errors="replace").splitlines() if fatal.match(line)]
+    return "\n".join(lines)
 
 
 def controller_log_tails(since: float, lines: int = 12) -> str:

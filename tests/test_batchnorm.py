@@ -3,8 +3,10 @@ and at the end of a stage's last epoch."""
 
 from __future__ import annotations
 
+import json
 import socket
 import types
+from pathlib import Path
 
 import torch
 import torch.distributed as dist
@@ -61,7 +63,7 @@ def test_max_batches_caps_the_pass_and_nothing_seen_keeps_the_statistics():
     assert recalibrate_batchnorm(plain, _batches(2), forward, max_batches=4) == 0 and len(calls) == 2
 
 
-def _average_in_a_group(rank: int, port: int, results) -> None:
+def _average_in_a_group(rank: int, port: int, folder: str) -> None:
     dist.init_process_group("gloo", init_method=f"tcp://127.0.0.1:{port}", rank=rank, world_size=2)
     try:
         network = _network()
@@ -70,21 +72,25 @@ def _average_in_a_group(rank: int, port: int, results) -> None:
         norm.running_var.fill_(1.0 + 2.0 * rank)  # rank 0: 1, rank 1: 3
         weight = network[0].weight.clone()
         average_across_processes(network)
-        results[rank] = (norm.running_mean.tolist(), norm.running_var.tolist(), torch.equal(weight, network[0].weight))
+        kept = torch.equal(weight, network[0].weight)
+        result = {"mean": norm.running_mean.tolist(), "var": norm.running_var.tolist(), "weights_kept": kept}
+        (Path(folder) / f"rank{rank}.json").write_text(json.dumps(result))
     finally:
         dist.destroy_process_group()
 
 
-def test_workers_end_with_the_mean_of_their_statistics():
-    """Two gloo processes on loopback, each with its own running statistics."""
+def test_workers_end_with_the_mean_of_their_statistics(tmp_path):
+    """Two gloo processes on loopback, each with its own running statistics. They are
+    spawned and report through files: a forked helper (a ``multiprocessing.Manager``)
+    would hold a copy of the pytest-xdist worker's pipes and its Ray driver's sockets,
+    and outlive the worker if the worker died."""
     with socket.socket() as probe:
         probe.bind(("127.0.0.1", 0))
         port = probe.getsockname()[1]
-    results = mp.Manager().dict()
-    mp.spawn(_average_in_a_group, args=(port, results), nprocs=2, join=True)
+    mp.spawn(_average_in_a_group, args=(port, str(tmp_path)), nprocs=2, join=True)
     for rank in (0, 1):
-        mean, var, weights_kept = results[rank]
-        assert mean == [0.5] * 4 and var == [2.0] * 4 and weights_kept, (rank, mean, var)
+        result = json.loads((tmp_path / f"rank{rank}.json").read_text())
+        assert result == {"mean": [0.5] * 4, "var": [2.0] * 4, "weights_kept": True}, (rank, result)
     alone = _network()
     before = alone[1].running_var.clone()
     average_across_processes(alone)  # no process group: nothing to average
