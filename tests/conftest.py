@@ -148,36 +148,37 @@ def pytest_handlecrashitem(crashitem, report, sched):
             report.sections.append((f"{worker}'s Ray driver log, fatal lines", fatal))
 
 
-def ray_driver_fatal_lines(pid: int) -> str:
-    """The fatal (``C``/``F``) lines of the Ray driver logs of process ``pid`` under the
-    project's Ray temp folders, each with its log's name."""
+def ray_logs(name: str) -> list[str]:
+    """The Ray log files called ``name`` (a glob) under the project's Ray temp folders,
+    each once (a session's ``session_latest`` link would name its files a second time)."""
     import glob
-    import re
     import tempfile
 
     from umvs.train.ray_instance import TEMP_PREFIX
 
-    pattern = os.path.join(tempfile.gettempdir(), f"{TEMP_PREFIX}*", "**", f"python-core-driver-*_{pid}.log")
+    pattern = os.path.join(tempfile.gettempdir(), f"{TEMP_PREFIX}*", "**", name)
+    return sorted({os.path.realpath(path) for path in glob.glob(pattern, recursive=True)})
+
+
+def ray_driver_fatal_lines(pid: int) -> str:
+    """The fatal (``C``/``F``) lines of the Ray driver logs of process ``pid``, each with
+    its log's name."""
+    import re
+
     fatal = re.compile(r"^\[[^\]]* [CF] \d+ \d+\]")
     lines = []
-    for path in sorted({os.path.realpath(p) for p in glob.glob(pattern, recursive=True)}):  # session_latest links one
+    for path in ray_logs(f"python-core-driver-*_{pid}.log"):
         lines += [f"{path}: {line[:400]}" for line in Path(path).read_text(errors="replace").splitlines() if fatal.match(line)]
     return "\n".join(lines)
 
 
 def controller_log_tails(since: float, lines: int = 12) -> str:
     """The last ``lines`` records (time and first line of each message) of every Ray
-    Train controller log under the project's Ray temp folders written to after ``since``
-    (epoch seconds)."""
-    import glob
+    Train controller log written to after ``since`` (epoch seconds)."""
     import json
-    import tempfile
 
-    from umvs.train.ray_instance import TEMP_PREFIX
-
-    pattern = os.path.join(tempfile.gettempdir(), f"{TEMP_PREFIX}*", "**", "ray-train-app-controller-*.log")
     parts = []
-    for path in sorted(p for p in glob.glob(pattern, recursive=True) if os.path.getmtime(p) >= since):
+    for path in (p for p in ray_logs("ray-train-app-controller-*.log") if os.path.getmtime(p) >= since):
         records = []
         for line in Path(path).read_text(errors="replace").splitlines():
             try:
@@ -186,7 +187,7 @@ def controller_log_tails(since: float, lines: int = 12) -> str:
                 continue
             records.append(f"  {record.get('asctime', '?')} {(str(record.get('message', '')).splitlines() or [''])[0][:200]}")
         parts.append("\n".join([path, *records[-lines:]]))
-    return "\n".join(parts) or f"no controller log under {pattern} written to since the test started"
+    return "\n".join(parts) or "no Ray Train controller log written to since the test started"
 
 
 @pytest.fixture(scope="session")
