@@ -15,7 +15,15 @@ For each of ``dtu_scan37`` (20 DTU views, 1600x1200, object masks, IDR/NeuS came
    or box (Middlebury: its README's); and on DTU, with its masks (used for scoring
    only), the evaluation's own visual-hull consistency (masks dilated by 3 px, at
    1600x1200) and mask coverage (at the depth maps' resolution: a cloud fused from
-   160x120 depth maps can hit at most 1/100 of a 1600x1200 mask's pixels).
+   160x120 depth maps can hit at most 1/100 of a 1600x1200 mask's pixels);
+4. the trade-off (``--no-sweep`` skips it): each model's predictions fused again with
+   a confidence test that drops the share ``d`` of each view's pixels with depth, for
+   each ``d`` of :data:`SWEEP_DROPS` (:func:`umvs.eval.fusion.fuse_confidence_sweep`),
+   scored the same way; then post-training against pre-training at matched accuracy
+   (:func:`umvs.eval.tradeoff.match`: for each of pre-training's clouds, post-training's
+   most complete one that is no less accurate). Accuracy / completeness: hull
+   consistency / mask coverage with masks, the share in the box / the point count
+   without.
 
 The budget, stated: the demo's (``jobs/configs/tiny_cpu.yaml`` as ``umvs demo --data``
 runs it): RGB2Flow 2 epochs at half the images' size, pre-training 3, post-training 2,
@@ -27,7 +35,7 @@ changes the pipeline config as ``umvs demo --set`` does (e.g. ``--set label.T=4`
 The full budget takes about 40 minutes for the three sets on a 2-core machine
 (bench/RESULTS.md).
 
-Printed: a table per set and model, then one JSON line.
+Printed: a table per set and model, the trade-off's, then one JSON line.
 
 Usage::
 
@@ -58,12 +66,14 @@ import numpy as np  # noqa: E402
 from benchcase import loadavg  # noqa: E402
 
 from jobs import pipeline as pipeline_job  # noqa: E402
-from jobs.common import out_paths  # noqa: E402
+from jobs.common import data_paths, out_paths  # noqa: E402
 from jobs.config import parse_settings  # noqa: E402
 from jobs.demo import DEMO_PRESETS, USER_DATA_MAX_SIZE, demo_pipeline  # noqa: E402
-from jobs.evaluate import REAL_SCORES  # noqa: E402
+from jobs.evaluate import REAL_SCORES, mask_scores  # noqa: E402
 from umvs.config import deep_merge, replace  # noqa: E402
-from umvs.eval.real_scores import real_scores  # noqa: E402
+from umvs.eval.fusion import fuse_confidence_sweep  # noqa: E402
+from umvs.eval.real_scores import read_scan_views, real_scores  # noqa: E402
+from umvs.eval.tradeoff import Measure, match  # noqa: E402
 from umvs.io.importers import import_middlebury, import_neus, read_middlebury_bbox, read_neus_cameras  # noqa: E402
 from umvs.io.ply import read_ply  # noqa: E402
 from umvs.io.predictions import PredictionLayout  # noqa: E402
@@ -89,6 +99,14 @@ COLUMNS = (
     ("hull_consistency", "hull cons.", "{:.3f}"),
     ("mask_coverage", "mask cov.", "{:.3f}"),
 )
+#: The trade-off's drops: shares of each view's pixels with depth that the confidence
+#: test drops (0: no test; the demo's test drops up to 0.6 on real photographs).
+SWEEP_DROPS = (0.0, 0.2, 0.4, 0.5, 0.6, 0.7, 0.8)
+#: The models of the trade-off: the reference first, then the one matched against it.
+SWEEP_MODELS = ("pretrain", "posttrain")
+#: (accuracy, completeness) of the trade-off, with object masks and without.
+WITH_MASKS = (Measure("hull_consistency"), Measure("mask_coverage"))
+WITHOUT_MASKS = (Measure("inside_box"), Measure("num_points"))
 
 
 def main(argv=None) -> None:
@@ -98,9 +116,13 @@ def main(argv=None) -> None:
     for name in args.sets.split(","):
         report["sets"][name] = run_set(name, work / name, args)
         print(_table(name, report["sets"][name]), flush=True)
+        if "tradeoff" in report["sets"][name]:
+            print(_tradeoff_table(name, report["sets"][name]["tradeoff"]), flush=True)
     print()
     for name, result in report["sets"].items():
         print(_table(name, result))
+        if "tradeoff" in result:
+            print(_tradeoff_table(name, result["tradeoff"]))
     print(json.dumps(report))
 
 
@@ -119,13 +141,49 @@ def run_set(name: str, folder: Path, args) -> dict:
         scores = real_scores(points, box=imported.get("box"), ellipsoid=imported.get("ellipsoid"))
         scores.update({key: metrics[f"cloud/{key}"] for key in REAL_SCORES if f"cloud/{key}" in metrics})
         models[model] = {**scores, "evaluate_task_seconds": metrics["task_seconds"]}
-    return {
+    result = {
         "scene": scene,
         "num_views": imported["num_views"],
         "image_size": imported["image_size"],
         "masks": any("mask_coverage" in scores for scores in models.values()),
         "models": models,
         "pipeline_seconds": outcome["seconds"],
+    }
+    if args.sweep and all(model in models for model in SWEEP_MODELS):
+        result["tradeoff"] = tradeoff(pipeline, scene, imported, models)
+    result["seconds"] = round(time.perf_counter() - started, 1)
+    return result
+
+
+def tradeoff(pipeline, scene: str, imported: dict, models: dict) -> dict:
+    """:data:`SWEEP_MODELS`' clouds at each of :data:`SWEEP_DROPS`, scored as the
+    chain's (``curves``: model -> one score dict per drop), and ``matched``:
+    :func:`umvs.eval.tradeoff.match` of post-training's curve against pre-training's
+    clouds, the chain's own (``drop`` ``"demo"``) first."""
+    started = time.perf_counter()
+    test_root = data_paths(pipeline).test_root
+    views = read_scan_views(test_root, scene)
+    accuracy, completeness = WITHOUT_MASKS if views["masks"] is None else WITH_MASKS
+    curves = {}
+    for model in SWEEP_MODELS:
+        maps = Path(out_paths(pipeline).predictions(model))
+        clouds = fuse_confidence_sweep(test_root, scene, maps, pipeline.evaluate.fusion, SWEEP_DROPS)
+        curves[model] = [
+            {
+                "drop": drop,
+                **real_scores(cloud["points"], box=imported.get("box"), ellipsoid=imported.get("ellipsoid")),
+                **mask_scores(views, scene, maps, cloud["points"]),
+            }
+            for drop, cloud in clouds.items()
+        ]
+    reference, candidate = SWEEP_MODELS
+    chain_own = {"drop": "demo", **{key: value for key, value in models[reference].items() if key != "evaluate_task_seconds"}}
+    matched = match([chain_own, *curves[reference]], curves[candidate], accuracy, completeness)
+    return {
+        "accuracy": accuracy.key,
+        "completeness": completeness.key,
+        "curves": curves,
+        "matched": matched,
         "seconds": round(time.perf_counter() - started, 1),
     }
 
@@ -231,6 +289,33 @@ def _table(name: str, result: dict) -> str:
     return "\n".join(lines)
 
 
+def _tradeoff_table(name: str, tradeoff: dict) -> str:
+    """The curves, then the matched rows: pre-training's cloud, post-training's most
+    complete one at no worse accuracy, and whether it is as complete."""
+    keys = list(dict.fromkeys(["num_points", tradeoff["accuracy"], tradeoff["completeness"]]))
+
+    def cell(entry: dict | None) -> str:
+        if entry is None:
+            return "none as accurate"
+        return " / ".join(f"{entry[key]:.0f}" if key == "num_points" else f"{entry[key]:.3f}" for key in keys)
+
+    reference, candidate = SWEEP_MODELS
+    lines = [f"{name}: the trade-off ({' / '.join(keys)}; drop: share of each view's pixels the confidence test drops)"]
+    lines.append(f"  {'drop':6s}{reference:>28s}{candidate:>28s}")
+    for ref_entry, cand_entry in zip(*(tradeoff["curves"][model] for model in SWEEP_MODELS)):
+        lines.append(f"  {ref_entry['drop']:<6g}{cell(ref_entry):>28s}{cell(cand_entry):>28s}")
+    lines.append(f"  {candidate} at no worse {tradeoff['accuracy']} than {reference}'s cloud:")
+    for row in tradeoff["matched"]:
+        drop = row["reference"]["drop"]
+        found = row["candidate"]
+        at = "" if found is None else f" (drop {found['drop']:g})"
+        verdict = "as complete" if row["as_complete"] else "less complete"
+        lines.append(f"  {reference} drop {drop!s:5s} {cell(row['reference']):>26s}  ->  {cell(found)}{at}: {verdict}")
+    count = sum(row["as_complete"] for row in tradeoff["matched"])
+    lines.append(f"  as complete at no worse accuracy against {count} of {len(tradeoff['matched'])} of {reference}'s clouds")
+    return "\n".join(lines)
+
+
 def _parse(argv):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sets", default=",".join(SETS), help="comma-separated among " + ", ".join(SETS))
@@ -240,6 +325,7 @@ def _parse(argv):
     parser.add_argument("--size", default="{}x{}".format(*USER_DATA_MAX_SIZE), help="images fit into WIDTHxHEIGHT (default: %(default)s)")
     parser.add_argument("--workers", type=int, default=None, help="Ray Train workers (default: the demo's 2; 0: no Ray)")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="a pipeline config change (repeatable)")
+    parser.add_argument("--no-sweep", dest="sweep", action="store_false", help="skip the fusion trade-off (step 4)")
     args = parser.parse_args(argv)
     unknown = [s for s in args.sets.split(",") if s not in SETS]
     if unknown:

@@ -373,7 +373,7 @@ def _fuse_and_score(
         except UMVSError as exc:  # e.g. a poor model's few points all outside the observed volume
             result["unscored"] = str(exc)
     views = read_scan_views(test_root, scan)  # cameras (and masks) of every view
-    result["real"] = _real_scores(views, scan, maps, fused["points"])
+    result["real"] = mask_scores(views, scan, maps, fused["points"])
     shown = {f"{scan}: fused cloud, {fused['num_points']} points": (fused["points"], fused["colors"])}
     for caption, cloud in zip(ERROR_CLOUD_CAPTIONS, result["error_clouds"]):
         shown[caption.format(max_dist=dtu_config.max_dist)] = read_ply(cloud)
@@ -382,7 +382,7 @@ def _fuse_and_score(
     return result
 
 
-def _real_scores(views: dict, scan: str, maps: Path, points: np.ndarray) -> dict:
+def mask_scores(views: dict, scan: str, maps: Path, points: np.ndarray) -> dict:
     """The scores of a cloud that need no ground truth, where the scan has an object
     mask for every view (:func:`umvs.eval.real_scores.real_scores`, masks used for
     scoring only): ``hull_consistency``, ``hull_seen`` and ``mask_coverage`` (at the

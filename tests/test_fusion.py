@@ -24,9 +24,11 @@ from umvs.errors import ConfigError, DatasetFormatError, MissingFileError, UMVSE
 from umvs.eval.config import FusionConfig
 from umvs.eval.fusion import (
     FusionView,
+    fuse_confidence_sweep,
     fuse_scene,
     fuse_views,
     geometric_consistency,
+    sweep_config,
 )
 from umvs.eval.pointcloud import (
     DTUMetricConfig,
@@ -408,6 +410,40 @@ def test_max_confidence_drop_lowers_the_threshold_only_where_it_would_drop_more(
     argv = ["fuse", "--data", str(scene["root"] / "test"), "--predictions", str(low), "--scan", SCAN, "--ply", str(ply)]
     assert cli_main([*argv, "--confidence", "0.3", "--min-views", "3", "--max-drop", "0.6"]) == 0  # umvs fuse
     assert len(read_ply(ply)[0]) == result["num_points"]
+
+
+def test_a_confidence_sweep_gives_the_clouds_of_fusing_at_each_drop(scene, tmp_path):
+    """One fusion without the confidence test, subset per drop, is fusion at each drop:
+    the same points in the same order, each view's test dropping that share of its
+    pixels with depth (the lowest confidences; a depth error in one view makes the
+    geometric test matter)."""
+    out = tmp_path / "pred"
+    rng = np.random.default_rng(3)
+    for view, depth in enumerate(scene["depths"]):
+        small = depth[::2, ::2].copy()
+        if view == 1:
+            small[:, : small.shape[1] // 2] *= 1.05
+        write_depth_predictions(out, SCAN, view, small, rng.uniform(0.05, 0.95, small.shape).astype(np.float32))
+    base = FusionConfig(min_consistent_views=2, confidence_threshold=0.3, max_confidence_drop=0.6)
+    drops = (0.0, 0.25, 0.6)
+    swept = fuse_confidence_sweep(scene["root"] / "test", SCAN, out, base, drops)
+    assert set(swept) == set(drops)
+    for drop in drops:
+        fused = fuse_scene(scene["root"] / "test", SCAN, out, sweep_config(base, drop), write=False)
+        for key in ("points", "colors", "views", "pixels"):
+            np.testing.assert_array_equal(swept[drop][key], fused[key], err_msg=f"{key} at drop {drop}")
+        assert swept[drop]["num_points"] == fused["num_points"] > 0
+        for view, stats in fused["stats_per_view"].items():
+            assert stats["photometric"] == pytest.approx((1 - drop) * stats["valid"], abs=1), (drop, view)
+    assert swept[0.0]["num_points"] > swept[0.25]["num_points"] > swept[0.6]["num_points"]
+    assert sweep_config(base, 0.0).confidence_threshold == 0.0  # no test
+    with pytest.raises(UMVSError, match=r"in \[0, 1\), got 1.0"):
+        sweep_config(base, 1.0)
+    bare = tmp_path / "bare"
+    for view, depth in enumerate(scene["depths"]):
+        write_depth_predictions(bare, SCAN, view, depth[::2, ::2])
+    with pytest.raises(MissingFileError, match="confidence/00000000.pfm"):
+        fuse_confidence_sweep(scene["root"] / "test", SCAN, bare, base, drops)
 
 
 def test_min_texture_drops_what_a_flat_image_cannot_measure(scene, tmp_path):

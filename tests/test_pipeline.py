@@ -56,6 +56,35 @@ def test_a_local_training_beside_the_cluster_chain_and_the_chain_both_finish(req
         assert chain["finished_at"] > started_at and finished_at > chain["started_at"]
 
 
+def test_the_tradeoff_bench_scores_the_chains_models_at_each_drop(chain):
+    """bench/tradeoff.py on the finished chain: each model's clouds at each drop, scored
+    against the micro scenes' ground truth; the drop 0 cloud (no confidence test)
+    holds every point the others have, and post-training is matched against
+    pre-training at each of its clouds."""
+    done = subprocess.run(
+        [sys.executable, "bench/tradeoff.py", "--out", str(chain["root"]), "--preset", "micro", "--drops", "0,0.5"],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert done.returncode == 0, done.stderr[-4000:]
+    report = json.loads(done.stdout.splitlines()[-1])
+    assert set(report["curves"]) == {"pretrain", "posttrain", "supervised"} and set(report["matched"]) == {"posttrain", "supervised"}
+    for model, curve in report["curves"].items():
+        loose, strict = curve
+        assert (loose["drop"], strict["drop"]) == (0.0, 0.5)
+        assert loose["num_points"] > strict["num_points"] > 0, model  # the test drops half of each view's pixels
+        assert all(np.isfinite(entry[key]) for entry in curve for key in ("accuracy", "completeness", "overall")), model
+    rows = report["matched"]["posttrain"]
+    assert [row["reference"]["drop"] for row in rows] == [0.0, 0.5]
+    assert all(
+        row["as_complete"] is (row["candidate"] is not None and row["candidate"]["completeness"] <= row["reference"]["completeness"])
+        for row in rows
+    )
+    assert "posttrain at no worse accuracy than pretrain's cloud:" in done.stdout
+
+
 def test_demo_micro_runs_the_whole_chain_on_two_nodes(chain, cluster, ray_session, capsys):
     steps = chain["steps"]
     assert set(steps) == {"flow", "pretrain", "label", "posttrain", "supervised", "evaluate"}

@@ -65,6 +65,7 @@ from umvs.texture import local_contrast
 
 __all__ = [
     "FusionView",
+    "fuse_confidence_sweep",
     "fuse_scene",
     "fuse_views",
     "geometric_consistency",
@@ -227,6 +228,61 @@ def fuse_scene(
         result["ply_path"] = write_ply(target, result["points"], result["colors"])
         log.info("fusion %s: %d points written to %s", scan, len(result["points"]), target)
     return result
+
+
+#: The confidence threshold of :func:`sweep_config`: above any confidence a network
+#: gives (a softmax's mass), and under 1 as :class:`FusionConfig` requires, so that each
+#: view's threshold is the ``max_confidence_drop`` quantile of its confidences.
+SWEEP_THRESHOLD = float(np.nextafter(np.float32(1.0), np.float32(0.0)))
+
+
+def sweep_config(config: FusionConfig, drop: float) -> FusionConfig:
+    """``config`` with a confidence test that drops the share ``drop`` of each reference
+    view's pixels with depth, those of lowest confidence, whatever the confidences'
+    scale (0: no confidence test). A model fused at several drops gives its accuracy /
+    completeness trade-off, one point for each."""
+    if not 0.0 <= drop < 1.0:
+        raise UMVSError(f"fusion sweep: a drop is a share of a view's pixels in [0, 1), got {drop!r}")
+    if drop == 0.0:
+        return dataclasses.replace(config, confidence_threshold=0.0, max_confidence_drop=1.0)
+    return dataclasses.replace(config, confidence_threshold=SWEEP_THRESHOLD, max_confidence_drop=drop)
+
+
+def fuse_confidence_sweep(
+    test_root: str | os.PathLike, scan: str, predictions_root: str | os.PathLike, config: FusionConfig, drops
+) -> dict[float, dict[str, Any]]:
+    """:func:`fuse_scene` at :func:`sweep_config` ``(config, drop)`` for each of
+    ``drops``, from one fusion: neither the geometric test nor a point's averaged depth
+    depends on the reference pixel's confidence, so the cloud of each drop is the
+    subset of the cloud fused without the confidence test whose reference pixels pass
+    that drop's test (the same points, in the same order, as fusing at that drop).
+
+    Returns:
+        drop -> ``points (N, 3)``, ``colors (N, 3)``, ``views (N,)``, ``pixels (N, 2)``
+        and ``num_points``, as :func:`fuse_views` gives them. Nothing is written.
+
+    Raises:
+        MissingFileError: as :func:`fuse_scene`, a confidence map included.
+    """
+    drops = [float(drop) for drop in drops]
+    strictest = sweep_config(config, max(drops, default=0.0))
+    pair_path = TestLayout(test_root).pair_file(scan)
+    pairs = read_pairs(pair_path)
+    # made first, so that a missing confidence map fails before the fusion below
+    reader = _SceneReader(test_root, scan, predictions_root, strictest, pair_path, set(pairs))
+    loose = fuse_scene(test_root, scan, predictions_root, sweep_config(config, 0.0), write=False)
+    passes = {drop: np.zeros(loose["num_points"], dtype=bool) for drop in drops}
+    for ref in sorted(pairs):
+        at = np.flatnonzero(loose["views"] == ref)
+        if at.size == 0:
+            continue
+        view = reader.reference(ref)
+        valid = _valid_pixels(view, strictest)
+        u, v = loose["pixels"][at, 0], loose["pixels"][at, 1]
+        for drop in drops:
+            passes[drop][at] = _photometric_mask(view, sweep_config(config, drop), valid)[v, u]
+    keys = ("points", "colors", "views", "pixels")
+    return {drop: {**{key: loose[key][keep] for key in keys}, "num_points": int(keep.sum())} for drop, keep in passes.items()}
 
 
 def fuse_views(
@@ -421,7 +477,7 @@ def _filter_view(ref: FusionView | _StreamedView, sources: list, config: FusionC
         consistent = trip.consistent(config.max_reproj_error_px, config.max_rel_depth_diff)
         np.add(depth_sum, trip.depth_back, out=depth_sum, where=consistent)
         count += consistent
-    valid = (ref.depth > 0) & _object_mask(ref, config)
+    valid = _valid_pixels(ref, config)
     photometric = valid & _photometric_mask(ref, config, valid)
     if config.min_texture > 0:  # after the confidence cap, whose share is of every valid pixel
         photometric &= ref.contrast() > config.min_texture
@@ -430,6 +486,12 @@ def _filter_view(ref: FusionView | _StreamedView, sources: list, config: FusionC
     averaged = depth_sum / (count + 1).astype(np.float32)  # mean of the reference and consistent sources
     stats = {"valid": int(valid.sum()), "photometric": int(photometric.sum()), "geometric": int(geometric.sum()), "kept": int(kept.sum())}
     return kept, averaged, stats
+
+
+def _valid_pixels(view: FusionView | _StreamedView, config: FusionConfig) -> np.ndarray:
+    """The view's pixels with depth (inside its object mask with ``use_object_masks``):
+    what ``max_confidence_drop``'s share is of."""
+    return (view.depth > 0) & _object_mask(view, config)
 
 
 def _photometric_mask(view: FusionView | _StreamedView, config: FusionConfig, valid: np.ndarray) -> np.ndarray:
