@@ -31,10 +31,13 @@ stages:
     # ξ in squared depth-plane intervals: in squared millimetres (the paper's, for its
     # 2.65 mm planes) it kept σ < 1.1 mm of these 32 planes' ~17 mm on the real DTU
     # scan, which only the flat background met (2 % of the object's pixels, 20 % of the
-    # rest), and post-training learnt the background (bench/RESULTS.md, #14).
+    # rest), and post-training learnt the background (bench/RESULTS.md, #14). ξ = 0.84
+    # is the paper's filter in these units: its σ < 1.1 mm is 0.41 of its planes, and
+    # exp(-0.41²) = 0.84; 0.3 here (σ < 1.1 planes) kept 99.9 % of the synthetic pixels
+    # and cost the post-trained depth accuracy (bench/RESULTS.md, #14).
     loss:
       augment: {brightness: 0.0, contrast: 0.0, saturation: 0.0, gamma_range: [1.0, 1.0], noise_std: 0.0, mask_probability: 0.0}
-      self_training: {uncertainty_unit: interval}
+      self_training: {uncertainty_unit: interval, xi: 0.84}
   supervised:
     schedule: {epochs: 3, bn_recalibration_batches: 16}
 label:

@@ -131,7 +131,8 @@ class SelfTrainingConfig:
             units, as Eq. 10 gives it (the paper's; at DTU's 2.65 mm planes ξ = 0.3
             keeps σ < 1.1 mm, under half a plane). ``"interval"``: squared depth-plane
             intervals of the sample (``U / depth_interval²``), so that ξ = 0.3 keeps
-            σ < 1.1 planes whatever the depth units and the number of planes.
+            σ < 1.1 planes whatever the depth units and the number of planes; the
+            paper's ξ = 0.3 at its 2.65 mm planes (σ < 0.41 planes) is ξ = 0.84 here.
         min_texture: pseudo labels supervise only pixels where the clean reference
             image's local contrast (:func:`umvs.texture.local_contrast` at the label's
             resolution: luminance std in [0, 1] units) exceeds this. On a flat patch the
