@@ -439,6 +439,8 @@ def test_a_confidence_sweep_gives_the_clouds_of_fusing_at_each_drop(scene, tmp_p
     assert sweep_config(base, 0.0).confidence_threshold == 0.0  # no test
     with pytest.raises(UMVSError, match=r"in \[0, 1\), got 1.0"):
         sweep_config(base, 1.0)
+    with pytest.raises(UMVSError, match=r"got -0.1"):  # any drop of the list, before fusing
+        fuse_confidence_sweep(scene["root"] / "test", SCAN, out, base, (0.5, -0.1))
     bare = tmp_path / "bare"
     for view, depth in enumerate(scene["depths"]):
         write_depth_predictions(bare, SCAN, view, depth[::2, ::2])

@@ -21,6 +21,8 @@ points go to one binary PLY (``xyz float32, rgb uint8``, what DTU's evaluation r
 threshold would drop more than that share of the view's pixels with depth, the view's
 threshold is that quantile of its confidences instead. ``min_texture`` then drops the
 pixels whose reference image is flat around them (:mod:`umvs.texture`).
+:func:`fuse_confidence_sweep` gives a scan's clouds at several confidence tests at once
+(a model's accuracy / completeness trade-off, :mod:`umvs.eval.tradeoff`).
 
 Step 2 needs no matrix per pixel: with ``X`` the reference point in the reference
 camera, ``c`` the source camera's centre there and ``z_s`` the depth of ``X`` in the
@@ -69,6 +71,7 @@ __all__ = [
     "fuse_scene",
     "fuse_views",
     "geometric_consistency",
+    "sweep_config",
 ]
 
 log = logging.getLogger(__name__)
@@ -230,9 +233,10 @@ def fuse_scene(
     return result
 
 
-#: The confidence threshold of :func:`sweep_config`: above any confidence a network
-#: gives (a softmax's mass), and under 1 as :class:`FusionConfig` requires, so that each
-#: view's threshold is the ``max_confidence_drop`` quantile of its confidences.
+#: The confidence threshold of :func:`sweep_config`: the largest float32 under 1 (as
+#: :class:`FusionConfig` requires), so that each view's threshold is the
+#: ``max_confidence_drop`` quantile of its confidences; only a saturated confidence
+#: (a probability mass of exactly 1) passes it whatever the quantile.
 SWEEP_THRESHOLD = float(np.nextafter(np.float32(1.0), np.float32(0.0)))
 
 
@@ -264,14 +268,14 @@ def fuse_confidence_sweep(
     Raises:
         MissingFileError: as :func:`fuse_scene`, a confidence map included.
     """
-    drops = [float(drop) for drop in drops]
-    strictest = sweep_config(config, max(drops, default=0.0))
+    configs = {float(drop): sweep_config(config, float(drop)) for drop in drops}  # each drop checked first
+    strictest = sweep_config(config, max(configs, default=0.0))
     pair_path = TestLayout(test_root).pair_file(scan)
     pairs = read_pairs(pair_path)
     # made first, so that a missing confidence map fails before the fusion below
     reader = _SceneReader(test_root, scan, predictions_root, strictest, pair_path, set(pairs))
     loose = fuse_scene(test_root, scan, predictions_root, sweep_config(config, 0.0), write=False)
-    passes = {drop: np.zeros(loose["num_points"], dtype=bool) for drop in drops}
+    passes = {drop: np.zeros(loose["num_points"], dtype=bool) for drop in configs}
     for ref in sorted(pairs):
         at = np.flatnonzero(loose["views"] == ref)
         if at.size == 0:
@@ -279,8 +283,8 @@ def fuse_confidence_sweep(
         view = reader.reference(ref)
         valid = _valid_pixels(view, strictest)
         u, v = loose["pixels"][at, 0], loose["pixels"][at, 1]
-        for drop in drops:
-            passes[drop][at] = _photometric_mask(view, sweep_config(config, drop), valid)[v, u]
+        for drop, swept in configs.items():
+            passes[drop][at] = _photometric_mask(view, swept, valid)[v, u]
     keys = ("points", "colors", "views", "pixels")
     return {drop: {**{key: loose[key][keep] for key in keys}, "num_points": int(keep.sum())} for drop, keep in passes.items()}
 
