@@ -272,19 +272,23 @@ def fuse_confidence_sweep(
     strictest = sweep_config(config, max(configs, default=0.0))
     pair_path = TestLayout(test_root).pair_file(scan)
     pairs = read_pairs(pair_path)
-    # made first, so that a missing confidence map fails before the fusion below
-    reader = _SceneReader(test_root, scan, predictions_root, strictest, pair_path, set(pairs))
-    loose = fuse_scene(test_root, scan, predictions_root, sweep_config(config, 0.0), write=False)
-    passes = {drop: np.zeros(loose["num_points"], dtype=bool) for drop in configs}
-    for ref in sorted(pairs):
-        at = np.flatnonzero(loose["views"] == ref)
-        if at.size == 0:
-            continue
-        view = reader.reference(ref)
+    # needs every confidence map, so that a missing one fails before any view is fused
+    reader = _SceneReader(test_root, scan, predictions_root, strictest, pair_path, _needed_views(pairs, config.num_sources))
+    tests: dict[int, dict[float, np.ndarray]] = {}  # view -> drop -> its confidence test's (h, w) mask
+
+    def reference(view_id: int) -> _StreamedView:  # each view read once, for the fusion and the tests
+        view = reader.reference(view_id)
         valid = _valid_pixels(view, strictest)
+        tests[view_id] = {drop: _photometric_mask(view, swept, valid) for drop, swept in configs.items()}
+        return view
+
+    loose = _fuse(pairs, reference, reader.source, sweep_config(config, 0.0), scan)
+    passes = {drop: np.zeros(loose["num_points"], dtype=bool) for drop in configs}
+    for ref, masks in tests.items():
+        at = np.flatnonzero(loose["views"] == ref)
         u, v = loose["pixels"][at, 0], loose["pixels"][at, 1]
-        for drop, swept in configs.items():
-            passes[drop][at] = _photometric_mask(view, swept, valid)[v, u]
+        for drop, mask in masks.items():
+            passes[drop][at] = mask[v, u]
     keys = ("points", "colors", "views", "pixels")
     return {drop: {**{key: loose[key][keep] for key in keys}, "num_points": int(keep.sum())} for drop, keep in passes.items()}
 
