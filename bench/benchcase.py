@@ -45,3 +45,19 @@ def loadavg() -> float | None:
         return float(Path("/proc/loadavg").read_text().split()[0])
     except OSError:
         return None
+
+
+def matched_lines(rows: list[dict], reference: str, cell) -> list[str]:
+    """:func:`umvs.eval.tradeoff.match`'s rows as lines: each of ``reference``'s clouds,
+    the other model's most complete one at no worse accuracy (its drop) and the verdict,
+    then how many were matched; ``cell(entry)`` writes one cloud's scores (``None``:
+    the other model has no cloud that accurate)."""
+    lines = []
+    for row in rows:
+        found = row["candidate"]
+        at = "" if found is None else f" (drop {found['drop']:g})"
+        verdict = "as complete" if row["as_complete"] else "less complete"
+        lines.append(f"  {reference} drop {row['reference']['drop']!s:5s} {cell(row['reference'])}  ->  {cell(found)}{at}: {verdict}")
+    count = sum(row["as_complete"] for row in rows)
+    lines.append(f"  as complete at no worse accuracy against {count} of {len(rows)} of {reference}'s clouds")
+    return lines

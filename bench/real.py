@@ -63,7 +63,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 import numpy as np  # noqa: E402
-from benchcase import loadavg  # noqa: E402
+from benchcase import loadavg, matched_lines  # noqa: E402
 
 from jobs import pipeline as pipeline_job  # noqa: E402
 from jobs.common import data_paths, out_paths  # noqa: E402
@@ -305,14 +305,7 @@ def _tradeoff_table(name: str, tradeoff: dict) -> str:
     for ref_entry, cand_entry in zip(*(tradeoff["curves"][model] for model in SWEEP_MODELS)):
         lines.append(f"  {ref_entry['drop']:<6g}{cell(ref_entry):>28s}{cell(cand_entry):>28s}")
     lines.append(f"  {candidate} at no worse {tradeoff['accuracy']} than {reference}'s cloud:")
-    for row in tradeoff["matched"]:
-        drop = row["reference"]["drop"]
-        found = row["candidate"]
-        at = "" if found is None else f" (drop {found['drop']:g})"
-        verdict = "as complete" if row["as_complete"] else "less complete"
-        lines.append(f"  {reference} drop {drop!s:5s} {cell(row['reference']):>26s}  ->  {cell(found)}{at}: {verdict}")
-    count = sum(row["as_complete"] for row in tradeoff["matched"])
-    lines.append(f"  as complete at no worse accuracy against {count} of {len(tradeoff['matched'])} of {reference}'s clouds")
+    lines += matched_lines(tradeoff["matched"], reference, cell)
     return "\n".join(lines)
 
 

@@ -32,7 +32,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 import numpy as np  # noqa: E402
-from benchcase import loadavg  # noqa: E402
+from benchcase import loadavg, matched_lines  # noqa: E402
 
 from jobs.common import data_paths, out_paths  # noqa: E402
 from jobs.demo import DEMO_PRESETS, demo_pipeline  # noqa: E402
@@ -107,15 +107,7 @@ def _curve_table(model: str, entries: list[dict]) -> str:
 
 
 def _matched_table(reference: str, model: str, rows: list[dict]) -> str:
-    lines = [f"{model} at no worse accuracy than {reference}'s cloud:"]
-    for row in rows:
-        found = row["candidate"]
-        at = "" if found is None else f" (drop {found['drop']:g})"
-        verdict = "as complete" if row["as_complete"] else "less complete"
-        lines.append(f"  {reference} drop {row['reference']['drop']:<4g} {_cell(row['reference'])}  ->  {_cell(found)}{at}: {verdict}")
-    count = sum(row["as_complete"] for row in rows)
-    lines.append(f"  as complete at no worse accuracy against {count} of {len(rows)} of {reference}'s clouds")
-    return "\n".join(lines)
+    return "\n".join([f"{model} at no worse accuracy than {reference}'s cloud:", *matched_lines(rows, reference, _cell)])
 
 
 def _parse(argv):
