@@ -31,15 +31,14 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-import numpy as np  # noqa: E402
 from benchcase import loadavg, matched_lines  # noqa: E402
 
 from jobs.common import data_paths, out_paths  # noqa: E402
 from jobs.demo import DEMO_PRESETS, demo_pipeline  # noqa: E402
-from umvs.eval.fusion import fuse_confidence_sweep  # noqa: E402
-from umvs.eval.pointcloud import dtu_metrics  # noqa: E402
+from jobs.evaluate import pool_tradeoff, sweep_scores  # noqa: E402
+from umvs.eval.real_scores import read_scan_views  # noqa: E402
 from umvs.eval.tradeoff import Measure, match  # noqa: E402
-from umvs.io.layouts import TestLayout, scan_number  # noqa: E402
+from umvs.io.layouts import TestLayout  # noqa: E402
 
 #: Shares of each view's pixels with depth that the confidence test drops (0: no test).
 DROPS = (0.0, 0.2, 0.4, 0.5, 0.6, 0.7, 0.8)
@@ -70,26 +69,19 @@ def main(argv=None) -> None:
 
 
 def curve(pipeline, paths, model: str, drops) -> list[dict]:
-    """One model's clouds at each of ``drops``: points (summed), DTU accuracy,
-    completeness and overall (the mean over the test scans, mm)."""
+    """One model's clouds at each of ``drops``, scored as the evaluation job scores its
+    trade-off (:func:`jobs.evaluate.sweep_scores` per scan, then
+    :func:`jobs.evaluate.pool_tradeoff`): points (summed), DTU accuracy, completeness
+    and overall (the mean over the test scans, mm)."""
     predictions = Path(out_paths(pipeline).predictions(model))
     if not predictions.is_dir():
         raise SystemExit(f"no predictions of {model!r} in {predictions}: run `umvs demo` first, or pick --models among its stages")
-    per_drop: dict[float, list] = {drop: [] for drop in drops}
-    for scan in TestLayout(paths.test_root).scenes():
-        clouds = fuse_confidence_sweep(paths.test_root, scan, predictions, pipeline.evaluate.fusion, drops)
-        for drop, cloud in clouds.items():
-            name = f"{model} {scan} drop {drop:g}"
-            scores = dtu_metrics(cloud["points"], scan_number(scan), paths.eval_root, pipeline.evaluate.dtu, name=name)
-            per_drop[drop].append({"num_points": cloud["num_points"], **scores})
-    return [
-        {
-            "drop": drop,
-            "num_points": int(sum(entry["num_points"] for entry in entries)),
-            **{key: float(np.mean([entry[key] for entry in entries])) for key in ("accuracy", "completeness", "overall")},
-        }
-        for drop, entries in per_drop.items()
+    settings, root = pipeline.evaluate, paths.test_root
+    per_scan = [
+        sweep_scores(root, scan, predictions, settings.fusion, drops, paths.eval_root, settings.dtu, read_scan_views(root, scan))
+        for scan in TestLayout(root).scenes()
     ]
+    return pool_tradeoff(per_scan)
 
 
 def _cell(entry: dict | None) -> str:
@@ -101,7 +93,7 @@ def _cell(entry: dict | None) -> str:
 def _curve_table(model: str, entries: list[dict]) -> str:
     lines = [f"{model}: drop, points, accuracy / completeness / overall (mm)"]
     for entry in entries:
-        scores = " / ".join(f"{entry[key]:.3f}" for key in ("accuracy", "completeness", "overall"))
+        scores = " / ".join(f"{entry.get(key, float('nan')):.3f}" for key in ("accuracy", "completeness", "overall"))
         lines.append(f"  {entry['drop']:<5g}{entry['num_points']:>8d}  {scores}")
     return "\n".join(lines)
 

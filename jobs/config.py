@@ -123,6 +123,12 @@ class EvaluateSection:
         mc_samples: MC-Dropout samples for the uncertainty U scored by AUSE (0: skip).
         dtu: the DTU point-cloud metric (run where ``eval/`` files exist).
         scans: test scans to evaluate; ``None``: all.
+        tradeoff_drops: each model's clouds fused again with a confidence test that
+            drops this share of each view's pixels with depth, for each share
+            (:func:`umvs.eval.fusion.sweep_config`; 0: no confidence test), and scored
+            as the main cloud: its accuracy / completeness trade-off, logged as
+            ``tradeoff/<score>`` metrics at step ``round(100 × share)`` and drawn for
+            every model in one plot. Empty: none.
     """
 
     num_views: int = 5
@@ -130,6 +136,14 @@ class EvaluateSection:
     fusion: FusionConfig = field(default_factory=FusionConfig)
     dtu: DTUMetricConfig = field(default_factory=DTUMetricConfig)
     scans: tuple[str, ...] | None = None
+    tradeoff_drops: tuple[float, ...] = ()
+
+    def __post_init__(self):
+        bad = [drop for drop in self.tradeoff_drops if not 0.0 <= drop < 1.0]
+        if bad:
+            raise ConfigError("evaluate.tradeoff_drops", "shares of a view's pixels in [0, 1)", list(self.tradeoff_drops))
+        if len(set(self.tradeoff_drops)) != len(self.tradeoff_drops):
+            raise ConfigError("evaluate.tradeoff_drops", "each share once", list(self.tradeoff_drops))
 
 
 @dataclass(frozen=True)

@@ -19,6 +19,7 @@ import logging
 import sys
 import time
 from collections import defaultdict
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -35,11 +36,12 @@ from umvs.devices import worker_device
 from umvs.errors import UMVSError
 from umvs.eval.config import DTUMetricConfig, FusionConfig
 from umvs.eval.depth_metrics import depth_errors
-from umvs.eval.fusion import fuse_scene
-from umvs.eval.plots import depth_panel, plot_sparsification, save_png
+from umvs.eval.fusion import fuse_confidence_sweep, fuse_scene
+from umvs.eval.plots import depth_panel, plot_sparsification, plot_tradeoff, save_png
 from umvs.eval.pointcloud import dtu_metrics, error_cloud_paths
 from umvs.eval.preview import hints_from_cameras, write_preview
 from umvs.eval.real_scores import read_scan_views, real_scores
+from umvs.eval.tradeoff import Measure, match
 from umvs.eval.uncertainty import sparsification
 from umvs.io import storage
 from umvs.io.layouts import scan_number
@@ -91,8 +93,47 @@ def run(pipeline: PipelineConfig, models: dict[str, str], *, parent_run_id: str 
             with ending:  # the run ends once its results are logged
                 mine = [next(predicted) for _ in range(count)], [next(fused) for _ in range(count)]
                 results[evaluation.name] = _finish(pipeline, evaluation, *mine)
+    if any("tradeoff" in metrics for metrics in results.values()):
+        _compare_tradeoffs(pipeline, results, parent_run_id)
     record(pipeline, "evaluate", results)
     return results
+
+
+def _compare_tradeoffs(pipeline: PipelineConfig, results: dict, parent_run_id: str | None) -> None:
+    """Draw every model's trade-off in one plot (``<out>/figures/tradeoff.png``, logged
+    to each model's run and the pipeline's), and match each model after the first
+    against the first at equal accuracy (:func:`umvs.eval.tradeoff.match`): each gains
+    ``tradeoff_match`` (its verdict per reference cloud, and ``as_complete``: how many
+    of them it is as complete as) and the metric ``tradeoff/as_complete_share``."""
+    uri = tracking_uri(pipeline)
+    curves = {name: metrics["tradeoff"] for name, metrics in results.items() if "tradeoff" in metrics}
+    measures = tradeoff_measures(curves)
+    folder = out_paths(pipeline).figures()
+    with storage.staged(folder) as local:
+        plot = plot_tradeoff(curves, local / TRADEOFF_PLOT, *(measures or (None, None)), title=f"Fusion's trade-off, {pipeline.name}")
+        published = str(storage.rebase(plot, local, folder))
+        for name in curves:
+            MLflowTracker(uri, results[name]["run_id"]).log_artifact(plot, "plots")
+            results[name]["figures"]["tradeoff"] = published
+        if parent_run_id:
+            MLflowTracker(uri, parent_run_id).log_artifact(plot, "plots")
+    if measures is None:
+        return
+    scored = {name: [row for row in curve if all(measure.key in row for measure in measures)] for name, curve in curves.items()}
+    reference, *others = scored
+    for name in others:
+        rows = match(scored[reference], scored[name], *measures)
+        if not rows:
+            continue
+        count = sum(row["as_complete"] for row in rows)
+        results[name]["tradeoff_match"] = {"reference": reference, "as_complete": count, "of": len(rows), "rows": rows}
+        MLflowTracker(uri, results[name]["run_id"]).log_metrics({"tradeoff/as_complete_share": count / len(rows)}, step=0)
+        drops = ", ".join(f"{row['reference']['drop']:g}" for row in rows)
+        print(
+            f"[evaluate] {name} is as complete at no worse {measures[0].key} as {count} of {reference}'s {len(rows)} clouds"
+            f" (confidence drops {drops})",
+            flush=True,
+        )
 
 
 @dataclass
@@ -171,6 +212,8 @@ def _finish(pipeline: PipelineConfig, evaluation: _Evaluation, per_scan: list[di
     metrics = summarise_depth(scored)
     clouds = _log_fused(evaluation.scans, fused, tracker)
     metrics.update(clouds["metrics"])
+    if clouds["tradeoff"]:
+        metrics["tradeoff"] = clouds["tradeoff"]
     with storage.staged(figures) as local:  # published under a URI figures when the block ends
         for scan_result in per_scan:
             if scan_result["panel"] is not None:
@@ -290,6 +333,7 @@ def _fuse_calls(pipeline: PipelineConfig, evaluation: _Evaluation) -> list[dict]
             "eval_root": None if paths.eval_root is None else str(paths.eval_root),
             "dtu": to_dict(pipeline.evaluate.dtu),
             "figures": str(evaluation.figures),
+            "drops": list(pipeline.evaluate.tradeoff_drops),
         }
         for scan in evaluation.scans
     ]
@@ -297,8 +341,10 @@ def _fuse_calls(pipeline: PipelineConfig, evaluation: _Evaluation) -> list[dict]
 
 def _log_fused(scans: list[str], fused: list[dict], tracker) -> dict:
     """Log one model's fused clouds, error clouds and previews (:func:`fuse_scan`'s
-    results, in ``scans``' order); returns ``metrics`` (pooled over the scans),
-    ``previews`` (scan -> PNG) and ``error_clouds`` (scan -> its two PLYs)."""
+    results, in ``scans``' order) and its trade-off (``tradeoff/<score>`` at step
+    ``round(100 × drop)``, and ``tradeoff.json``); returns ``metrics`` (pooled over the
+    scans), ``previews`` (scan -> PNG), ``error_clouds`` (scan -> its two PLYs) and
+    ``tradeoff`` (:func:`pool_tradeoff`)."""
     per_scan = defaultdict(list)
     previews, error_clouds = {}, {}
     for scan, result in zip(scans, fused):
@@ -318,22 +364,31 @@ def _log_fused(scans: list[str], fused: list[dict], tracker) -> dict:
         for key, value in {**result["scores"], **result["real"]}.items():
             per_scan[key].append(value)
     metrics = {"cloud/num_points": float(np.sum(per_scan["points"])), "cloud/unscored_scans": float(len(per_scan["unscored_scans"]))}
-    for key in ("accuracy", "completeness", "overall", *REAL_SCORES):
+    for key in (*DTU_SCORES, *REAL_SCORES):
         if per_scan[key]:
             metrics[f"cloud/{key}"] = float(np.nanmean(per_scan[key]))
-    return {"metrics": metrics, "previews": previews, "error_clouds": error_clouds}
+    tradeoff = pool_tradeoff([result["tradeoff"] for result in fused if result["tradeoff"]])
+    for entry in tradeoff:
+        scores = {f"tradeoff/{key}": float(value) for key, value in entry.items() if key != "drop"}
+        tracker.log_metrics(scores, step=round(100 * entry["drop"]))
+    if tradeoff:
+        tracker.log_dict({"curve": tradeoff}, "tradeoff.json")
+    return {"metrics": metrics, "previews": previews, "error_clouds": error_clouds, "tradeoff": tradeoff}
 
 
-def fuse_scan(test_root: str, scan: str, predictions: str, fusion: dict, eval_root: str | None, dtu: dict, figures: str) -> dict:
+def fuse_scan(
+    test_root: str, scan: str, predictions: str, fusion: dict, eval_root: str | None, dtu: dict, figures: str, drops: Sequence[float] = ()
+) -> dict:
     """One task: fuse one scan's predictions into its PLY, then DTU's accuracy /
     completeness / overall and error clouds where ``eval_root`` has the scan's files,
-    then the preview PNG of the cloud (and its error clouds) in ``figures``. Where
+    then the preview PNG of the cloud (and its error clouds) in ``figures``; and the
+    clouds at each of ``drops``, scored (``tradeoff``: :func:`sweep_scores`). Where
     ``predictions`` and ``figures`` are URIs, the scan's maps are read from a local
     copy and what it writes is uploaded when it is done; the paths it returns are the
     published ones."""
     started = time.perf_counter()
     with storage.local_folder(predictions, scan) as maps, storage.staged(predictions) as clouds, storage.staged(figures) as pictures:
-        result = _fuse_and_score(test_root, scan, maps, clouds, from_dict(FusionConfig, fusion), eval_root, dtu, pictures)
+        result = _fuse_and_score(test_root, scan, maps, clouds, from_dict(FusionConfig, fusion), eval_root, dtu, pictures, drops)
     ply, preview = result["ply_path"], result["preview"]
     result["ply_path"] = None if ply is None else str(storage.rebase(ply, clouds, predictions))
     result["preview"] = None if preview is None else str(storage.rebase(preview, pictures, figures))
@@ -343,12 +398,22 @@ def fuse_scan(test_root: str, scan: str, predictions: str, fusion: dict, eval_ro
 
 
 def _fuse_and_score(
-    test_root: str, scan: str, maps: Path, clouds: Path, fusion: FusionConfig, eval_root: str | None, dtu: dict, figures: Path
+    test_root: str,
+    scan: str,
+    maps: Path,
+    clouds: Path,
+    fusion: FusionConfig,
+    eval_root: str | None,
+    dtu: dict,
+    figures: Path,
+    drops: Sequence[float],
 ) -> dict:
     """:func:`fuse_scan` on local folders: the predictions read from ``maps``, the PLY
     written to ``clouds``, the error clouds and the preview to ``figures``."""
     ply_path = PredictionLayout(clouds).point_cloud(scan)
     fused = fuse_scene(Path(test_root), scan, maps, fusion, ply_path=ply_path)
+    dtu_config = from_dict(DTUMetricConfig, dtu)
+    views = read_scan_views(test_root, scan)  # cameras (and masks) of every view
     result = {
         "num_points": fused["num_points"],
         "ply_path": None if fused["ply_path"] is None else str(fused["ply_path"]),
@@ -357,22 +422,21 @@ def _fuse_and_score(
         "preview": None,
         "error_clouds": [],
         "real": {},
+        "tradeoff": sweep_scores(test_root, scan, maps, fusion, drops, eval_root, dtu_config, views) if drops else [],
         "placement": placement("cpu"),  # fusion, scoring and previews: numpy and open3d on the CPU
     }
     if not fused["num_points"]:
         return result
-    dtu_config = from_dict(DTUMetricConfig, dtu)
     if eval_root is not None:
         errors_dir = figures / "error_clouds"
         try:
             scores = dtu_metrics(
                 fused["points"], scan_number(scan), Path(eval_root), dtu_config, name=str(fused["ply_path"]), error_clouds=errors_dir
             )
-            result["scores"] = {key: scores[key] for key in ("accuracy", "completeness", "overall")}
+            result["scores"] = {key: scores[key] for key in DTU_SCORES}
             result["error_clouds"] = [str(path) for path in error_cloud_paths(errors_dir, scan_number(scan))]
         except UMVSError as exc:  # e.g. a poor model's few points all outside the observed volume
             result["unscored"] = str(exc)
-    views = read_scan_views(test_root, scan)  # cameras (and masks) of every view
     result["real"] = mask_scores(views, scan, maps, fused["points"])
     shown = {f"{scan}: fused cloud, {fused['num_points']} points": (fused["points"], fused["colors"])}
     for caption, cloud in zip(ERROR_CLOUD_CAPTIONS, result["error_clouds"]):
@@ -380,6 +444,63 @@ def _fuse_and_score(
     hints = hints_from_cameras(views["world_to_cam"], fused["points"])
     result["preview"] = str(write_preview(figures / "previews" / f"{scan}.png", shown, **hints))
     return result
+
+
+def sweep_scores(
+    test_root: str | Path,
+    scan: str,
+    maps: Path,
+    fusion: FusionConfig,
+    drops: Sequence[float],
+    eval_root: str | Path | None,
+    dtu: DTUMetricConfig,
+    views: dict,
+) -> list[dict]:
+    """One scan's clouds at each of ``drops`` (:func:`umvs.eval.fusion.fuse_confidence_sweep`:
+    ``fusion`` with a confidence test that drops that share of each view's pixels with
+    depth), each scored as the main cloud: ``drop``, ``num_points``, DTU's ``accuracy``,
+    ``completeness`` and ``overall`` (mm) where ``eval_root`` has the scan's files and
+    the cloud can be scored, and :func:`mask_scores` where the scan has object masks.
+    Nothing is written."""
+    rows = []
+    for drop, cloud in fuse_confidence_sweep(test_root, scan, maps, fusion, drops).items():
+        row: dict = {"drop": drop, "num_points": cloud["num_points"]}
+        if cloud["num_points"]:
+            if eval_root is not None:
+                name = f"{scan} fused at confidence drop {drop:g}"
+                with contextlib.suppress(UMVSError):  # too few points in the observed volume: a drop without DTU scores
+                    scores = dtu_metrics(cloud["points"], scan_number(scan), Path(eval_root), dtu, name=name)
+                    row.update({key: scores[key] for key in DTU_SCORES})
+            row.update(mask_scores(views, scan, maps, cloud["points"]))
+        rows.append(row)
+    return rows
+
+
+def pool_tradeoff(per_scan: Sequence[Sequence[dict]]) -> list[dict]:
+    """The trade-off over the scans (:func:`sweep_scores` of each, at the same drops):
+    per drop, ``num_points`` summed and every other score the mean over the scans that
+    have it, as the main cloud's metrics are pooled; ``[]`` without scans."""
+    if not per_scan:
+        return []
+    pooled = []
+    for rows in zip(*per_scan):
+        entry: dict = {"drop": rows[0]["drop"], "num_points": int(sum(row["num_points"] for row in rows))}
+        for key in (*DTU_SCORES, *REAL_SCORES):
+            values = [row[key] for row in rows if key in row]
+            if values:
+                entry[key] = float(np.mean(values))
+        pooled.append(entry)
+    return pooled
+
+
+def tradeoff_measures(curves: Mapping[str, Sequence[dict]]) -> tuple[Measure, Measure] | None:
+    """The accuracy and completeness the curves are compared by: DTU's (mm, lower is
+    better) where every model has them at some drop, else visual-hull consistency and
+    mask coverage where the scans have masks; ``None`` (point counts only) otherwise."""
+    for accuracy, completeness in TRADEOFF_MEASURES:
+        if all(any(accuracy.key in row and completeness.key in row for row in curve) for curve in curves.values()):
+            return accuracy, completeness
+    return None
 
 
 def mask_scores(views: dict, scan: str, maps: Path, points: np.ndarray) -> dict:
@@ -400,6 +521,16 @@ def mask_scores(views: dict, scan: str, maps: Path, points: np.ndarray) -> dict:
 
 #: The scores of :func:`_real_scores`, logged as ``cloud/<name>`` (the mean over scans).
 REAL_SCORES = ("hull_consistency", "hull_seen", "mask_coverage")
+#: The trade-off plot's file name in ``<out>/figures/``.
+TRADEOFF_PLOT = "tradeoff.png"
+#: DTU's point-cloud scores (mm), logged as ``cloud/<name>`` (the mean over scans).
+DTU_SCORES = ("accuracy", "completeness", "overall")
+#: The (accuracy, completeness) pairs a trade-off is compared by, in order of preference
+#: (:func:`tradeoff_measures`): DTU's distances against ground truth, then the masks' shares.
+TRADEOFF_MEASURES = (
+    (Measure("accuracy", higher_is_better=False), Measure("completeness", higher_is_better=False)),
+    (Measure("hull_consistency"), Measure("mask_coverage")),
+)
 
 #: Captions of the error clouds' rows in a preview, in :func:`error_cloud_paths`' order.
 ERROR_CLOUD_CAPTIONS = (

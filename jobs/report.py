@@ -3,7 +3,8 @@
 It holds the final table (as the pipeline prints it) and every scalar each model was
 scored with, the loss curves of every training stage (from their MLflow runs), and per
 evaluated model the depth / uncertainty panel, the previews of its fused clouds and the
-sparsification plot (:mod:`jobs.evaluate` writes them under ``<out>/figures/``). Images
+sparsification plot, and fusion's trade-off of every model where the evaluation swept
+confidence drops (:mod:`jobs.evaluate` writes them under ``<out>/figures/``). Images
 are embedded as data URIs, so the file can be moved, mailed or opened from MLflow's
 artifact view, where it is logged too (in the pipeline's run); the error-cloud PLYs are
 linked relative to the report.
@@ -110,6 +111,7 @@ def build_report(
         if loss_plot is not None
         else "<p>No training stage logged a loss.</p>",
     ]
+    parts.append(_tradeoff_section(evaluation, labels))
     for name, metrics in evaluation.items():
         parts.append(_model_section(name, labels.get(name, name), metrics, root))
     return _PAGE.format(title=_text(title), style=_STYLE, body="\n".join(parts), script=_SCRIPT)
@@ -157,6 +159,25 @@ def _metrics_table(evaluation: Mapping[str, Mapping], labels: Mapping[str, str])
         cells = "".join(f"<td>{_number(metrics.get(key))}</td>" for key in keys)
         rows.append(f"<tr><th>{_text(labels.get(name, name))}</th>{cells}</tr>")
     return f'<div class="wide"><table id="metrics"><thead>{head}</thead><tbody>{"".join(rows)}</tbody></table></div>'
+
+
+def _tradeoff_section(evaluation: Mapping[str, Mapping], labels: Mapping[str, str]) -> str:
+    """Fusion's trade-off (:func:`jobs.evaluate._compare_tradeoffs`): the plot of every
+    model's clouds at each confidence drop, and each later model's verdict against the
+    first; empty where the evaluation swept no drops."""
+    plot = next((m["figures"]["tradeoff"] for m in evaluation.values() if (m.get("figures") or {}).get("tradeoff")), None)
+    if plot is None:
+        return ""
+    parts = ["<h2>Fusion's trade-off</h2>", _image(plot, "every model's clouds at each confidence drop", "tradeoff")]
+    for name, metrics in evaluation.items():
+        found = metrics.get("tradeoff_match")
+        if found:
+            reference = labels.get(found["reference"], found["reference"])
+            parts.append(
+                f"<p>{_text(labels.get(name, name))}: as complete at no worse accuracy as {found['as_complete']} of"
+                f" {found['of']} of {_text(reference)}'s clouds.</p>"
+            )
+    return "\n".join(parts)
 
 
 def _model_section(name: str, label: str, metrics: Mapping, root: Path | str) -> str:

@@ -177,3 +177,15 @@ def test_every_stage_of_every_recipe_retries_failed_workers():
         configs = load_pipeline_config(name).stage_configs()
         assert {stage: configs[stage].runtime.max_failures for stage in STAGES} == dict.fromkeys(STAGES, retries), name
     assert {name: preset(name).runtime.max_failures for name in _PRESETS} == {"tiny_cpu": 1, "mvsnet_dtu": 3, "casmvsnet_dtu": 3}
+
+
+def test_the_tradeoff_drops_are_shares_each_given_once():
+    from jobs.config import load_pipeline_config, parse_settings
+
+    pipeline = load_pipeline_config("micro")
+    assert pipeline.evaluate.tradeoff_drops == (0.0, 0.5)
+    assert config.replace(pipeline, **parse_settings(["evaluate.tradeoff_drops=[]"])).evaluate.tradeoff_drops == ()
+    for value, expected in (("[0.2, 1]", r"shares of a view's pixels in \[0, 1\)"), ("[0.2, 0.2]", "each share once")):
+        with pytest.raises(ConfigError, match=expected) as info:
+            config.replace(pipeline, **parse_settings([f"evaluate.tradeoff_drops={value}"]))
+        assert info.value.field == "evaluate.tradeoff_drops"

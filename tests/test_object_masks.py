@@ -178,3 +178,38 @@ def test_evaluation_scores_each_cloud_by_the_masks_of_the_layout_and_the_table_s
 
     layout.object_mask("s", 1).unlink()  # a view without its mask: no mask scores
     assert fuse_scan(*args)["real"] == {}
+
+
+def test_the_evaluations_tradeoff_scores_each_drops_cloud_as_the_main_one(two_view_scene, tmp_path):
+    """``fuse_scan``'s trade-off: at drop 0 the main cloud's count and mask scores (the
+    main fusion has no confidence test either). The confidence grows with the column,
+    so drop 0.5 keeps each view's right half: half the points, and those of view 0 lie
+    outside its mask (its left half). Pooled over scans the counts add up and the
+    scores are means; the masks' scores are what the curves are compared by."""
+    from jobs.evaluate import _log_fused, fuse_scan, pool_tradeoff, tradeoff_measures
+    from umvs.config import to_dict
+    from umvs.eval.config import DTUMetricConfig
+    from umvs.train.tracking import NullTracker
+
+    layout, predictions = two_view_scene
+    ramp = np.broadcast_to((np.arange(SIZE[1], dtype=np.float32) + 1) / (SIZE[1] + 1), SIZE).copy()
+    for view in range(2):
+        write_depth_predictions(predictions, "s", view, _depth(), ramp)
+    fusion = to_dict(FusionConfig(min_consistent_views=1, confidence_threshold=0.0))
+    args = (str(layout.root), "s", str(predictions), fusion, None, to_dict(DTUMetricConfig()), str(tmp_path / "figures"))
+    result = fuse_scan(*args, drops=[0.0, 0.5])
+    loose, strict = result["tradeoff"]
+    assert loose == {"drop": 0.0, "num_points": result["num_points"], **result["real"]}
+    assert (strict["drop"], strict["num_points"]) == (0.5, result["num_points"] // 2)
+    assert set(strict) == {"drop", "num_points", "hull_consistency", "hull_seen", "mask_coverage"}
+    assert strict["hull_consistency"] < loose["hull_consistency"]
+    assert fuse_scan(*args)["tradeoff"] == []
+
+    pooled = pool_tradeoff([result["tradeoff"], [{"drop": 0.0, "num_points": 10, "hull_consistency": 1.0}, {"drop": 0.5, "num_points": 0}]])
+    assert [entry["num_points"] for entry in pooled] == [result["num_points"] + 10, result["num_points"] // 2]
+    assert pooled[0]["hull_consistency"] == pytest.approx((loose["hull_consistency"] + 1.0) / 2)
+    assert pooled[1]["hull_consistency"] == strict["hull_consistency"]  # the empty cloud has no score to average
+    logged = _log_fused(["s"], [result], NullTracker())
+    assert logged["tradeoff"] == pool_tradeoff([result["tradeoff"]])
+    assert [m.key for m in tradeoff_measures({"pretrain": logged["tradeoff"]})] == ["hull_consistency", "mask_coverage"]
+    assert tradeoff_measures({"pretrain": logged["tradeoff"], "posttrain": [{"drop": 0.0, "num_points": 5}]}) is None

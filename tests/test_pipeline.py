@@ -122,6 +122,24 @@ def test_demo_micro_runs_the_whole_chain_on_two_nodes(chain, cluster, ray_sessio
     assert {"flow", "pretrain", "posttrain", "supervised", "evaluate"} <= stages
     posttrain = next(run for run in children if run.data.tags.get("umvs.stage") == "posttrain")
     assert posttrain.data.tags["umvs.pretrain_run"] == steps["pretrain"]["run_id"]
+
+    # fusion's trade-off (micro.yaml: drops 0 and 0.5): each model's curve in its run,
+    # scored as its main cloud (no confidence test there, as at drop 0), the plot of
+    # all three in every evaluation run and the pipeline's, each later model matched
+    for name in ("pretrain", "posttrain", "supervised"):
+        metrics = chain["evaluation"][name]
+        loose, strict = metrics["tradeoff"]
+        assert (loose["drop"], strict["drop"]) == (0.0, 0.5) and loose["num_points"] == metrics["cloud/num_points"]
+        assert loose["accuracy"] == pytest.approx(metrics["cloud/accuracy"]) and 0 < strict["num_points"] < loose["num_points"]
+        history = client.get_metric_history(metrics["run_id"], "tradeoff/num_points")
+        assert sorted((m.step, m.value) for m in history) == [(0, loose["num_points"]), (50, strict["num_points"])]
+        assert "plots/tradeoff.png" in [a.path for a in client.list_artifacts(metrics["run_id"], "plots")]
+    assert "plots/tradeoff.png" in [a.path for a in client.list_artifacts(chain["parent_run_id"], "plots")]
+    found = chain["evaluation"]["posttrain"]["tradeoff_match"]
+    assert found["reference"] == "pretrain" and found["of"] == 2 and 0 <= found["as_complete"] <= 2
+    share = client.get_run(chain["evaluation"]["posttrain"]["run_id"]).data.metrics["tradeoff/as_complete_share"]
+    assert share == found["as_complete"] / 2
+    assert f"[evaluate] posttrain is as complete at no worse accuracy as {found['as_complete']} of pretrain's 2 clouds" in chain["printed"]
     assert posttrain.data.tags["umvs.label_run"] == steps["label"]["run_id"]
 
     again = demo.run(chain["root"], preset="micro")

@@ -21,8 +21,10 @@ from umvs.eval.plots import (
     error_map,
     plot_loss_curves,
     plot_sparsification,
+    plot_tradeoff,
     save_png,
 )
+from umvs.eval.tradeoff import Measure
 from umvs.eval.uncertainty import sparsification
 from umvs.io.images import read_image
 
@@ -107,6 +109,23 @@ def test_plot_loss_curves_draws_one_axes_per_stage(tmp_path):
         plot_loss_curves(curves, tmp_path / "loss.jpg")
     with pytest.raises(UMVSError):
         plot_loss_curves({}, tmp_path / "empty.png")
+
+
+def test_plot_tradeoff_draws_each_models_curve_and_falls_back_to_points_per_drop(tmp_path):
+    curves = {
+        "pretrain": [{"drop": 0.0, "num_points": 900, "accuracy": 1.6, "completeness": 5.7}, {"drop": 0.5, "num_points": 400}],
+        "posttrain": [{"drop": 0.0, "num_points": 950, "accuracy": 1.7, "completeness": 5.4}],
+    }
+    dtu = Measure("accuracy", higher_is_better=False), Measure("completeness", higher_is_better=False)
+    image = read_image(plot_tradeoff(curves, tmp_path / "tradeoff.png", *dtu, title="demo"))
+    assert image.shape == (int(PLOT_SIZE_IN[1] * PLOT_DPI), int(PLOT_SIZE_IN[0] * PLOT_DPI), 3) and image.std() > 0.05
+    counts = read_image(plot_tradeoff(curves, tmp_path / "points.png", None, None))
+    assert counts.shape == image.shape and not np.array_equal(counts, image)
+    assert not [p for p in tmp_path.rglob("*") if ".tmp" in p.name]
+    with pytest.raises(UMVSError, match="png"):
+        plot_tradeoff(curves, tmp_path / "tradeoff.jpg", *dtu)
+    with pytest.raises(UMVSError, match="at least one"):
+        plot_tradeoff({}, tmp_path / "empty.png", *dtu)
 
 
 def test_save_png_round_trip(tmp_path):

@@ -108,6 +108,7 @@ def test_the_report_holds_the_table_every_metric_and_the_figures_inline(tmp_path
         assert image["src"].startswith("data:image/png;base64,")
         assert base64.b64decode(image["src"].split(",", 1)[1]).startswith(b"\x89PNG")
     text = "".join(page.ids.values())
+    assert "tradeoff" not in page.ids and "trade-off" not in _build(tmp_path, evaluation)  # no drops swept: no section
     assert "model-posttrain" in page.ids and "AUSE 0.125" in text and "gone.png is missing" in text
     built = _build(tmp_path, evaluation)
     assert 'href="figures/posttrain/error_clouds/vis_001_d2s.ply"' in built
@@ -143,6 +144,18 @@ def test_the_report_of_a_pipeline_record_has_its_loss_curves_and_is_logged(tmp_p
     assert "pipeline.json" in capsys.readouterr().err
 
 
+def test_the_report_shows_the_tradeoff_plot_once_and_each_verdict(tmp_path):
+    evaluation = _evaluation(tmp_path)
+    plot = _png(tmp_path / "figures" / "tradeoff.png", 30)
+    for metrics in evaluation.values():
+        metrics["figures"]["tradeoff"] = plot
+    evaluation["posttrain"]["tradeoff_match"] = {"reference": "pretrain", "as_complete": 3, "of": 5, "rows": []}
+    built = _build(tmp_path, evaluation)
+    page = _Page(built)
+    assert [image.get("id") for image in page.images].count("tradeoff") == 1 and len(page.images) == 7
+    assert f"{EVALUATED['posttrain']}: as complete at no worse accuracy as 3 of 5 of {EVALUATED['pretrain']}" in html.unescape(built)
+
+
 def test_the_report_renders_in_a_headless_browser(tmp_path):
     evaluation = _evaluation(tmp_path)
     path = tmp_path / "report.html"
@@ -165,7 +178,11 @@ def test_the_chains_report(chain, tmp_path):
     assert page.ids["final-table"].strip() == final_table(recorded).strip()
     client = MlflowClient(recorded["tracking_uri"])
     assert "report.html" in [a.path for a in client.list_artifacts(recorded["parent_run_id"])]
-    expected_images = 1  # the loss curves
+    expected_images = 2  # the loss curves, the trade-off (micro.yaml's evaluate.tradeoff_drops)
+    assert Path(recorded["evaluation"]["posttrain"]["figures"]["tradeoff"]).is_file()
+    assert any(image.get("id") == "tradeoff" for image in page.images)
+    found = recorded["evaluation"]["posttrain"]["tradeoff_match"]
+    assert f"as complete at no worse accuracy as {found['as_complete']} of 2 of " in path.read_text(encoding="utf-8")
     for name in EVALUATED:
         figures = recorded["evaluation"][name]["figures"]
         assert Path(figures["sparsification"]).is_file() and figures["previews"] and figures["error_clouds"], figures

@@ -34,3 +34,4 @@ evaluate:
   num_views: 3
   mc_samples: 4
   fusion: {min_consistent_views: 1, confidence_threshold: 0.0}
+  tradeoff_drops: [0.0, 0.5]

@@ -52,3 +52,8 @@ evaluate:
   # 0.01, ~2.5 grey levels): a depth on the Middlebury rings' black backdrop is the
   # network's extrapolation, a floater in the cloud (bench/RESULTS.md, #14).
   fusion: {min_consistent_views: 2, confidence_threshold: 0.3, max_confidence_drop: 0.6, min_texture: 0.01}
+  # Each model's clouds again at confidence tests that drop these shares of a view's
+  # pixels: one setting puts two models whose confidences rank pixels differently at
+  # different points of their trade-offs, so the report and MLflow compare them along
+  # it too (bench/RESULTS.md, #14).
+  tradeoff_drops: [0.0, 0.2, 0.4, 0.6, 0.8]

@@ -1,5 +1,5 @@
 """PNG renderings for reports: colour-mapped depth, error and uncertainty maps, a
-side-by-side panel per view, the sparsification plot and loss curves.
+side-by-side panel per view, the sparsification plot, fusion's trade-off and loss curves.
 
 Images are ``uint8 (H, W, 3)`` RGB arrays; files are written atomically. Plots use
 matplotlib's Agg canvas directly: no pyplot, so no global backend is switched.
@@ -26,6 +26,7 @@ from matplotlib.figure import Figure
 
 from umvs.errors import ShapeError, UMVSError
 from umvs.eval.depth_metrics import _as_array
+from umvs.eval.tradeoff import Measure
 from umvs.io.atomic import atomic_path
 from umvs.io.images import write_image
 
@@ -38,6 +39,7 @@ __all__ = [
     "error_map",
     "plot_loss_curves",
     "plot_sparsification",
+    "plot_tradeoff",
     "save_png",
 ]
 
@@ -58,6 +60,15 @@ PANEL_GAP_PX = 2
 #: Size (inches) and resolution of the sparsification plot.
 PLOT_SIZE_IN = (5.0, 4.0)
 PLOT_DPI = 120
+
+#: Axis labels of the scores a trade-off plot can show.
+SCORE_LABELS = {
+    "accuracy": "DTU accuracy (mm)",
+    "completeness": "DTU completeness (mm)",
+    "hull_consistency": "visual-hull consistency",
+    "mask_coverage": "mask coverage",
+    "num_points": "points",
+}
 
 #: Size (inches) of one stage's axes in the loss-curve plot.
 LOSS_AXES_IN = (3.2, 2.6)
@@ -208,6 +219,64 @@ def plot_sparsification(
     figure.tight_layout()
     if Path(path).suffix.lower() != ".png":
         raise UMVSError(f"{path}: expected a .png file name")
+    with atomic_path(path) as tmp:
+        figure.savefig(tmp, format="png")
+    return Path(path)
+
+
+def plot_tradeoff(
+    curves: Mapping[str, Any],
+    path: str | os.PathLike,
+    accuracy: Measure | None,
+    completeness: Measure | None,
+    title: str | None = None,
+) -> Path:
+    """Plot each model's clouds at several fusion settings as one line, completeness
+    across and accuracy up, both axes turned so that up and right are better (DTU's
+    distances run downwards), each point labelled with its confidence drop, as a PNG.
+
+    Args:
+        curves: ``model -> [{"drop": share, <score>: value, ...}, ...]``
+            (:func:`jobs.evaluate.pool_tradeoff`); a point without both scores is left out.
+        accuracy, completeness: the scores drawn; ``None`` (no score of accuracy, e.g.
+            no ground truth and no masks): the point count against the drop instead.
+    """
+    if not curves:
+        raise UMVSError("plot_tradeoff: expected at least one model's curve")
+    if Path(path).suffix.lower() != ".png":
+        raise UMVSError(f"{path}: expected a .png file name")
+    figure = Figure(figsize=PLOT_SIZE_IN, dpi=PLOT_DPI)
+    FigureCanvasAgg(figure)
+    axes = figure.add_subplot()
+    colors = matplotlib.colormaps["tab10"].colors  # type: ignore[attr-defined]  # a ListedColormap
+    x_key, y_key = ("drop", "num_points") if accuracy is None or completeness is None else (completeness.key, accuracy.key)
+    for index, (model, curve) in enumerate(curves.items()):
+        points = [(entry[x_key], entry[y_key], entry["drop"]) for entry in curve if x_key in entry and y_key in entry]
+        if x_key == "drop":
+            points = [(100.0 * x, y, drop) for x, y, drop in points]
+        if not points:
+            continue
+        xs, ys, drops = zip(*sorted(points))
+        axes.plot(xs, ys, marker="o", color=colors[index % len(colors)], label=model)
+        if x_key != "drop":
+            for x, y, drop in zip(xs, ys, drops):
+                axes.annotate(f"{drop:g}", (x, y), textcoords="offset points", xytext=(4, 4), fontsize="x-small")
+    if x_key == "drop":
+        axes.set_xlabel("pixels the confidence test drops per view (%)")
+        axes.set_ylabel(SCORE_LABELS["num_points"])
+    else:
+        assert accuracy is not None and completeness is not None
+        axes.set_xlabel(SCORE_LABELS.get(completeness.key, completeness.key) + ("" if completeness.higher_is_better else ", axis reversed"))
+        axes.set_ylabel(SCORE_LABELS.get(accuracy.key, accuracy.key) + ("" if accuracy.higher_is_better else ", axis reversed"))
+        if not completeness.higher_is_better:
+            axes.invert_xaxis()
+        if not accuracy.higher_is_better:
+            axes.invert_yaxis()
+    axes.grid(alpha=0.3)
+    axes.legend(fontsize="small", title="labels: confidence drop; up, right: better" if x_key != "drop" else None, title_fontsize="x-small")
+    if title:
+        axes.set_title(title)
+    figure.tight_layout()
     with atomic_path(path) as tmp:
         figure.savefig(tmp, format="png")
     return Path(path)
