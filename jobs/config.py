@@ -115,6 +115,15 @@ STEP_NEEDS = {"label": ("pretrain",), "posttrain": ("pretrain", "label")}
 EVALUATED_STEPS = ("pretrain", "posttrain", "supervised")
 
 
+#: The fields of a stage's ``data.train`` that set the size its images are read at.
+SIZE_FIELDS = ("resize_to", "max_size", "divisible_by")
+
+
+def _listed(value: Any) -> Any:
+    """A config value as YAML writes it (a tuple as a list)."""
+    return list(value) if isinstance(value, tuple) else value
+
+
 @dataclass(frozen=True)
 class EvaluateSection:
     """Evaluation of every trained depth model on the test layout.
@@ -204,6 +213,7 @@ class PipelineConfig:
         configs = self.stage_configs()
         self._check_backbones(configs)
         self._check_steps(configs)
+        self._check_posttrain_size(configs)
 
     def resources_for(self, step: str) -> Resources:
         """The resources of one worker of ``step`` (a training stage, ``flow_cache``,
@@ -290,6 +300,22 @@ class PipelineConfig:
                 )
         if self.label.cascade != "full" and len(stage_scales(backbone)) == 1:
             raise ConfigError("label.cascade", f"'full' for {backbone} (the 'stage1' sampler needs a cascade)", repr(self.label.cascade))
+
+    def _check_posttrain_size(self, configs: dict) -> None:
+        """Post-training reads its images at pre-training's size: the pseudo labels are
+        made at the pre-trained checkpoint's training size, and the flow cache that
+        both stages' L_fc reads at pre-training's."""
+        if "posttrain" not in self.steps:
+            return
+        before, after = configs["pretrain"].data.train, configs["posttrain"].data.train
+        for key in SIZE_FIELDS:
+            if getattr(after, key) != getattr(before, key):
+                sizes = ", ".join(f"{name} {_listed(getattr(before, name))}" for name in SIZE_FIELDS)
+                raise ConfigError(
+                    f"stages.posttrain.data.train.{key}",
+                    f"pre-training's training image size ({sizes}): the pseudo labels and the flow cache are made at it",
+                    _listed(getattr(after, key)),
+                )
 
     def _check_steps(self, configs: dict) -> None:
         for step in self.steps:

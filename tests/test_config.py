@@ -189,3 +189,18 @@ def test_the_tradeoff_drops_are_shares_each_given_once():
         with pytest.raises(ConfigError, match=expected) as info:
             config.replace(pipeline, **parse_settings([f"evaluate.tradeoff_drops={value}"]))
         assert info.value.field == "evaluate.tradeoff_drops"
+
+
+def test_post_training_must_read_its_images_at_pre_trainings_size():
+    """Its pseudo labels and flow cache are made at pre-training's size: a different one
+    failed at post-training's first step, after the chain's other steps had run."""
+    from jobs.config import load_pipeline_config, parse_settings
+
+    pipeline = load_pipeline_config("tiny_cpu")
+    half = "stages.pretrain.data.train.max_size=[80,64]"
+    with pytest.raises(ConfigError, match=r"pre-training's training image size \(resize_to None, max_size \[80, 64\]") as info:
+        config.replace(pipeline, **parse_settings([half]))
+    assert info.value.field == "stages.posttrain.data.train.max_size" and "got [160, 128]" in str(info.value)
+    both = config.replace(pipeline, **parse_settings([half, "stages.posttrain.data.train.max_size=[80,64]"]))
+    assert both.stage_preset("posttrain").data.train.max_size == (80, 64)
+    assert config.replace(pipeline, **parse_settings([half, "steps=[flow, pretrain]"])).steps == ("flow", "pretrain")
