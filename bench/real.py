@@ -9,7 +9,8 @@ For each of ``dtu_scan37`` (20 DTU views, 1600x1200, object masks, IDR/NeuS came
 2. run the chain of ``umvs demo --data`` (:func:`jobs.pipeline.run` on the ``tiny_cpu``
    pipeline config: RGB2Flow, pre-training, T=20 MC-Dropout labels, post-training,
    evaluation; the supervised reference needs ground truth and is skipped) with images
-   fit into ``--size`` for training *and* evaluation;
+   fit into ``--size`` for RGB2Flow, validation and evaluation, and into
+   ``--train-size`` for pre- and post-training;
 3. score each model's fused cloud with :mod:`umvs.eval.real_scores`: the point count;
    the share of points inside the object's bounding sphere (DTU: NeuS's ``scale_mat``)
    or box (Middlebury: its README's); and on DTU, with its masks (used for scoring
@@ -26,10 +27,12 @@ For each of ``dtu_scan37`` (20 DTU views, 1600x1200, object masks, IDR/NeuS came
    without.
 
 The budget, stated: the demo's (``jobs/configs/tiny_cpu.yaml`` as ``umvs demo --data``
-runs it): RGB2Flow 2 epochs at half the images' size, pre-training 3, post-training 2,
-an epoch every reference view once (batch 1 per worker, 3 views, 32 depth planes),
-labels and evaluation with T=20, 2 Ray Train workers; images fit into 640x512.
-``--steps`` caps the steps per epoch of every stage, ``--size`` the images,
+runs it): RGB2Flow 2 epochs at half the images' size, pre-training 9 and
+post-training 2 (at lr 1e-4) on images fit into 320x256, an epoch every reference
+view once (batch 1 per worker, 3 views, 32 depth planes), labels with T=20 (at the
+training size) and evaluation with T=20 on images fit into 640x512, 2 Ray Train
+workers. ``--steps`` caps the steps per epoch of every stage, ``--size`` and
+``--train-size`` the images,
 ``--views`` the views imported, ``--workers 0`` runs without Ray, ``--set KEY=VALUE``
 changes the pipeline config as ``umvs demo --set`` does (e.g. ``--set label.T=4``).
 The full budget takes about 40 minutes for the three sets on a 2-core machine
@@ -40,7 +43,7 @@ Printed: a table per set and model, the trade-off's, then one JSON line.
 Usage::
 
     python bench/real.py                                   # every set, the demo's budget
-    python bench/real.py --sets dtu_scan37 --views 5 --steps 1 --size 128x96 --workers 0 \\
+    python bench/real.py --sets dtu_scan37 --views 5 --steps 1 --size 128x96 --train-size 128x96 --workers 0 \\
         --set label.T=2 --set evaluate.mc_samples=2 \\
         --set evaluate.fusion.confidence_threshold=0 --set evaluate.fusion.min_consistent_views=1   # the smoke run
 
@@ -68,7 +71,7 @@ from benchcase import loadavg, matched_lines  # noqa: E402
 from jobs import pipeline as pipeline_job  # noqa: E402
 from jobs.common import data_paths, out_paths  # noqa: E402
 from jobs.config import parse_settings  # noqa: E402
-from jobs.demo import DEMO_PRESETS, USER_DATA_MAX_SIZE, demo_pipeline  # noqa: E402
+from jobs.demo import DEMO_PRESETS, USER_DATA_MAX_SIZE, USER_DATA_TRAIN_SIZE, demo_pipeline  # noqa: E402
 from jobs.evaluate import REAL_SCORES, mask_scores  # noqa: E402
 from umvs.config import deep_merge, replace  # noqa: E402
 from umvs.eval.fusion import fuse_confidence_sweep  # noqa: E402
@@ -205,19 +208,20 @@ def import_set(name: str, data: Path, num_views: int | None, staging: Path) -> d
 def chain_config(data: Path, folder: Path, args, name: str):
     """``umvs demo --data``'s pipeline config (:func:`jobs.demo.demo_pipeline`, its
     outputs under ``folder/pipeline``) with the bench's budget: images fit into
-    ``--size`` in every stage's training, validation and test data, ``--steps`` per
-    epoch, ``--workers``, then ``--set``."""
-    width, height = _size(args.size)
+    ``--size`` in every stage's validation and test data and RGB2Flow's and the
+    supervised reference's training data, into ``--train-size`` in pre- and
+    post-training's, ``--steps`` per epoch, ``--workers``, then ``--set``."""
+    sizes = {"max_size": list(_size(args.size, "--size"))}, {"max_size": list(_size(args.train_size, "--train-size"))}
 
-    def stage() -> dict:
-        size = {"max_size": [width, height]}
-        changes: dict = {"data": {"train": dict(size), "val": dict(size), "test": dict(size)}}
+    def stage(name: str) -> dict:
+        size, train = sizes[0], sizes[1] if name in ("pretrain", "posttrain") else sizes[0]
+        changes: dict = {"data": {"train": dict(train), "val": dict(size), "test": dict(size)}}
         if args.steps is not None:
             changes["schedule"] = {"max_steps_per_epoch": args.steps}
         return changes
 
     pipeline = demo_pipeline(folder, data, PIPELINE_PRESET, user_data=True, workers=args.workers)
-    changes: dict = {"name": f"real-{name}", "experiment": "umvs-bench-real", "stages": {s: stage() for s in STAGES}}
+    changes: dict = {"name": f"real-{name}", "experiment": "umvs-bench-real", "stages": {s: stage(s) for s in STAGES}}
     pipeline = replace(pipeline, **deep_merge(changes, parse_settings(args.set)))
     pipeline.stage_configs()  # every override checked now, naming its key
     return pipeline
@@ -261,10 +265,10 @@ def _link(target: Path, link: Path) -> None:
     os.symlink(target.resolve(), link)
 
 
-def _size(text: str) -> tuple[int, int]:
+def _size(text: str, option: str) -> tuple[int, int]:
     match = re.fullmatch(r"(\d+)x(\d+)", text)
     if not match:
-        raise SystemExit(f"--size: expected WIDTHxHEIGHT such as 640x512, got {text!r}")
+        raise SystemExit(f"{option}: expected WIDTHxHEIGHT such as 640x512, got {text!r}")
     return int(match.group(1)), int(match.group(2))
 
 
@@ -274,6 +278,7 @@ def _budget(args) -> dict:
         "views": args.views,
         "steps_per_epoch": args.steps,
         "size": args.size,
+        "train_size": args.train_size,
         "workers": args.workers,
         "set": list(args.set),
     }
@@ -316,6 +321,11 @@ def _parse(argv):
     parser.add_argument("--views", type=int, default=None, help="import only the first N views (default: all)")
     parser.add_argument("--steps", type=int, default=None, help="steps per epoch of every stage (default: the demo's, one per view)")
     parser.add_argument("--size", default="{}x{}".format(*USER_DATA_MAX_SIZE), help="images fit into WIDTHxHEIGHT (default: %(default)s)")
+    parser.add_argument(
+        "--train-size",
+        default="{}x{}".format(*USER_DATA_TRAIN_SIZE),
+        help="images fit into WIDTHxHEIGHT in pre- and post-training (default: %(default)s)",
+    )
     parser.add_argument("--workers", type=int, default=None, help="Ray Train workers (default: the demo's 2; 0: no Ray)")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="a pipeline config change (repeatable)")
     parser.add_argument("--no-sweep", dest="sweep", action="store_false", help="skip the fusion trade-off (step 4)")

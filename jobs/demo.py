@@ -31,6 +31,22 @@ SUMMARY_FILE = "synthetic.json"
 
 #: Largest (width, height) of a user's images in ``umvs demo --data`` (DTU's training size).
 USER_DATA_MAX_SIZE = (640, 512)
+#: Largest (width, height) at which pre- and post-training read a user's images (the
+#: pseudo labels and the flow cache follow): half :data:`USER_DATA_MAX_SIZE`'s sides, a
+#: quarter of a step's time, so the demo's budget buys three times the pre-training
+#: steps. Evaluation still reads them at :data:`USER_DATA_MAX_SIZE` (MVSNet, fully
+#: convolutional, is trained at 640x512 and tested at 1600x1200). 90 half-size steps
+#: covered 95 % of the real DTU scan's masks where 30 full-size ones covered 87 %, in
+#: about the same time, and the MC-Dropout uncertainty then ranks the depths
+#: (bench/RESULTS.md, #14).
+USER_DATA_TRAIN_SIZE = (320, 256)
+#: Pre-training's epochs on a user's images: three times the preset's 3, at
+#: :data:`USER_DATA_TRAIN_SIZE`.
+USER_DATA_PRETRAIN_EPOCHS = 9
+#: Post-training's learning rate on a user's images: where pre-training's schedule
+#: ended (1e-3 halved every 2 epochs: 6e-5 after 9), not the 1e-3 it starts from, which
+#: undid the longer pre-training's gains (bench/RESULTS.md, #14).
+USER_DATA_POSTTRAIN_LR = 1e-4
 #: RGB2Flow's ``image_scale`` on a user's images: stage 0 and the flow cache at half
 #: their size take about a quarter of the time (a 640x480 step was 16 s here), which
 #: buys the flow stage more steps in the demo's budget.
@@ -89,17 +105,22 @@ def demo_pipeline(
 ) -> PipelineConfig:
     """The pipeline config the demo runs: the preset's on ``data_dir`` with its outputs
     under ``out_dir/pipeline``, then ``settings``. A user's images (``user_data``) keep
-    their size up to :data:`USER_DATA_MAX_SIZE` in training, validation and evaluation
-    alike (the synthetic preset's 160x128 would squash a 4:3 photo into a few dozen
-    depth pixels), RGB2Flow runs on them at :data:`USER_DATA_FLOW_SCALE`, from
-    :data:`USER_DATA_FLOW_INIT`, and post-training augments them
-    (:data:`USER_DATA_POSTTRAIN_AUGMENT`)."""
+    their size up to :data:`USER_DATA_MAX_SIZE` in validation and evaluation (the
+    synthetic preset's 160x128 would squash a 4:3 photo into a few dozen depth pixels)
+    and in RGB2Flow's training, which runs on them at :data:`USER_DATA_FLOW_SCALE`, from
+    :data:`USER_DATA_FLOW_INIT`; pre- and post-training read them at up to
+    :data:`USER_DATA_TRAIN_SIZE`, pre-training for :data:`USER_DATA_PRETRAIN_EPOCHS`
+    epochs, and post-training augments them (:data:`USER_DATA_POSTTRAIN_AUGMENT`) at
+    :data:`USER_DATA_POSTTRAIN_LR`."""
     pipeline = load_pipeline_config(DEMO_PRESETS[preset][1])
     if user_data:
         size = {"max_size": list(USER_DATA_MAX_SIZE)}
         stages: dict = {stage: {"data": {split: dict(size) for split in ("train", "val", "test")}} for stage in STAGES}
         stages["flow"].update(model={"flow": {"image_scale": USER_DATA_FLOW_SCALE}}, init_checkpoint=USER_DATA_FLOW_INIT)
-        stages["posttrain"]["loss"] = {"augment": dict(USER_DATA_POSTTRAIN_AUGMENT)}
+        for stage in ("pretrain", "posttrain"):
+            stages[stage]["data"]["train"] = {"max_size": list(USER_DATA_TRAIN_SIZE)}
+        stages["pretrain"]["schedule"] = {"epochs": USER_DATA_PRETRAIN_EPOCHS}
+        stages["posttrain"].update(loss={"augment": dict(USER_DATA_POSTTRAIN_AUGMENT)}, optim={"lr": USER_DATA_POSTTRAIN_LR})
         pipeline = replace(pipeline, stages=stages)
     if settings:  # after the demo's own changes, so that a user's --set wins
         pipeline = replace(pipeline, **parse_settings(list(settings)))
@@ -112,7 +133,7 @@ def demo_pipeline(
 
 def describe_data(pipeline: PipelineConfig) -> str:
     """What the chain does with a user's test-layout images, one line per scan: its
-    views, their size on disk and the size the stages read them at, the depth range of
+    views, their size on disk and the sizes the stages read them at, the depth range of
     its cameras (their units), and whether object masks score the clouds."""
     from jobs.common import data_paths, stage_config
     from umvs.data.datasets import target_size
@@ -121,19 +142,20 @@ def describe_data(pipeline: PipelineConfig) -> str:
     from umvs.io.layouts import TestLayout
 
     layout = TestLayout(data_paths(pipeline).test_root)
-    test = stage_config(pipeline, "pretrain").data.test
+    test, train = stage_config(pipeline, "pretrain").data.test, stage_config(pipeline, "pretrain").data.train
     lines = []
     for scan in layout.scenes():
         views = layout.views(scan)
         if not views:
             continue
         native = header_size(layout.image(scan, views[0]))
-        used = target_size(native, test)
+        used, trained = target_size(native, test), target_size(native, train)
+        training = "" if trained == used else f" (trained on at {trained[1]}x{trained[0]})"
         cameras = [read_cam(layout.cam(scan, view)) for view in views]
         near, far = min(c.depth_min for c in cameras), max(c.depth_max for c in cameras)
         masks = all(layout.object_mask(scan, view).is_file() for view in views)
         lines.append(
-            f"  {scan}: {len(views)} views, {native[1]}x{native[0]} images read at {used[1]}x{used[0]},"
+            f"  {scan}: {len(views)} views, {native[1]}x{native[0]} images read at {used[1]}x{used[0]}{training},"
             f" depth {near:.4g}..{far:.4g}, {'object masks (scoring only)' if masks else 'no object masks'}"
         )
     augment = stage_config(pipeline, "posttrain").loss.augment

@@ -168,13 +168,22 @@ def test_the_flow_epe_is_measured_on_the_pairs_stage_1_reads(chain, capsys):
 
 
 def test_the_demo_on_a_users_images_keeps_their_size_in_every_split(tmp_path):
-    """``umvs demo --data``: training, validation and evaluation read the photos at up
-    to 640x512 (evaluation used to keep the preset's 160x128)."""
+    """``umvs demo --data``: validation and evaluation read the photos at up to 640x512
+    (evaluation used to keep the preset's 160x128); pre- and post-training at up to
+    320x256, pre-training for three times the preset's epochs, post-training at the
+    rate pre-training's schedule ends near."""
     pipeline = demo.demo_pipeline(tmp_path, tmp_path / "photos", "default", user_data=True, workers=0, settings=["label.T=3"])
     assert pipeline.data == str((tmp_path / "photos").resolve()) and pipeline.workers == 0 and pipeline.label.T == 3
+    halved = {("pretrain", "train"), ("posttrain", "train")}
     for stage, config in pipeline.stage_configs().items():
         for split in ("train", "val", "test"):
-            assert getattr(config.data, split).max_size == demo.USER_DATA_MAX_SIZE, (stage, split)
+            expected = demo.USER_DATA_TRAIN_SIZE if (stage, split) in halved else demo.USER_DATA_MAX_SIZE
+            assert getattr(config.data, split).max_size == expected, (stage, split)
+    preset = demo.demo_pipeline(tmp_path, tmp_path / "data", "default", user_data=False).stage_configs()
+    configs = pipeline.stage_configs()
+    assert configs["pretrain"].schedule.epochs == demo.USER_DATA_PRETRAIN_EPOCHS == 3 * preset["pretrain"].schedule.epochs
+    assert configs["pretrain"].schedule.bn_recalibration_batches == preset["pretrain"].schedule.bn_recalibration_batches
+    assert configs["posttrain"].optim.lr == demo.USER_DATA_POSTTRAIN_LR < preset["posttrain"].optim.lr
     assert pipeline.stage_configs()["flow"].model.flow.image_scale == demo.USER_DATA_FLOW_SCALE  # RGB2Flow at half size
     assert pipeline.stage_configs()["flow"].init_checkpoint is None  # from scratch, not the synthetic prior
     assert pipeline.stage_configs()["posttrain"].loss.augment == AugmentConfig()  # the paper's augmentation
@@ -218,7 +227,9 @@ def test_the_demo_says_what_it_does_with_a_users_images(tmp_path):
     pipeline = demo.demo_pipeline(tmp_path, layout.root, "default", user_data=True)
     lines = demo.describe_data(pipeline).splitlines()
     assert lines[0] == f"data: {layout.root} (2 scan(s))"
-    assert lines[1] == "  scan37: 3 views, 1600x1200 images read at 640x480, depth 425..904.5, object masks (scoring only)"
+    assert lines[1] == (
+        "  scan37: 3 views, 1600x1200 images read at 640x480 (trained on at 320x224), depth 425..904.5, object masks (scoring only)"
+    )
     assert lines[2].endswith("no object masks") and lines[2].startswith("  temple: 3 views")
     assert lines[3] == (
         "post-training augments the images: brightness x0.6..1.4, contrast x0.6..1.4, saturation x0.6..1.4,"
