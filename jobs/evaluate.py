@@ -2,7 +2,10 @@
 uncertainty scored by AUSE, fusion into point clouds (PLY) and DTU's accuracy /
 completeness / overall, and where a scan has object masks the scores that need no
 ground truth (visual-hull consistency, mask coverage) — each model one MLflow run with
-its PLYs and plots.
+its PLYs and plots. With ``evaluate.tradeoff_drops``, each model's clouds are fused again
+at confidence tests that drop those shares of each view's pixels and scored the same
+way: its accuracy / completeness trade-off, drawn for every model in one plot, and
+each model after the first matched against the first at equal accuracy.
 
 Besides the predictions, each model's figures go to ``<out>/figures/<model>/``: the
 first scan's depth / uncertainty panel, the sparsification plot, a preview PNG of every
