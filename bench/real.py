@@ -35,7 +35,7 @@ workers. ``--steps`` caps the steps per epoch of every stage, ``--size`` and
 ``--train-size`` the images,
 ``--views`` the views imported, ``--workers 0`` runs without Ray, ``--set KEY=VALUE``
 changes the pipeline config as ``umvs demo --set`` does (e.g. ``--set label.T=4``).
-The full budget takes about 40 minutes for the three sets on a 2-core machine
+The full budget takes about 30 minutes for the three sets on a 2-core machine
 (bench/RESULTS.md).
 
 Printed: a table per set and model, the trade-off's, then one JSON line.
