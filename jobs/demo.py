@@ -150,7 +150,7 @@ def describe_data(pipeline: PipelineConfig) -> str:
             continue
         native = header_size(layout.image(scan, views[0]))
         used, trained = target_size(native, test), target_size(native, train)
-        training = "" if trained == used else f" (trained on at {trained[1]}x{trained[0]})"
+        training = "" if trained == used else f" ({trained[1]}x{trained[0]} in training)"
         cameras = [read_cam(layout.cam(scan, view)) for view in views]
         near, far = min(c.depth_min for c in cameras), max(c.depth_max for c in cameras)
         masks = all(layout.object_mask(scan, view).is_file() for view in views)

@@ -228,7 +228,7 @@ def test_the_demo_says_what_it_does_with_a_users_images(tmp_path):
     lines = demo.describe_data(pipeline).splitlines()
     assert lines[0] == f"data: {layout.root} (2 scan(s))"
     assert lines[1] == (
-        "  scan37: 3 views, 1600x1200 images read at 640x480 (trained on at 320x224), depth 425..904.5, object masks (scoring only)"
+        "  scan37: 3 views, 1600x1200 images read at 640x480 (320x224 in training), depth 425..904.5, object masks (scoring only)"
     )
     assert lines[2].endswith("no object masks") and lines[2].startswith("  temple: 3 views")
     assert lines[3] == (
