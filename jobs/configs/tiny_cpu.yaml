@@ -35,9 +35,12 @@ stages:
     # is the paper's filter in these units: its σ < 1.1 mm is 0.41 of its planes, and
     # exp(-0.41²) = 0.84; 0.3 here (σ < 1.1 planes) kept 99.9 % of the synthetic pixels
     # and cost the post-trained depth accuracy (bench/RESULTS.md, #14).
+    # L'_ssp weighs as much as L_uc (the authors' code: 0.1 x L'_ssp): on the synthetic
+    # demo depth MAE 8.33 -> 7.99, completeness 5.51 -> 5.40 mm at accuracy 1.625 ->
+    # 1.613 mm (bench/RESULTS.md, #14).
     loss:
       augment: {brightness: 0.0, contrast: 0.0, saturation: 0.0, gamma_range: [1.0, 1.0], noise_std: 0.0, mask_probability: 0.0}
-      self_training: {uncertainty_unit: interval, xi: 0.84}
+      self_training: {uncertainty_unit: interval, xi: 0.84, stage1_weight: 1.0}
   supervised:
     schedule: {epochs: 3, bn_recalibration_batches: 16}
 label:
