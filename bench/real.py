@@ -211,10 +211,10 @@ def chain_config(data: Path, folder: Path, args, name: str):
     ``--size`` in every stage's validation and test data and RGB2Flow's and the
     supervised reference's training data, into ``--train-size`` in pre- and
     post-training's, ``--steps`` per epoch, ``--workers``, then ``--set``."""
-    sizes = {"max_size": list(_size(args.size, "--size"))}, {"max_size": list(_size(args.train_size, "--train-size"))}
+    size, train_size = {"max_size": list(_size(args.size, "--size"))}, {"max_size": list(_size(args.train_size, "--train-size"))}
 
     def stage(name: str) -> dict:
-        size, train = sizes[0], sizes[1] if name in ("pretrain", "posttrain") else sizes[0]
+        train = train_size if name in ("pretrain", "posttrain") else size
         changes: dict = {"data": {"train": dict(train), "val": dict(size), "test": dict(size)}}
         if args.steps is not None:
             changes["schedule"] = {"max_steps_per_epoch": args.steps}

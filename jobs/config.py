@@ -25,7 +25,7 @@ from typing import Any
 import yaml
 
 from labeling.config import LabelJobConfig
-from umvs.config import deep_merge, from_dict, load_yaml
+from umvs.config import deep_merge, from_dict, load_yaml, to_dict
 from umvs.errors import ConfigError
 from umvs.eval.config import DTUMetricConfig, FusionConfig
 from umvs.models.config import stage_scales
@@ -117,11 +117,6 @@ EVALUATED_STEPS = ("pretrain", "posttrain", "supervised")
 
 #: The fields of a stage's ``data.train`` that set the size its images are read at.
 SIZE_FIELDS = ("resize_to", "max_size", "divisible_by")
-
-
-def _listed(value: Any) -> Any:
-    """A config value as YAML writes it (a tuple as a list)."""
-    return list(value) if isinstance(value, tuple) else value
 
 
 @dataclass(frozen=True)
@@ -307,14 +302,14 @@ class PipelineConfig:
         both stages' L_fc reads at pre-training's."""
         if "posttrain" not in self.steps:
             return
-        before, after = configs["pretrain"].data.train, configs["posttrain"].data.train
+        before, after = (to_dict(configs[stage].data.train) for stage in ("pretrain", "posttrain"))  # sizes as YAML writes them
         for key in SIZE_FIELDS:
-            if getattr(after, key) != getattr(before, key):
-                sizes = ", ".join(f"{name} {_listed(getattr(before, name))}" for name in SIZE_FIELDS)
+            if after[key] != before[key]:
+                sizes = ", ".join(f"{name} {before[name]}" for name in SIZE_FIELDS)
                 raise ConfigError(
                     f"stages.posttrain.data.train.{key}",
                     f"pre-training's training image size ({sizes}): the pseudo labels and the flow cache are made at it",
-                    _listed(getattr(after, key)),
+                    after[key],
                 )
 
     def _check_steps(self, configs: dict) -> None:

@@ -142,7 +142,8 @@ def describe_data(pipeline: PipelineConfig) -> str:
     from umvs.io.layouts import TestLayout
 
     layout = TestLayout(data_paths(pipeline).test_root)
-    test, train = stage_config(pipeline, "pretrain").data.test, stage_config(pipeline, "pretrain").data.train
+    data = stage_config(pipeline, "pretrain").data
+    test, train = data.test, data.train
     lines = []
     for scan in layout.scenes():
         views = layout.views(scan)
