@@ -39,7 +39,7 @@ from umvs.devices import worker_device
 from umvs.errors import UMVSError
 from umvs.eval.config import DTUMetricConfig, FusionConfig
 from umvs.eval.depth_metrics import depth_errors
-from umvs.eval.fusion import fuse_confidence_sweep, fuse_scene
+from umvs.eval.fusion import fuse_confidence_sweep, fuse_scene, fuse_scene_and_sweep
 from umvs.eval.plots import depth_panel, plot_sparsification, plot_tradeoff, save_png
 from umvs.eval.pointcloud import dtu_metrics, error_cloud_paths
 from umvs.eval.preview import hints_from_cameras, write_preview
@@ -414,7 +414,11 @@ def _fuse_and_score(
     """:func:`fuse_scan` on local folders: the predictions read from ``maps``, the PLY
     written to ``clouds``, the error clouds and the preview to ``figures``."""
     ply_path = PredictionLayout(clouds).point_cloud(scan)
-    fused = fuse_scene(Path(test_root), scan, maps, fusion, ply_path=ply_path)
+    swept: dict = {}
+    if drops:  # the main cloud and the trade-off's from one fusion
+        fused, swept = fuse_scene_and_sweep(Path(test_root), scan, maps, fusion, drops, ply_path=ply_path)
+    else:
+        fused = fuse_scene(Path(test_root), scan, maps, fusion, ply_path=ply_path)
     dtu_config = from_dict(DTUMetricConfig, dtu)
     views = read_scan_views(test_root, scan)  # cameras (and masks) of every view
     result = {
@@ -425,7 +429,7 @@ def _fuse_and_score(
         "preview": None,
         "error_clouds": [],
         "real": {},
-        "tradeoff": sweep_scores(test_root, scan, maps, fusion, drops, eval_root, dtu_config, views) if drops else [],
+        "tradeoff": score_sweep(swept, scan, maps, eval_root, dtu_config, views),
         "placement": placement("cpu"),  # fusion, scoring and previews: numpy and open3d on the CPU
     }
     if not fused["num_points"]:
@@ -461,12 +465,19 @@ def sweep_scores(
 ) -> list[dict]:
     """One scan's clouds at each of ``drops`` (:func:`umvs.eval.fusion.fuse_confidence_sweep`:
     ``fusion`` with a confidence test that drops that share of each view's pixels with
-    depth), each scored as the main cloud: ``drop``, ``num_points``, DTU's ``accuracy``,
+    depth), scored by :func:`score_sweep`. Nothing is written."""
+    return score_sweep(fuse_confidence_sweep(test_root, scan, maps, fusion, drops), scan, maps, eval_root, dtu, views)
+
+
+def score_sweep(
+    swept: Mapping[float, dict], scan: str, maps: Path, eval_root: str | Path | None, dtu: DTUMetricConfig, views: dict
+) -> list[dict]:
+    """Each cloud of a sweep (drop -> cloud, as :func:`umvs.eval.fusion.fuse_confidence_sweep`
+    gives them) scored as the main cloud: ``drop``, ``num_points``, DTU's ``accuracy``,
     ``completeness`` and ``overall`` (mm) where ``eval_root`` has the scan's files and
-    the cloud can be scored, and :func:`mask_scores` where the scan has object masks.
-    Nothing is written."""
+    the cloud can be scored, and :func:`mask_scores` where the scan has object masks."""
     rows = []
-    for drop, cloud in fuse_confidence_sweep(test_root, scan, maps, fusion, drops).items():
+    for drop, cloud in swept.items():
         row: dict = {"drop": drop, "num_points": cloud["num_points"]}
         if cloud["num_points"]:
             if eval_root is not None:

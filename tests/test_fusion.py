@@ -9,6 +9,7 @@ the 3-D point) are exact.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 from pathlib import Path
 
@@ -26,6 +27,7 @@ from umvs.eval.fusion import (
     FusionView,
     fuse_confidence_sweep,
     fuse_scene,
+    fuse_scene_and_sweep,
     fuse_views,
     geometric_consistency,
     sweep_config,
@@ -446,6 +448,51 @@ def test_a_confidence_sweep_gives_the_clouds_of_fusing_at_each_drop(scene, tmp_p
         write_depth_predictions(bare, SCAN, view, depth[::2, ::2])
     with pytest.raises(MissingFileError, match="confidence/00000000.pfm"):
         fuse_confidence_sweep(scene["root"] / "test", SCAN, bare, base, drops)
+
+
+@pytest.mark.parametrize(
+    "base",
+    [
+        FusionConfig(min_consistent_views=2, confidence_threshold=0.3, max_confidence_drop=0.6, min_texture=0.12),
+        FusionConfig(min_consistent_views=2, confidence_threshold=0.0),  # no confidence test but the sweep's
+    ],
+    ids=["capped-textured", "no-confidence-test"],
+)
+def test_one_pass_gives_the_main_cloud_and_the_sweep_as_two_fusions_do(scene, tmp_path, base):
+    """The evaluation's one pass: the main cloud, its PLY and its per-view counts, and
+    the sweep's clouds, equal to :func:`fuse_scene` and :func:`fuse_confidence_sweep`
+    fusing on their own."""
+    out = tmp_path / "pred"
+    rng = np.random.default_rng(5)
+    for view, depth in enumerate(scene["depths"]):
+        small = depth[::2, ::2].copy()
+        if view == 2:
+            small[small.shape[0] // 2 :] *= 0.97
+        write_depth_predictions(out, SCAN, view, small, rng.uniform(0.05, 0.95, small.shape).astype(np.float32))
+    root, drops = scene["root"] / "test", (0.0, 0.5)
+    fused, swept = fuse_scene_and_sweep(root, SCAN, out, base, drops, ply_path=tmp_path / "one.ply")
+    alone = fuse_scene(root, SCAN, out, base, ply_path=tmp_path / "alone.ply")
+    for key in ("points", "colors", "views", "pixels"):
+        np.testing.assert_array_equal(fused[key], alone[key], err_msg=key)
+    assert fused["num_points"] == alone["num_points"] > 0
+    assert fused["stats_per_view"] == alone["stats_per_view"] and fused["kept_per_view"] == alone["kept_per_view"]
+    assert (tmp_path / "one.ply").read_bytes() == (tmp_path / "alone.ply").read_bytes()
+    reference = fuse_confidence_sweep(root, SCAN, out, base, drops)
+    assert set(swept) == set(reference) == set(drops)
+    for drop in drops:
+        for key in ("points", "views", "pixels"):
+            np.testing.assert_array_equal(swept[drop][key], reference[drop][key], err_msg=f"{key} at drop {drop}")
+    assert swept[0.0]["num_points"] > swept[0.5]["num_points"]
+    if base.min_texture:  # the texture test drops some of the points here
+        assert fuse_scene(root, SCAN, out, dataclasses.replace(base, min_texture=0.0), write=False)["num_points"] > fused["num_points"]
+    bare = tmp_path / "bare"  # no confidence maps: the main test needs them, the drop-0 sweep does not
+    for view, depth in enumerate(scene["depths"]):
+        write_depth_predictions(bare, SCAN, view, depth[::2, ::2])
+    if base.needs_confidence:
+        with pytest.raises(MissingFileError, match="confidence/00000000.pfm"):
+            fuse_scene_and_sweep(root, SCAN, bare, base, (0.0,), write=False)
+    else:
+        assert fuse_scene_and_sweep(root, SCAN, bare, base, (0.0,), write=False)[0]["num_points"] > 0
 
 
 def test_min_texture_drops_what_a_flat_image_cannot_measure(scene, tmp_path):

@@ -69,6 +69,7 @@ __all__ = [
     "FusionView",
     "fuse_confidence_sweep",
     "fuse_scene",
+    "fuse_scene_and_sweep",
     "fuse_views",
     "geometric_consistency",
     "sweep_config",
@@ -268,29 +269,96 @@ def fuse_confidence_sweep(
     Raises:
         MissingFileError: as :func:`fuse_scene`, a confidence map included.
     """
+    return _swept(test_root, scan, predictions_root, config, drops, with_main=False)[1]
+
+
+def fuse_scene_and_sweep(
+    test_root: str | os.PathLike,
+    scan: str,
+    predictions_root: str | os.PathLike,
+    config: FusionConfig,
+    drops,
+    ply_path: str | os.PathLike | None = None,
+    *,
+    write: bool = True,
+) -> tuple[dict[str, Any], dict[float, dict[str, Any]]]:
+    """:func:`fuse_scene` at ``config`` and :func:`fuse_confidence_sweep` at ``drops``
+    from one fusion, each view read once: ``config``'s cloud is the subset of the cloud
+    fused without the confidence test whose reference pixels pass ``config``'s test,
+    by :func:`fuse_confidence_sweep`'s argument.
+
+    Returns:
+        ``(fused, swept)``: what :func:`fuse_scene` and :func:`fuse_confidence_sweep`
+        return (the same points in the same order, the same per-view counts).
+
+    Raises:
+        MissingFileError: as :func:`fuse_scene`, every map either needs included.
+    """
+    fused, swept = _swept(test_root, scan, predictions_root, config, drops, with_main=True)
+    assert fused is not None
+    fused["ply_path"] = None
+    if write:
+        target = Path(ply_path) if ply_path is not None else PredictionLayout(predictions_root).point_cloud(scan)
+        fused["ply_path"] = write_ply(target, fused["points"], fused["colors"])
+        log.info("fusion %s: %d points written to %s", scan, len(fused["points"]), target)
+    return fused, swept
+
+
+def _swept(
+    test_root: str | os.PathLike, scan: str, predictions_root: str | os.PathLike, config: FusionConfig, drops, *, with_main: bool
+) -> tuple[dict[str, Any] | None, dict[float, dict[str, Any]]]:
+    """The clouds of :func:`fuse_confidence_sweep` and, ``with_main``, ``config``'s
+    (:func:`_fuse`'s dict), subsets of one fusion without the confidence test."""
     configs = {float(drop): sweep_config(config, float(drop)) for drop in drops}  # each drop checked first
     strictest = sweep_config(config, max(configs, default=0.0))
+    # The configs differ in their confidence test only: the reader looks for every map
+    # one of them needs, so that a missing one fails before any view is fused.
+    needs_main_confidence = with_main and config.needs_confidence and not strictest.needs_confidence
     pair_path = TestLayout(test_root).pair_file(scan)
     pairs = read_pairs(pair_path)
-    # needs every confidence map, so that a missing one fails before any view is fused
-    reader = _SceneReader(test_root, scan, predictions_root, strictest, pair_path, _needed_views(pairs, config.num_sources))
+    views = _needed_views(pairs, config.num_sources)
+    reader = _SceneReader(test_root, scan, predictions_root, config if needs_main_confidence else strictest, pair_path, views)
     tests: dict[int, dict[float, np.ndarray]] = {}  # view -> drop -> its confidence test's (h, w) mask
+    main_tests: dict[int, np.ndarray] = {}  # view -> config's photometric test (the texture test included)
 
     def reference(view_id: int) -> _StreamedView:  # each view read once, for the fusion and the tests
         view = reader.reference(view_id)
         valid = _valid_pixels(view, strictest)
         tests[view_id] = {drop: _photometric_mask(view, swept, valid) for drop, swept in configs.items()}
+        if with_main:
+            main_tests[view_id] = valid & _photometric_mask(view, config, valid)
+            if config.min_texture > 0:
+                main_tests[view_id] &= view.contrast() > config.min_texture
         return view
 
-    loose = _fuse(pairs, reference, reader.source, sweep_config(config, 0.0), scan)
-    passes = {drop: np.zeros(loose["num_points"], dtype=bool) for drop in configs}
-    for ref, masks in tests.items():
-        at = np.flatnonzero(loose["views"] == ref)
-        u, v = loose["pixels"][at, 0], loose["pixels"][at, 1]
-        for drop, mask in masks.items():
-            passes[drop][at] = mask[v, u]
+    loose = _fuse(pairs, reference, reader.source, sweep_config(config, 0.0), f"{scan} (no confidence test)" if with_main else scan)
+    at_view = {ref: np.flatnonzero(loose["views"] == ref) for ref in tests}
+    pixels = {ref: (loose["pixels"][at, 1], loose["pixels"][at, 0]) for ref, at in at_view.items()}  # (v, u) of its points
+
+    def subset(masks: dict[int, np.ndarray]) -> np.ndarray:
+        keep = np.zeros(loose["num_points"], dtype=bool)
+        for ref, mask in masks.items():
+            keep[at_view[ref]] = mask[pixels[ref]]
+        return keep
+
     keys = ("points", "colors", "views", "pixels")
-    return {drop: {**{key: loose[key][keep] for key in keys}, "num_points": int(keep.sum())} for drop, keep in passes.items()}
+    swept = {}
+    for drop in configs:
+        keep = subset({ref: masks[drop] for ref, masks in tests.items()})
+        swept[drop] = {**{key: loose[key][keep] for key in keys}, "num_points": int(keep.sum())}
+    if not with_main:
+        return None, swept
+    keep = subset(main_tests)
+    stats = {}
+    for ref, loose_stats in loose["stats_per_view"].items():
+        kept = int(keep[at_view[ref]].sum())
+        stats[ref] = {**loose_stats, "photometric": int(main_tests[ref].sum()), "kept": kept}
+        _log_view(scan, ref, stats[ref], len(pairs[ref][: config.num_sources]))
+    fused = {key: loose[key][keep] for key in keys}
+    fused.update(kept_per_view={ref: s["kept"] for ref, s in stats.items()}, stats_per_view=stats, num_points=int(keep.sum()))
+    if loose["num_points"] and not fused["num_points"]:  # else _fuse has said so
+        log.warning("fusion %s kept no points: check confidence_threshold and min_consistent_views", scan)
+    return fused, swept
 
 
 def fuse_views(
@@ -449,16 +517,7 @@ def _fuse(pairs: ViewPairs, reference, source, config: FusionConfig, name: str) 
         view_ids.append(np.full(len(u), ref, dtype=np.int32))
         pixels.append(np.stack([u, v], axis=1).astype(np.int32))
         stats[ref] = view_stats
-        log.info(
-            "fusion %s view %d: %d of %d pixels kept (photometric %d, geometric %d, %d sources)",
-            name,
-            ref,
-            view_stats["kept"],
-            view_stats["valid"],
-            view_stats["photometric"],
-            view_stats["geometric"],
-            len(sources),
-        )
+        _log_view(name, ref, view_stats, len(sources))
         del view, kept, depth
     all_points = np.concatenate(points) if points else np.zeros((0, 3), np.float32)
     del points
@@ -473,6 +532,19 @@ def _fuse(pairs: ViewPairs, reference, source, config: FusionConfig, name: str) 
         "stats_per_view": stats,
         "num_points": len(all_points),
     }
+
+
+def _log_view(name: str, ref: int, stats: dict, num_sources: int) -> None:
+    log.info(
+        "fusion %s view %d: %d of %d pixels kept (photometric %d, geometric %d, %d sources)",
+        name,
+        ref,
+        stats["kept"],
+        stats["valid"],
+        stats["photometric"],
+        stats["geometric"],
+        num_sources,
+    )
 
 
 def _filter_view(ref: FusionView | _StreamedView, sources: list, config: FusionConfig) -> tuple[np.ndarray, np.ndarray, dict]:
