@@ -385,10 +385,10 @@ def fuse_scan(
     """One task: fuse one scan's predictions into its PLY, then DTU's accuracy /
     completeness / overall and error clouds where ``eval_root`` has the scan's files,
     then the preview PNG of the cloud (and its error clouds) in ``figures``; and the
-    clouds at each of ``drops``, scored (``tradeoff``: :func:`sweep_scores`). Where
-    ``predictions`` and ``figures`` are URIs, the scan's maps are read from a local
-    copy and what it writes is uploaded when it is done; the paths it returns are the
-    published ones."""
+    clouds at each of ``drops``, scored (``tradeoff``: :func:`score_sweep`), from the
+    same fusion as the main cloud. Where ``predictions`` and ``figures`` are URIs, the
+    scan's maps are read from a local copy and what it writes is uploaded when it is
+    done; the paths it returns are the published ones."""
     started = time.perf_counter()
     with storage.local_folder(predictions, scan) as maps, storage.staged(predictions) as clouds, storage.staged(figures) as pictures:
         result = _fuse_and_score(test_root, scan, maps, clouds, from_dict(FusionConfig, fusion), eval_root, dtu, pictures, drops)
