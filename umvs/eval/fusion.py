@@ -178,9 +178,14 @@ class _StreamedView:
         scale_x, scale_y = _depth_scale(self.depth.shape, self.image.shape[:2], warn=False)
         return _bilinear_uint8(self.image, u / scale_x, v / scale_y)[:, ::-1]
 
+    _local_contrast: np.ndarray | None = dataclasses.field(default=None, init=False, repr=False)
+
     def contrast(self) -> np.ndarray:
-        """``(h, w)`` local contrast of the image area-resized to the depth map's pixels."""
-        return _contrast(self.image[..., ::-1].astype(np.float32) / 255.0, self.depth.shape)
+        """``(h, w)`` local contrast of the image area-resized to the depth map's pixels
+        (computed once: the one-pass fusion's tests ask for it too)."""
+        if self._local_contrast is None:
+            self._local_contrast = _contrast(self.image[..., ::-1].astype(np.float32) / 255.0, self.depth.shape)
+        return self._local_contrast
 
 
 @dataclasses.dataclass
@@ -225,7 +230,12 @@ def fuse_scene(
     pair_path = TestLayout(test_root).pair_file(scan)
     pairs = read_pairs(pair_path)
     reader = _SceneReader(test_root, scan, predictions_root, config, pair_path, _needed_views(pairs, config.num_sources))
-    result = _fuse(pairs, reader.reference, reader.source, config, scan)
+    return _written(_fuse(pairs, reader.reference, reader.source, config, scan), scan, predictions_root, ply_path, write)
+
+
+def _written(result: dict[str, Any], scan: str, predictions_root, ply_path, write: bool) -> dict[str, Any]:
+    """``result`` with ``ply_path``: its cloud written there (default
+    :meth:`PredictionLayout.point_cloud`) when ``write``, else ``None``."""
     result["ply_path"] = None
     if write:
         target = Path(ply_path) if ply_path is not None else PredictionLayout(predictions_root).point_cloud(scan)
@@ -296,12 +306,7 @@ def fuse_scene_and_sweep(
     """
     fused, swept = _swept(test_root, scan, predictions_root, config, drops, with_main=True)
     assert fused is not None
-    fused["ply_path"] = None
-    if write:
-        target = Path(ply_path) if ply_path is not None else PredictionLayout(predictions_root).point_cloud(scan)
-        fused["ply_path"] = write_ply(target, fused["points"], fused["colors"])
-        log.info("fusion %s: %d points written to %s", scan, len(fused["points"]), target)
-    return fused, swept
+    return _written(fused, scan, predictions_root, ply_path, write), swept
 
 
 def _swept(
@@ -326,9 +331,7 @@ def _swept(
         valid = _valid_pixels(view, strictest)
         tests[view_id] = {drop: _photometric_mask(view, swept, valid) for drop, swept in configs.items()}
         if with_main:
-            main_tests[view_id] = valid & _photometric_mask(view, config, valid)
-            if config.min_texture > 0:
-                main_tests[view_id] &= view.contrast() > config.min_texture
+            main_tests[view_id] = _photometric_pixels(view, config, valid)
         return view
 
     loose = _fuse(pairs, reference, reader.source, sweep_config(config, 0.0), f"{scan} (no confidence test)" if with_main else scan)
@@ -558,9 +561,7 @@ def _filter_view(ref: FusionView | _StreamedView, sources: list, config: FusionC
         np.add(depth_sum, trip.depth_back, out=depth_sum, where=consistent)
         count += consistent
     valid = _valid_pixels(ref, config)
-    photometric = valid & _photometric_mask(ref, config, valid)
-    if config.min_texture > 0:  # after the confidence cap, whose share is of every valid pixel
-        photometric &= ref.contrast() > config.min_texture
+    photometric = _photometric_pixels(ref, config, valid)
     geometric = valid & (count >= config.min_consistent_views)
     kept = photometric & geometric
     averaged = depth_sum / (count + 1).astype(np.float32)  # mean of the reference and consistent sources
@@ -572,6 +573,15 @@ def _valid_pixels(view: FusionView | _StreamedView, config: FusionConfig) -> np.
     """The view's pixels with depth (inside its object mask with ``use_object_masks``):
     what ``max_confidence_drop``'s share is of."""
     return (view.depth > 0) & _object_mask(view, config)
+
+
+def _photometric_pixels(view: FusionView | _StreamedView, config: FusionConfig, valid: np.ndarray) -> np.ndarray:
+    """The ``valid`` pixels that pass the confidence and certainty tests, then the
+    texture test (after the confidence cap, whose share is of every valid pixel)."""
+    photometric = valid & _photometric_mask(view, config, valid)
+    if config.min_texture > 0:
+        photometric &= view.contrast() > config.min_texture
+    return photometric
 
 
 def _photometric_mask(view: FusionView | _StreamedView, config: FusionConfig, valid: np.ndarray) -> np.ndarray:
